@@ -1,0 +1,85 @@
+"""Benchmarks: each module here defines ``benchmarks(quick: bool) -> list[record]``.
+
+A record is ``{"name", "value", "unit", "better": "lower"|"higher", "context": {...}}``.
+:func:`run_all` collects them into ``results.json`` (a list of records) and a readable
+``results.md`` table beside it. Speed is compared by ratios measured in one run.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import platform
+import pkgutil
+import time
+from pathlib import Path
+
+from facepipe.atomic import write_text
+
+BETTER = ("lower", "higher")
+
+
+def modules() -> list[str]:
+    """Names of the benchmark modules in this package."""
+    return sorted(m.name for m in pkgutil.iter_modules(__path__))
+
+
+def machine() -> dict:
+    """Context shared by all records: host, CPU, OpenCL device."""
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    ctx = {"host": platform.node(), "cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version()}
+    try:
+        from facepipe.device import choose_device
+
+        d = choose_device()
+        ctx["device"] = f"{d.platform} / {d.name}"
+    except Exception as exc:  # no OpenCL: the records that need it will fail on their own
+        ctx["device"] = f"none ({exc})"
+    return ctx
+
+
+def check_record(rec: dict, module: str) -> dict:
+    """Validate one record's shape; a malformed record is a bug in its module."""
+    missing = {"name", "value", "unit", "better", "context"} - set(rec)
+    if missing or rec["better"] not in BETTER or not isinstance(rec["value"], (int, float)):
+        raise ValueError(f"benchmark module {module}: malformed record {rec!r}")
+    return rec
+
+
+def table(records: list[dict]) -> str:
+    """A Markdown table of the records."""
+    lines = ["| name | value | unit | better | context |", "|---|---:|---|---|---|"]
+    for r in records:
+        ctx = ", ".join(f"{k}={v}" for k, v in r["context"].items() if k not in ("host", "cpu", "python", "device"))
+        lines.append(f"| {r['name']} | {r['value']:.4g} | {r['unit']} | {r['better']} | {ctx} |")
+    return "\n".join(lines)
+
+
+def run_all(out_dir: Path, quick: bool = False, only: list[str] | None = None) -> list[dict]:
+    """Run the benchmark modules, write ``results.json`` and ``results.md``; return the records."""
+    shared = machine()
+    records = []
+    for name in only or modules():
+        start = time.time()
+        print(f"bench: {name} ...", flush=True)
+        module = importlib.import_module(f"facepipe.bench.{name}")
+        for rec in module.benchmarks(quick=quick):
+            check_record(rec, name)
+            rec["context"] = {**shared, **rec["context"], "module": name, "quick": quick}
+            records.append(rec)
+        print(f"bench: {name} done in {time.time() - start:.1f} s", flush=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_text(out_dir / "results.json", json.dumps(records, indent=1))
+    md = f"# facepipe benchmarks\n\nmachine: {shared['cpu']}, {shared['cores']} cores; device: {shared['device']}\n\n"
+    write_text(out_dir / "results.md", md + table(records) + "\n")
+    print(table(records))
+    print(f"\nwrote {out_dir / 'results.json'} and {out_dir / 'results.md'}")
+    return records

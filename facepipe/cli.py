@@ -1,0 +1,144 @@
+"""The ``facepipe`` command line: run, status, info, bench, and one command per stage."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from facepipe import PROJECT_ROOT
+from facepipe.errors import FacepipeError
+
+PIPELINE_ENV = "FACEPIPE_PIPELINE"
+
+
+def find_pipeline(arg: str | None) -> Path:
+    """``--pipeline``, else ``$FACEPIPE_PIPELINE``, else ./pipeline.toml, else the project's."""
+    for candidate in (arg, os.environ.get(PIPELINE_ENV)):
+        if candidate:
+            return Path(candidate)
+    here = Path("pipeline.toml")
+    return here if here.is_file() else PROJECT_ROOT / "pipeline.toml"
+
+
+def _runner(args):
+    from facepipe.config import load_pipeline
+    from facepipe.runner import Runner
+
+    return Runner(load_pipeline(find_pipeline(args.pipeline)), jobs=getattr(args, "jobs", 1))
+
+
+def cmd_run(args) -> int:
+    runner = _runner(args)
+    code = runner.run(args.stages or None, force=args.force, dry_run=args.dry_run)
+    if not args.dry_run:
+        report = runner.p.build_dir / "report" / "index.html"
+        print(f"results under {runner.p.build_dir}/" + (f"; report: {report}" if report.is_file() else ""),
+              file=sys.stderr)
+    return code
+
+
+def cmd_status(args) -> int:
+    rows = _runner(args).status()
+    cols = ("stage", "per", "done", "stale", "failed", "missing", "waiting")
+    width = max(len(r["stage"]) for r in rows) if rows else 5
+    print(f"{'stage':<{width}}  per   done  stale  failed  missing  waiting")
+    for r in rows:
+        print(f"{r['stage']:<{width}}  {r['per']:<4} " + " ".join(f"{r[c]:>6}" for c in cols[2:]))
+        shown = [i for i in r["items"] if i["state"] != "done"]
+        for i in shown if args.verbose else shown[:5]:
+            print(f"{'':<{width}}    {i['state']:<8} {i['item']}: {i['reason']}")
+        if not args.verbose and len(shown) > 5:
+            print(f"{'':<{width}}    ... {len(shown) - 5} more (facepipe status -v)")
+    return 0
+
+
+def cmd_info(args) -> int:
+    from facepipe.device import ENV_VAR, choose_device, list_devices
+
+    devices = list_devices()
+    chosen = choose_device(args.device)
+    for d in devices:
+        mark = "*" if d == chosen else " "
+        print(f"{mark} {d.spec}  {d.platform} ({d.platform_version})")
+        print(f"        {d.name}: {d.kind}, {d.version}, {d.global_mem_mib} MiB, {d.compute_units} compute units")
+    print(f"\nthe pipeline uses device {chosen.spec} (*): {chosen.name}")
+    print(f"choose another with {ENV_VAR}=P:D (platform:device index) or {ENV_VAR}=<name substring>, "
+          "or `--device` on any command")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from facepipe.bench import run_all
+
+    run_all(Path(args.out), quick=args.quick, only=args.only)
+    return 0
+
+
+def cmd_stage(args) -> int:
+    runner = _runner(args)
+    return runner.run([args.stage_name], force=args.force, dry_run=args.dry_run)
+
+
+def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="facepipe", description=__doc__)
+    parser.add_argument("--pipeline", help="pipeline file (default: ./pipeline.toml, else the project's)")
+    parser.add_argument("--device", help="OpenCL device: P:D index or name substring (sets FACEPIPE_DEVICE)")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def runlike(p):
+        p.add_argument("-j", "--jobs", type=int, default=1, help="parallel jobs (processes)")
+        p.add_argument("--force", action="store_true", help="rerun the named stages even when up to date")
+        p.add_argument("--dry-run", action="store_true", help="only say what would run, and why")
+
+    p = sub.add_parser("run", help="run what is stale, in dependency order")
+    p.add_argument("stages", nargs="*", help="stages to bring up to date (default: the whole chain)")
+    runlike(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("status", help="per stage: done / stale / failed / missing items, with reasons")
+    p.add_argument("-v", "--verbose", action="store_true", help="list every item that is not done")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("info", help="OpenCL platforms and devices, and which one the pipeline uses")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("bench", help="run the benchmarks; write build/bench/results.json and a table")
+    p.add_argument("--quick", action="store_true", help="smaller sizes and fewer repeats")
+    p.add_argument("--only", nargs="*", help="benchmark modules to run (default: all)")
+    p.add_argument("--out", default="build/bench", help="output folder")
+    p.set_defaults(func=cmd_bench)
+
+    for name in stage_names:
+        p = sub.add_parser(name.replace("_", "-"), help=f"run stage {name} (and what it needs)")
+        runlike(p)
+        p.set_defaults(func=cmd_stage, stage_name=name)
+    return parser
+
+
+def _stage_names() -> list[str]:
+    """Stage names for per-stage subcommands, read from the stage files (no validation here)."""
+    stages_dir = find_pipeline(None).parent / "stages"
+    return sorted(p.stem for p in stages_dir.glob("*.toml"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(_stage_names()).parse_args(argv)
+    if args.device:
+        from facepipe.device import ENV_VAR
+
+        os.environ[ENV_VAR] = args.device
+    try:
+        return args.func(args)
+    except FacepipeError as exc:
+        print(f"facepipe: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("facepipe: interrupted; completed items are kept, rerun to continue", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

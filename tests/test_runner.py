@@ -1,0 +1,375 @@
+"""The stage runner: reruns, quarantine, reduce with left-out items, atomicity, locking, errors.
+
+Every test builds a small project in a temporary directory: a ``pipeline.toml``, two
+or three stage files and a stage module whose items record each execution in
+``runs.log``, so "a rerun does no work" is checked by counting executions.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from facepipe.config import load_pipeline
+from facepipe.errors import ConfigError, FacepipeError
+from facepipe.runner import EXIT_FAILED_ITEMS, BuildLock, Runner
+
+STAGE_MODULE = '''
+"""Stages for the runner tests."""
+import os, time
+from pathlib import Path
+
+def _record(ctx):
+    with open(Path(__file__).parent / "runs.log", "a") as fh:
+        fh.write(f"{ctx.stage}/{ctx.item}\\n")
+
+def upper(ctx):
+    _record(ctx)
+    text = ctx.inputs["text"].read_text()
+    if "FAIL" in text:
+        raise ValueError(f"cannot process {ctx.item}")
+    time.sleep(ctx.params["delay"])
+    ctx.outputs["out"].write_text(text.upper() + ctx.params["suffix"])
+    return {"chars": len(text)}
+
+def slow_write(ctx):
+    _record(ctx)
+    body = (ctx.item + "\\n") * 20000
+    with open(ctx.outputs["out"], "w") as fh:
+        fh.write("BEGIN\\n")
+        for i in range(0, len(body), 4096):
+            fh.write(body[i:i + 4096]); fh.flush(); time.sleep(0.002)
+        fh.write("END\\n")
+
+def combine(ctx):
+    _record(ctx)
+    parts = [f"{k}:{v.read_text()}" for k, v in sorted(ctx.inputs["parts"].items())]
+    ctx.outputs["all"].write_text("\\n".join(parts) + f"\\nleft out: {ctx.left_out}")
+
+def items(params):
+    return [f"gen{i}" for i in range(params["count"])]
+
+def generated(ctx):
+    _record(ctx)
+    ctx.outputs["out"].write_text(ctx.item)
+
+def forgetful(ctx):
+    _record(ctx)
+'''
+
+UPPER_TOML = '''
+name = "upper"
+doc = "Upper-case each text file"
+per = "item"
+entry = "teststages:upper"
+[items]
+dataset = "texts"
+[inputs]
+text = { dataset = "texts" }
+[outputs]
+out = "build/upper/{item}.txt"
+[params.suffix]
+type = "str"
+default = "!"
+doc = "appended to each output"
+[params.delay]
+type = "float"
+default = 0.0
+doc = "seconds to sleep per item"
+'''
+
+COMBINE_TOML = '''
+name = "combine"
+doc = "Concatenate all upper-cased files"
+per = "all"
+entry = "teststages:combine"
+min_items = 2
+[inputs]
+parts = { stage = "upper", output = "out" }
+[outputs]
+all = "build/combine/all.txt"
+'''
+
+
+def make_project(tmp: Path, n_items: int = 4, stages=("upper", "combine"), extra: str = "") -> Path:
+    (tmp / "stages").mkdir(parents=True, exist_ok=True)
+    (tmp / "inputs").mkdir(exist_ok=True)
+    (tmp / "teststages.py").write_text(STAGE_MODULE)
+    (tmp / "stages" / "upper.toml").write_text(UPPER_TOML)
+    (tmp / "stages" / "combine.toml").write_text(COMBINE_TOML)
+    for i in range(n_items):
+        (tmp / "inputs" / f"t{i}.txt").write_text(f"text number {i}")
+    chain = ", ".join(f'"{s}"' for s in stages)
+    (tmp / "pipeline.toml").write_text(textwrap.dedent(f'''
+        [dataset]
+        name = "test"
+        [dataset.texts]
+        glob = "inputs/*.txt"
+        [pipeline]
+        stages = [{chain}]
+        ''') + extra)
+    return tmp / "pipeline.toml"
+
+
+def runs(tmp: Path) -> list[str]:
+    log = tmp / "runs.log"
+    return log.read_text().split() if log.exists() else []
+
+
+def run(tmp: Path, *targets, jobs=1, force=False) -> int:
+    if str(tmp) not in sys.path:
+        sys.path.insert(0, str(tmp))
+    import importlib
+
+    if "teststages" in sys.modules:  # each test has its own module file
+        importlib.reload(sys.modules["teststages"])
+    return Runner(load_pipeline(tmp / "pipeline.toml"), jobs=jobs).run(list(targets) or None, force=force)
+
+
+@pytest.fixture(autouse=True)
+def _isolated_module(tmp_path):
+    sys.modules.pop("teststages", None)
+    yield
+    sys.modules.pop("teststages", None)
+    if str(tmp_path) in sys.path:
+        sys.path.remove(str(tmp_path))
+
+
+def test_rerun_does_no_work_and_changes_rerun_exactly_the_affected_items(tmp_path):
+    make_project(tmp_path)
+    assert run(tmp_path) == 0
+    assert sorted(runs(tmp_path)) == sorted([f"upper/t{i}" for i in range(4)] + ["combine/None"])
+    assert (tmp_path / "build/upper/t2.txt").read_text() == "TEXT NUMBER 2!"
+    n = len(runs(tmp_path))
+
+    assert run(tmp_path) == 0
+    assert len(runs(tmp_path)) == n, "a rerun with nothing changed must do no work"
+
+    (tmp_path / "inputs/t1.txt").write_text("changed")
+    assert run(tmp_path) == 0
+    assert runs(tmp_path)[n:] == ["upper/t1", "combine/None"]
+    assert "t1:CHANGED!" in (tmp_path / "build/combine/all.txt").read_text()
+
+    # touching a file without changing its content reruns nothing (content hashes)
+    n = len(runs(tmp_path))
+    os.utime(tmp_path / "inputs/t0.txt", (time.time() + 5, time.time() + 5))
+    assert run(tmp_path) == 0
+    assert len(runs(tmp_path)) == n
+
+    # a param change reruns the stage's items and, as their outputs change, the reduce
+    (tmp_path / "pipeline.toml").write_text((tmp_path / "pipeline.toml").read_text() + '\n[params.upper]\nsuffix = "?"\n')
+    assert run(tmp_path) == 0
+    assert sorted(runs(tmp_path)[n:]) == sorted([f"upper/t{i}" for i in range(4)] + ["combine/None"])
+
+
+def test_code_change_reruns_the_stage(tmp_path):
+    make_project(tmp_path)
+    run(tmp_path)
+    n = len(runs(tmp_path))
+    (tmp_path / "teststages.py").write_text(STAGE_MODULE + "\n# a comment changes the code hash\n")
+    run(tmp_path)
+    assert len(runs(tmp_path)) - n == 5
+
+
+def test_new_input_item_runs_only_that_item_and_the_reduce(tmp_path):
+    make_project(tmp_path)
+    run(tmp_path)
+    n = len(runs(tmp_path))
+    (tmp_path / "inputs/t9.txt").write_text("new one")
+    run(tmp_path)
+    assert runs(tmp_path)[n:] == ["upper/t9", "combine/None"]
+
+
+def test_failing_item_is_quarantined_and_the_reduce_runs_without_it(tmp_path):
+    make_project(tmp_path)
+    (tmp_path / "inputs/t2.txt").write_text("please FAIL")
+    assert run(tmp_path) == EXIT_FAILED_ITEMS
+    record = json.loads((tmp_path / "build/.facepipe/failed/upper/t2.json").read_text())
+    assert "cannot process t2" in record["error"]
+    assert "Traceback" in record["traceback"] and record["digest"]
+    combined = (tmp_path / "build/combine/all.txt").read_text()
+    assert "t2:" not in combined and "left out: ['t2']" in combined
+    for i in (0, 1, 3):
+        assert (tmp_path / f"build/upper/t{i}.txt").is_file()
+
+    runner = Runner(load_pipeline(tmp_path / "pipeline.toml"))
+    rows = {r["stage"]: r for r in runner.status()}
+    assert rows["upper"]["done"] == 3 and rows["upper"]["failed"] == 1
+    assert "cannot process t2" in [i for i in rows["upper"]["items"] if i["item"] == "t2"][0]["reason"]
+
+    # a rerun retries the failed item only; fixing its input makes everything done
+    n = len(runs(tmp_path))
+    assert run(tmp_path) == EXIT_FAILED_ITEMS
+    assert runs(tmp_path)[n:] == ["upper/t2"], "only the failed item is retried; the reduce is current"
+    (tmp_path / "inputs/t2.txt").write_text("fixed")
+    assert run(tmp_path) == 0
+    assert not (tmp_path / "build/.facepipe/failed/upper/t2.json").exists()
+    assert "t2:FIXED!" in (tmp_path / "build/combine/all.txt").read_text()
+
+
+def test_reduce_waits_when_too_few_items_succeeded(tmp_path):
+    make_project(tmp_path, n_items=2)
+    (tmp_path / "inputs/t0.txt").write_text("FAIL")
+    assert run(tmp_path) == EXIT_FAILED_ITEMS
+    assert not (tmp_path / "build/combine/all.txt").exists()
+    rows = {r["stage"]: r for r in Runner(load_pipeline(tmp_path / "pipeline.toml")).status()}
+    assert rows["combine"]["waiting"] == 1
+    assert "min_items = 2" in rows["combine"]["items"][0]["reason"]
+
+
+def test_stage_that_forgets_an_output_fails_cleanly(tmp_path):
+    make_project(tmp_path, stages=("upper", "forgetful"))
+    (tmp_path / "stages/forgetful.toml").write_text(UPPER_TOML.replace('"upper"', '"forgetful"').replace(
+        "teststages:upper", "teststages:forgetful").replace("build/upper/", "build/forgetful/"))
+    assert run(tmp_path) == EXIT_FAILED_ITEMS
+    err = json.loads((tmp_path / "build/.facepipe/failed/forgetful/t0.json").read_text())["error"]
+    assert "did not write its declared output(s): out" in err
+    assert not list((tmp_path / "build").rglob(".tmp-*"))
+
+
+def test_generated_items_and_force(tmp_path):
+    make_project(tmp_path, stages=("generated",), extra="\n[params.generated]\ncount = 3\n")
+    (tmp_path / "stages/generated.toml").write_text('''
+name = "generated"
+doc = "items from a function"
+per = "item"
+entry = "teststages:generated"
+[items]
+function = "teststages:items"
+[outputs]
+out = "build/gen/{item}.txt"
+[params.count]
+type = "int"
+default = 1
+doc = "how many items"
+''')
+    run(tmp_path)
+    assert sorted(runs(tmp_path)) == ["generated/gen0", "generated/gen1", "generated/gen2"]
+    run(tmp_path, force=True)
+    assert len(runs(tmp_path)) == 6
+
+
+def test_parallel_run_matches_serial(tmp_path):
+    serial, parallel = tmp_path / "s", tmp_path / "p"
+    for d in (serial, parallel):
+        make_project(d, n_items=6)
+    sys.path.insert(0, str(serial))
+    assert run(serial, jobs=1) == 0
+    sys.path.remove(str(serial))
+    sys.modules.pop("teststages", None)
+    assert run(parallel, jobs=2) == 0
+    for f in sorted((serial / "build/upper").glob("*.txt")):
+        assert f.read_text() == (parallel / "build/upper" / f.name).read_text()
+    assert (serial / "build/combine/all.txt").read_text() == (parallel / "build/combine/all.txt").read_text()
+    assert (parallel / "build/logs/upper/t3.log").read_text().count("done in") == 1
+
+
+@pytest.mark.parametrize(
+    "patch, key",
+    [
+        (("UPPER", 'per = "item"', 'per = "item"\ncolour = "red"'), "colour"),
+        (("UPPER", 'default = "!"', "default = 3"), "params.suffix.default"),
+        (("PIPE", "", '\n[params.upper]\nsufix = "x"\n'), "params.upper.sufix"),
+        (("PIPE", "", '\n[params.upper]\ndelay = "slow"\n'), "params.upper.delay"),
+        (("COMBINE", 'output = "out"', 'output = "nope"'), "inputs.parts.output"),
+        (("PIPE", 'glob = "inputs/*.txt"', 'glob = "nothing/*.txt"'), "dataset.texts.glob"),
+        (("UPPER", 'dataset = "texts" }', 'stage = "combine", output = "all" }'), "pipeline.stages"),
+    ],
+    ids=["unknown-key", "param-type", "unknown-override", "override-type", "bad-output-ref", "empty-glob", "cycle"],
+)
+def test_config_errors_name_the_file_and_key(tmp_path, patch, key):
+    make_project(tmp_path)
+    which, old, new = patch
+    target = {"UPPER": tmp_path / "stages/upper.toml", "COMBINE": tmp_path / "stages/combine.toml",
+              "PIPE": tmp_path / "pipeline.toml"}[which]
+    text = target.read_text()
+    target.write_text(text.replace(old, new, 1) if old else text + new)
+    with pytest.raises(ConfigError) as err:
+        load_pipeline(tmp_path / "pipeline.toml")
+    message = str(err.value)
+    assert key in message, message
+    assert (".toml" in message), message
+
+
+def _cli(tmp: Path, *args, **kw) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(tmp)}
+    return subprocess.Popen([sys.executable, "-m", "facepipe", "--pipeline", str(tmp / "pipeline.toml"), *args],
+                            cwd=tmp, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def test_second_run_is_refused_while_the_lock_is_held(tmp_path):
+    make_project(tmp_path)
+    with BuildLock(tmp_path / "build/.facepipe/lock"):
+        proc = _cli(tmp_path, "run")
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2
+    assert "in use by pid" in out and str(os.getpid()) in out
+    assert not (tmp_path / "build/upper").exists()
+
+
+SLOW_TOML = '''
+name = "slow"
+doc = "writes big files slowly"
+per = "item"
+entry = "teststages:slow_write"
+[items]
+dataset = "texts"
+[outputs]
+out = "build/slow/{item}.txt"
+'''
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+def test_interrupted_run_leaves_no_partial_files_and_rerun_redoes_only_the_rest(tmp_path, sig):
+    make_project(tmp_path, n_items=12, stages=("slow",))
+    (tmp_path / "stages/slow.toml").write_text(SLOW_TOML)
+    proc = _cli(tmp_path, "run", "-j", "2", start_new_session=True)
+    out_dir = tmp_path / "build/slow"
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(out_dir.glob("t*.txt"))) < 3:
+        time.sleep(0.05)
+    assert len(list(out_dir.glob("t*.txt"))) >= 3, "the run did not get going"
+    os.killpg(proc.pid, sig)  # the whole process group, as a terminal or CI timeout does
+    proc.communicate(timeout=60)
+    if sig == signal.SIGINT:
+        assert proc.returncode == 130
+        assert not list(out_dir.glob(".tmp-*")), "SIGINT must clean up temporary files"
+    done = sorted(out_dir.glob("t*.txt"))
+    assert 3 <= len(done) < 12, "the run should have been stopped part-way"
+    for f in done:
+        text = f.read_text()
+        assert text.startswith("BEGIN\n") and text.endswith("END\n"), f"{f.name} is half-written"
+    n_before = len(runs(tmp_path))
+    proc = _cli(tmp_path, "run")
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    rerun = runs(tmp_path)[n_before:]
+    expected = {f"slow/t{i}" for i in range(12)} - {f"slow/{f.stem}" for f in done}
+    # an item whose file was renamed but whose manifest was not yet written is redone too
+    manifests = {p.stem for p in (tmp_path / "build/.facepipe/manifest/slow").glob("*.json")}
+    assert expected <= set(rerun) <= expected | {f"slow/{f.stem}" for f in done if f.stem not in manifests}
+    assert len(list(out_dir.glob("t*.txt"))) == 12
+    assert not list(out_dir.glob(".tmp-*"))
+
+
+def test_dry_run_does_nothing(tmp_path):
+    make_project(tmp_path)
+    proc = _cli(tmp_path, "run", "--dry-run")
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0
+    assert "upper: 4 to run" in out and "not built yet" in out
+    assert runs(tmp_path) == []
+
+
+def test_stage_errors_are_facepipe_errors(tmp_path):
+    make_project(tmp_path)
+    with pytest.raises(FacepipeError, match="unknown stage 'nope'"):
+        run(tmp_path, "nope")
