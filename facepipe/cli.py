@@ -23,10 +23,11 @@ def find_pipeline(arg: str | None) -> Path:
 
 
 def _runner(args):
-    from facepipe.config import load_pipeline
+    from facepipe.config import load_pipeline, parse_overrides
     from facepipe.runner import Runner
 
-    return Runner(load_pipeline(find_pipeline(args.pipeline)), jobs=getattr(args, "jobs", 1))
+    pipeline = load_pipeline(find_pipeline(args.pipeline), args.build_dir, parse_overrides(args.set or []))
+    return Runner(pipeline, jobs=getattr(args, "jobs", 1))
 
 
 def cmd_run(args) -> int:
@@ -84,6 +85,9 @@ def cmd_stage(args) -> int:
 def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="facepipe", description=__doc__)
     parser.add_argument("--pipeline", help="pipeline file (default: ./pipeline.toml, else the project's)")
+    parser.add_argument("--build-dir", help="build directory (default: the pipeline's, build/)")
+    parser.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE",
+                        help="override a stage parameter (repeatable)")
     parser.add_argument("--device", help="OpenCL device: P:D index or name substring (sets FACEPIPE_DEVICE)")
     sub = parser.add_subparsers(dest="command", required=True)
 

@@ -347,8 +347,29 @@ def _order(path: Path, stages: dict[str, StageSpec]) -> list[str]:
     return order
 
 
-def load_pipeline(path: str | Path) -> Pipeline:
-    """Load ``pipeline.toml`` and the stage files it names; validate everything."""
+def parse_overrides(pairs: list[str]) -> dict[str, dict[str, Any]]:
+    """``["stage.param=value", ...]`` -> ``{stage: {param: value}}``; values are TOML (bare words are strings)."""
+    out: dict[str, dict[str, Any]] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        stage, dot, param = key.strip().partition(".")
+        if not (sep and dot and stage and param):
+            raise ConfigError("--set", pair, "expected STAGE.PARAM=VALUE")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text
+        out.setdefault(stage, {})[param] = value
+    return out
+
+
+def load_pipeline(path: str | Path, build_dir: str | Path | None = None,
+                  overrides: dict[str, dict[str, Any]] | None = None) -> Pipeline:
+    """Load ``pipeline.toml`` and the stage files it names; validate everything.
+
+    ``build_dir`` replaces ``[pipeline] build_dir``; ``overrides`` (``{stage: {param: value}}``)
+    take precedence over the file's ``[params.STAGE]`` tables and are validated the same way.
+    """
     path = Path(path).resolve()
     root = path.parent
     raw = _load_toml(path)
@@ -357,7 +378,7 @@ def load_pipeline(path: str | Path) -> Pipeline:
     _check_keys(path, "pipeline", section, PIPELINE_SECTION_KEYS)
     names = _require(path, section, "stages", (list,), "pipeline")
     stages_dir = root / section.get("stages_dir", "stages")
-    build_dir = root / section.get("build_dir", "build")
+    build_dir = Path(build_dir).resolve() if build_dir else root / section.get("build_dir", "build")
 
     dataset = raw.get("dataset", {})
     entries = {k: _dataset_entry(path, root, k, v) for k, v in dataset.items() if isinstance(v, dict)}
@@ -376,7 +397,9 @@ def load_pipeline(path: str | Path) -> Pipeline:
     for spec in specs.values():
         _check_references(spec, specs, entries)
 
-    params_raw = raw.get("params", {})
+    params_raw = dict(raw.get("params", {}))
+    for sname, over in (overrides or {}).items():
+        params_raw[sname] = {**params_raw.get(sname, {}), **over}
     params = {}
     for sname, over in params_raw.items():
         if sname not in specs:

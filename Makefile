@@ -1,0 +1,46 @@
+# facepipe: `make` runs the whole pipeline on the bundled sample data, `make test` runs the tests.
+# Both create .venv and install the pinned dependencies first when they are missing.
+
+PYTHON ?= python3
+JOBS ?= 2
+VENV := .venv
+BIN := $(VENV)/bin
+INSTALLED := $(VENV)/.installed
+FACEPIPE := $(BIN)/facepipe
+RUN := $(FACEPIPE) run -j $(JOBS)
+
+.PHONY: all pipeline test bench clean synth import report status info
+
+all: pipeline
+
+$(INSTALLED): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	@touch $@
+
+pipeline: $(INSTALLED)
+	$(RUN)
+
+test: $(INSTALLED)
+	$(BIN)/python -m pytest -q
+
+synth: $(INSTALLED)
+	$(RUN) synth_scans synth_gallery synth_images
+
+import: $(INSTALLED)
+	$(RUN) import_scans import_photos
+
+report: $(INSTALLED)
+	$(RUN) report
+
+status: $(INSTALLED)
+	$(FACEPIPE) status
+
+info: $(INSTALLED)
+	$(FACEPIPE) info
+
+bench: $(INSTALLED)
+	$(FACEPIPE) bench
+
+clean:
+	rm -rf build
