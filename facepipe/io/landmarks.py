@@ -1,0 +1,285 @@
+"""Landmark files: MeshLab ``.pp``, menpo ``.ljson``, CSV (3D) and iBUG ``.pts`` (2D).
+
+A landmark set is ``dict[str, np.ndarray]``: name -> (3,) or (2,) float64. Names are iBUG-68
+indices as strings (0-based, ``"36"`` = right eye outer corner, see ``IBUG68_NAMES``); any
+subset of the 68 is allowed. Formats that store unnamed points in order (``.ljson``, ``.pts``)
+name them by position; CSV files without a name column need ``names=``.
+
+iBUG ``.pts`` coordinates are 1-based pixel positions (the centre of the top-left pixel is
+(1,1)); ``read_landmarks`` returns 0-based (x, y) with origin at the top-left pixel centre
+(subtracts 1) and ``write_landmarks`` adds 1 back. 3D coordinates are stored as given.
+"""
+
+from __future__ import annotations
+
+import datetime
+import io
+import json
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from facepipe.atomic import write_text
+from facepipe.errors import InputError
+
+CANONICAL_13 = ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51", "57", "8")
+"""The paper's 13 landmarks: eye corners, nose tip, alar, subnasale, mouth corners, lips, chin."""
+
+_JAW = ["right jaw at ear level", "right jaw", "right jaw", "right jaw", "right jaw", "right jaw", "right jaw",
+        "right jaw near chin", "chin (menton)", "left jaw near chin", "left jaw", "left jaw", "left jaw",
+        "left jaw", "left jaw", "left jaw", "left jaw at ear level"]
+IBUG68_NAMES: tuple[str, ...] = tuple(
+    [f"jaw {i}: {d}" for i, d in enumerate(_JAW)]
+    + [f"right eyebrow {i} (outer to inner)" for i in range(5)]
+    + [f"left eyebrow {i} (inner to outer)" for i in range(5)]
+    + ["nose bridge top (between the eyes)", "nose bridge", "nose bridge lower", "nose tip (pronasale)"]
+    + ["right alar (nostril edge)", "right nostril", "subnasale", "left nostril", "left alar (nostril edge)"]
+    + ["right eye outer corner", "right eye upper lid outer", "right eye upper lid inner", "right eye inner corner",
+       "right eye lower lid inner", "right eye lower lid outer"]
+    + ["left eye inner corner", "left eye upper lid inner", "left eye upper lid outer", "left eye outer corner",
+       "left eye lower lid outer", "left eye lower lid inner"]
+    + ["right mouth corner", "upper lip outer right", "upper lip outer right-centre", "upper lip top (labrale superius)",
+       "upper lip outer left-centre", "upper lip outer left", "left mouth corner", "lower lip outer left",
+       "lower lip outer left-centre", "lower lip bottom (labrale inferius)", "lower lip outer right-centre",
+       "lower lip outer right"]
+    + ["right inner mouth corner", "upper lip inner right", "upper lip inner centre", "upper lip inner left",
+       "left inner mouth corner", "lower lip inner left", "lower lip inner centre", "lower lip inner right"]
+)
+"""Human-readable description of each iBUG-68 point (index = name); right/left = the subject's."""
+
+# menpo's iBUG-68 groups (its "left" is the image left, i.e. the subject's right): label ->
+# first iBUG index and size. Both menpo spellings (old LJSON labels, newer labeller names).
+_IBUG_GROUPS = [("chin", 0, 17), ("leyebrow", 17, 22), ("reyebrow", 22, 27), ("nose", 27, 36),
+                ("leye", 36, 42), ("reye", 42, 48), ("mouth", 48, 68)]
+_MENPO_ALIASES = {"jaw": "chin", "left_eyebrow": "leyebrow", "right_eyebrow": "reyebrow",
+                  "left_eye": "leye", "right_eye": "reye"}
+
+
+def read_landmarks(path: str | Path, names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """Read ``.pp``/``.ljson``/``.csv`` (3D) or ``.pts`` (2D) landmarks: name -> (3,)/(2,) float64.
+
+    names: names for the file's points in order; required for CSV without a name column,
+    optional for ``.ljson``/``.pts`` (default: position index), not allowed for named files.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    readers = {".pp": _read_pp, ".ljson": _read_ljson, ".csv": _read_csv, ".pts": _read_pts}
+    if ext not in readers:
+        raise InputError(path, f"unknown landmark format {ext!r} (expected .pp, .ljson, .csv, .pts)")
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as e:
+        raise InputError(path, f"cannot read: {e.strerror or e}") from e
+    if not text.strip():
+        raise InputError(path, "empty file")
+    points, file_names = readers[ext](path, text)
+    if file_names is not None:
+        if names is not None:
+            raise InputError(path, "the file names its points; names= is only for unnamed points")
+        out_names = file_names
+    elif names is not None:
+        if len(names) != len(points):
+            raise InputError(path, f"{len(points)} points but {len(names)} names given")
+        out_names = [str(n) for n in names]
+    elif ext == ".csv":
+        raise InputError(path, f"{len(points)} unnamed points: add a name column or pass names=")
+    else:
+        out_names = [str(i) for i in range(len(points))]
+    out: dict[str, np.ndarray] = {}
+    for name, p in zip(out_names, points):
+        if p is None:
+            continue
+        if name in out:
+            raise InputError(path, "duplicate landmark name", f"point {name!r}")
+        p = np.asarray(p, np.float64)
+        if not np.isfinite(p).all():
+            raise InputError(path, f"non-finite coordinates {p.tolist()}", f"point {name!r}")
+        out[name] = p
+    if not out:
+        raise InputError(path, "no landmarks")
+    return out
+
+
+def write_landmarks(path: str | Path, landmarks: dict[str, np.ndarray], mesh_name: str | None = None) -> None:
+    """Write landmarks by extension (``.pp``, ``.ljson``, ``.csv``, ``.pts``), atomically.
+
+    ``.ljson``/``.pts`` store points by position, so names must be integer indices
+    (``.pts``: exactly ``"0".."n-1"``; ``.ljson``: missing indices are written as null).
+    mesh_name: the mesh file named in a ``.pp``'s ``DataFileName``.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if not landmarks:
+        raise InputError(path, "no landmarks to write")
+    pts = {str(k): np.asarray(v, np.float64).reshape(-1) for k, v in landmarks.items()}
+    dims = {len(v) for v in pts.values()}
+    want = 2 if ext == ".pts" else 3
+    if dims != {want}:
+        raise InputError(path, f"{ext} stores {want}D points, got dimensions {sorted(dims)}")
+    if ext == ".pp":
+        text = _pp_text(pts, mesh_name)
+    elif ext == ".csv":
+        text = "name,x,y,z\n" + "".join(f"{k},{v[0]!r},{v[1]!r},{v[2]!r}\n" for k, v in pts.items())
+    elif ext in (".ljson", ".pts"):
+        idx = _index_names(path, pts)
+        if ext == ".pts":
+            if sorted(idx) != list(range(len(idx))):
+                raise InputError(path, ".pts stores an ordered list: names must be '0'..'n-1'")
+            rows = "".join(f"{v[0] + 1:.6f} {v[1] + 1:.6f}\n" for _, v in sorted(zip(idx, pts.values())))
+            text = f"version: 1\nn_points: {len(idx)}\n{{\n{rows}}}\n"
+        else:
+            text = _ljson_text(dict(zip(idx, pts.values())))
+    else:
+        raise InputError(path, f"unknown landmark format {ext!r} (expected .pp, .ljson, .csv, .pts)")
+    write_text(path, text)
+
+
+def _index_names(path: Path, pts: dict[str, np.ndarray]) -> list[int]:
+    try:
+        idx = [int(k) for k in pts]
+    except ValueError as e:
+        raise InputError(path, f"positional format needs integer landmark names ({e})") from e
+    if min(idx) < 0:
+        raise InputError(path, "negative landmark index")
+    return idx
+
+
+# ----------------------------------------------------------------------------- readers
+
+
+def _read_pp(path: Path, text: str):
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as e:
+        raise InputError(path, f"malformed XML ({e})") from e
+    if root.tag != "PickedPoints":
+        raise InputError(path, f"root element is <{root.tag}>, expected <PickedPoints>")
+    points, names = [], []
+    for i, el in enumerate(root.iter("point")):
+        name = el.get("name", str(i))
+        if el.get("active", "1").strip() in ("0", "false"):
+            continue
+        try:
+            points.append([float(el.attrib[k]) for k in "xyz"])
+        except KeyError as e:
+            raise InputError(path, f"missing coordinate {e.args[0]!r}", f"point {name!r}") from e
+        except ValueError as e:
+            raise InputError(path, f"bad coordinate ({e})", f"point {name!r}") from e
+        names.append(name)
+    return points, names
+
+
+def _read_ljson(path: Path, text: str):
+    try:
+        doc = json.loads(text)
+        group = next(iter(doc["groups"].values())) if "groups" in doc else doc
+        raw = group["landmarks"]["points"]
+    except (ValueError, KeyError, StopIteration, TypeError) as e:
+        raise InputError(path, f"not a menpo LJSON landmark file ({type(e).__name__}: {e})") from e
+    points = []
+    for i, p in enumerate(raw if isinstance(raw, list) else []):
+        if p is None or (isinstance(p, list) and any(c is None for c in p)):
+            points.append(None)  # menpo writes missing points as null
+            continue
+        if not isinstance(p, list) or len(p) not in (2, 3):
+            raise InputError(path, f"point must be a list of 2 or 3 numbers, got {p!r}", f"point {i}")
+        points.append(p)
+    return points, _ljson_ibug_names(group.get("labels"), len(points))
+
+
+def _ljson_ibug_names(labels, n: int) -> list[str] | None:
+    """iBUG-68 names from menpo's group labels, when they are exactly the 7 iBUG groups
+    covering all 68 points (files may store the points group by group, not in iBUG order);
+    else None (points are then named by position)."""
+    groups = {g: (a, b) for g, a, b in _IBUG_GROUPS}
+    names = [None] * n
+    try:
+        for lab in labels or []:
+            a, b = groups[_MENPO_ALIASES.get(lab["label"], lab["label"])]
+            if len(lab["mask"]) != b - a:
+                return None
+            for k, i in enumerate(lab["mask"]):
+                names[i] = str(a + k)
+    except (KeyError, TypeError, IndexError):
+        return None
+    return names if n == 68 and None not in names and len(set(names)) == 68 else None
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def _read_csv(path: Path, text: str):
+    rows = [[c.strip() for c in ln.split(",")] for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    name_col = None
+    if rows and not any(_is_number(c) for c in rows[0]):
+        header = [c.lower() for c in rows.pop(0)]
+        name_col = next((i for i, c in enumerate(header) if c in ("name", "label", "id")), None)
+    elif rows and len(rows[0]) == 4 and not _is_number(rows[0][0]):
+        name_col = 0
+    points, names = [], []
+    for n, row in enumerate(rows, start=1):
+        vals = [c for i, c in enumerate(row) if i != name_col]
+        try:
+            p = [float(c) for c in vals]
+        except ValueError as e:
+            raise InputError(path, f"bad number in {','.join(row)!r} ({e})", f"row {n}") from e
+        if len(p) not in (2, 3) or (points and len(p) != len(points[0])):
+            raise InputError(path, f"expected x,y,z (or x,y) per row, got {len(p)} values", f"row {n}")
+        points.append(p)
+        if name_col is not None:
+            names.append(row[name_col])
+    return points, (names if name_col is not None else None)
+
+
+def _read_pts(path: Path, text: str):
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    try:
+        head = dict(ln.split(":", 1) for ln in lines[: lines.index("{")])
+        n = int(head["n_points"])
+        body = lines[lines.index("{") + 1 : lines.index("}")]
+    except (ValueError, KeyError) as e:
+        raise InputError(path, f"not an iBUG .pts file: needs 'n_points: N', '{{', points, '}}' ({e})") from e
+    if len(body) != n:
+        raise InputError(path, f"n_points says {n} but {len(body)} points are listed")
+    points = []
+    for i, ln in enumerate(body):
+        try:
+            x, y = (float(t) for t in ln.split())
+        except ValueError as e:
+            raise InputError(path, f"expected 'x y', got {ln!r}", f"point {i}") from e
+        points.append([x - 1.0, y - 1.0])  # iBUG is 1-based
+    return points, None
+
+
+# ----------------------------------------------------------------------------- writers
+
+
+def _pp_text(pts: dict[str, np.ndarray], mesh_name: str | None) -> str:
+    now = datetime.datetime.now()
+    root = ET.Element("PickedPoints")
+    doc = ET.SubElement(root, "DocumentData")
+    ET.SubElement(doc, "DateTime", time=now.strftime("%H:%M:%S"), date=now.strftime("%Y-%m-%d"))
+    ET.SubElement(doc, "User", name="facepipe")
+    ET.SubElement(doc, "DataFileName", name=mesh_name or "")
+    ET.SubElement(doc, "templateName", name="")
+    for k, v in pts.items():
+        ET.SubElement(root, "point", x=repr(float(v[0])), y=repr(float(v[1])), z=repr(float(v[2])), active="1", name=k)
+    ET.indent(root, space=" ")
+    buf = io.StringIO()
+    ET.ElementTree(root).write(buf, encoding="unicode")
+    return "<!DOCTYPE PickedPoints>\n" + buf.getvalue() + "\n"
+
+
+def _ljson_text(points: dict[int, np.ndarray]) -> str:
+    n = max(points) + 1
+    flat = [points[i].tolist() if i in points else [None, None, None] for i in range(n)]
+    labels = [{"label": g, "mask": [i for i in range(a, b) if i < n]} for g, a, b in _IBUG_GROUPS if a < n]
+    doc = {"groups": {"LJSON": {"landmarks": {"points": flat, "connectivity": []}, "labels": labels}}, "version": 3}
+    return json.dumps(doc, indent=1) + "\n"
