@@ -121,7 +121,7 @@ def write_landmarks(path: str | Path, landmarks: dict[str, np.ndarray], mesh_nam
     if ext == ".pp":
         text = _pp_text(pts, mesh_name)
     elif ext == ".csv":
-        text = "name,x,y,z\n" + "".join(f"{k},{v[0]!r},{v[1]!r},{v[2]!r}\n" for k, v in pts.items())
+        text = "name,x,y,z\n" + "".join(f"{k}," + ",".join(repr(float(c)) for c in v) + "\n" for k, v in pts.items())
     elif ext in (".ljson", ".pts"):
         idx = _index_names(path, pts)
         if ext == ".pts":
@@ -216,22 +216,23 @@ def _is_number(s: str) -> bool:
 
 
 def _read_csv(path: Path, text: str):
-    rows = [[c.strip() for c in ln.split(",")] for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    rows = [(n, [c.strip() for c in ln.split(",")]) for n, ln in enumerate(text.splitlines(), start=1)
+            if ln.strip() and not ln.lstrip().startswith("#")]
     name_col = None
-    if rows and not any(_is_number(c) for c in rows[0]):
-        header = [c.lower() for c in rows.pop(0)]
+    if rows and not any(_is_number(c) for c in rows[0][1]):  # header line
+        header = [c.lower() for c in rows.pop(0)[1]]
         name_col = next((i for i, c in enumerate(header) if c in ("name", "label", "id")), None)
-    elif rows and len(rows[0]) == 4 and not _is_number(rows[0][0]):
+    elif rows and len(rows[0][1]) == 4 and not _is_number(rows[0][1][0]):
         name_col = 0
     points, names = [], []
-    for n, row in enumerate(rows, start=1):
+    for n, row in rows:
         vals = [c for i, c in enumerate(row) if i != name_col]
         try:
             p = [float(c) for c in vals]
         except ValueError as e:
-            raise InputError(path, f"bad number in {','.join(row)!r} ({e})", f"row {n}") from e
+            raise InputError(path, f"bad number in {','.join(row)!r} ({e})", f"line {n}") from e
         if len(p) not in (2, 3) or (points and len(p) != len(points[0])):
-            raise InputError(path, f"expected x,y,z (or x,y) per row, got {len(p)} values", f"row {n}")
+            raise InputError(path, f"expected x,y,z (or x,y) per row, got {len(p)} values", f"line {n}")
         points.append(p)
         if name_col is not None:
             names.append(row[name_col])
