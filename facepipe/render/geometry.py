@@ -1,0 +1,213 @@
+"""Host-side (NumPy, float64) per-vertex work shared by the OpenCL path and the reference.
+
+For ~1.6k vertices the per-vertex part (shape blend, pose, projection, normals and their
+derivatives) costs well under a millisecond in NumPy, so it stays on the host; the
+per-pixel work runs in the kernels. Also here: fixed-point snapping and tile binning for
+the rasterizer, the light direction and the light's (orthographic) shadow-map frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from facepipe.render.camera import Camera, Params
+
+SUBPIXEL_BITS = 8            # rasterizer fixed point: 1/256 px
+GUARD_PX = 16384.0           # vertices beyond +-GUARD_PX px drop their triangles (int64-safe)
+NEAR_MM = 1e-3               # pinhole vertices with z <= NEAR_MM drop their triangles (no clipping)
+TILE = 8                     # rasterizer tile edge (pixels)
+F_AXES = np.diag([1.0, -1.0, -1.0])   # model axes (y up, facing +z) -> OpenCV camera axes
+
+
+def euler(r):
+    """R = Rz(rz) Ry(ry) Rx(rx) and its derivatives dR (3,3,3): dR[j] = dR/dr_j."""
+    cx, cy, cz = np.cos(r)
+    sx, sy, sz = np.sin(r)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    drx = np.array([[0, 0, 0], [0, -sx, -cx], [0, cx, -sx]])
+    dry = np.array([[-sy, 0, cy], [0, 0, 0], [-cy, 0, -sy]])
+    drz = np.array([[-sz, -cz, 0], [cz, -sz, 0], [0, 0, 0]])
+    return rz @ ry @ rx, np.stack([rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx])
+
+
+def light_direction(az: float, el: float):
+    """Unit vector towards the light (camera frame) and its derivatives d/daz, d/del."""
+    ca, sa, ce, se = np.cos(az), np.sin(az), np.cos(el), np.sin(el)
+    L = np.array([sa * ce, -se, -ca * ce])
+    return L, np.array([ca * ce, 0.0, sa * ce]), np.array([-sa * se, -ce, ca * se])
+
+
+class Topology:
+    """Per-mesh constants: triangles (M,3) and the vertex-face incidence (N,M) sparse matrix."""
+
+    def __init__(self, triangles: np.ndarray, n_vertices: int):
+        self.triangles = np.asarray(triangles, dtype=np.int64)
+        m = self.triangles.shape[0]
+        rows = self.triangles.ravel()
+        cols = np.repeat(np.arange(m), 3)
+        self.incidence = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, m))
+
+
+def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = None):
+    """Unit area-weighted vertex normals (N,3) and, if ``modes`` (K,N,3), dn/dc (K,N,3).
+
+    Face normal m_f = (X1-X0) x (X2-X0) (length = twice the area, orientation from the
+    winding); vertex normal n = sum_f m_f / |sum_f m_f|.
+    """
+    t = topo.triangles
+    e1, e2 = X[t[:, 1]] - X[t[:, 0]], X[t[:, 2]] - X[t[:, 0]]
+    m = topo.incidence @ np.cross(e1, e2)
+    norm = np.linalg.norm(m, axis=1, keepdims=True)
+    norm[norm == 0] = 1.0
+    n = m / norm
+    if modes is None:
+        return n, None
+    d1, d2 = modes[:, t[:, 1]] - modes[:, t[:, 0]], modes[:, t[:, 2]] - modes[:, t[:, 0]]
+    dmf = np.cross(d1, e2[None]) + np.cross(e1[None], d2)          # (K,M,3)
+    k = modes.shape[0]
+    dm = (topo.incidence @ dmf.transpose(1, 0, 2).reshape(t.shape[0], 3 * k)).reshape(-1, k, 3)
+    dm = dm.transpose(1, 0, 2)                                        # (K,N,3)
+    dn = (dm - n[None] * np.sum(n[None] * dm, axis=2, keepdims=True)) / norm[None]
+    return n, dn
+
+
+def project(Y: np.ndarray, camera: Camera):
+    """Camera-frame points (N,3) -> pixel coordinates (N,2) and depth (N,)."""
+    z = Y[:, 2]
+    if camera.is_weak:
+        q = np.stack([camera.fx * Y[:, 0] + camera.cx, camera.fy * Y[:, 1] + camera.cy], axis=1)
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = np.stack([camera.fx * Y[:, 0] / z + camera.cx, camera.fy * Y[:, 1] / z + camera.cy], axis=1)
+    return q, z
+
+
+def vertex_valid(q: np.ndarray, z: np.ndarray, camera: Camera) -> np.ndarray:
+    """Vertices the rasterizer accepts: finite, inside the guard band, in front (pinhole)."""
+    ok = np.isfinite(q).all(axis=1) & np.isfinite(z) & (np.abs(q) < GUARD_PX).all(axis=1)
+    if not camera.is_weak:
+        ok &= z > NEAR_MM
+    return ok
+
+
+@dataclass
+class VertexData:
+    """Per-vertex state in the camera frame for one parameter set.
+
+    Y (N,3) mm, q (N,2) px, z (N,), normals (N,3) unit, camera (with the pose's focal
+    length). ``deriv`` (N,G,8) when asked: for each geometric parameter (7 pose, then K
+    shape) the derivatives [dY (3), dq (2), dn (3)].
+    """
+
+    Y: np.ndarray
+    q: np.ndarray
+    z: np.ndarray
+    normals: np.ndarray
+    camera: Camera
+    deriv: np.ndarray | None = None
+
+
+def vertex_data(model, topo: Topology, params: Params, camera: Camera, derivatives: bool = False) -> VertexData:
+    """Shape blend, pose, projection and normals (and their derivatives) of the model."""
+    k = params.shape.size
+    modes = model.shape_modes[:k]
+    X = model.mean + np.tensordot(params.shape, modes, axes=1) if k else model.mean
+    R, dR = euler(params.pose[:3])
+    RF = R @ F_AXES
+    Y = X @ RF.T + params.pose[3:6]
+    cam = camera.with_focal(params.pose[6])
+    q, z = project(Y, cam)
+    n_model, dn_model = vertex_normals(topo, X, modes if derivatives else None)
+    normals = n_model @ RF.T
+    if not derivatives:
+        return VertexData(Y, q, z, normals, cam)
+    nv = Y.shape[0]
+    dY = np.zeros((nv, 7 + k, 3))
+    dn = np.zeros((nv, 7 + k, 3))
+    for j in range(3):
+        dY[:, j] = X @ (dR[j] @ F_AXES).T
+        dn[:, j] = n_model @ (dR[j] @ F_AXES).T
+        dY[:, 3 + j, j] = 1.0
+    if k:
+        dY[:, 7:] = (modes @ RF.T).transpose(1, 0, 2)
+        dn[:, 7:] = (dn_model @ RF.T).transpose(1, 0, 2)
+    dq = np.zeros((nv, 7 + k, 2))
+    if cam.is_weak:
+        dq[..., 0] = cam.fx * dY[..., 0]
+        dq[..., 1] = cam.fy * dY[..., 1]
+        dq[:, 6, 0] = Y[:, 0]
+        dq[:, 6, 1] = Y[:, 1] * cam.fy / cam.fx
+    else:
+        zz = z[:, None]
+        dq[..., 0] = cam.fx * (dY[..., 0] / zz - Y[:, None, 0] * dY[..., 2] / zz**2)
+        dq[..., 1] = cam.fy * (dY[..., 1] / zz - Y[:, None, 1] * dY[..., 2] / zz**2)
+        dq[:, 6, 0] = (q[:, 0] - cam.cx) / cam.fx
+        dq[:, 6, 1] = (q[:, 1] - cam.cy) / cam.fx
+    return VertexData(Y, q, z, normals, cam, np.concatenate([dY, dq, dn], axis=2))
+
+
+def snap(q: np.ndarray) -> np.ndarray:
+    """Pixel coordinates (N,2) -> fixed point int32 (1/256 px) for the exact coverage test."""
+    qs = np.where(np.isfinite(q), q, 0.0)
+    return np.round(np.clip(qs, -GUARD_PX, GUARD_PX) * (1 << SUBPIXEL_BITS)).astype(np.int32)
+
+
+def bin_triangles(qfix: np.ndarray, valid: np.ndarray, triangles: np.ndarray, width: int, height: int):
+    """Per-tile triangle lists (TILE x TILE pixel tiles, row-major).
+
+    A triangle enters every tile its pixel-centre bounding box touches; invalid or
+    off-screen triangles are left out. Lists keep increasing triangle order.
+    Returns (tile_start (ntiles+1) int32, tile_tris int32, (tiles_x, tiles_y)).
+    """
+    tx, ty = -(-width // TILE), -(-height // TILE)
+    t = np.asarray(triangles, dtype=np.int64)
+    ok = valid[t].all(axis=1)
+    one = 1 << SUBPIXEL_BITS
+    half = one // 2
+    c = qfix[t].astype(np.int64)                                   # (M,3,2)
+    lo, hi = c.min(axis=1), c.max(axis=1)
+    jmin = np.maximum(-((half - lo[:, 0]) // one), 0)              # ceil((lo - half) / one)
+    jmax = np.minimum((hi[:, 0] - half) // one, width - 1)
+    imin = np.maximum(-((half - lo[:, 1]) // one), 0)
+    imax = np.minimum((hi[:, 1] - half) // one, height - 1)
+    ok &= (jmin <= jmax) & (imin <= imax)
+    ids = np.flatnonzero(ok)
+    x0, x1 = jmin[ids] // TILE, jmax[ids] // TILE
+    y0, y1 = imin[ids] // TILE, imax[ids] // TILE
+    nx, ny = x1 - x0 + 1, y1 - y0 + 1
+    count = nx * ny
+    rep = np.repeat(np.arange(ids.size), count)
+    local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    tile = (y0[rep] + local // nx[rep]) * tx + x0[rep] + local % nx[rep]
+    order = np.argsort(tile, kind="stable")
+    tile_tris = ids[rep][order].astype(np.int32)
+    start = np.searchsorted(tile[order], np.arange(tx * ty + 1)).astype(np.int32)
+    return start, tile_tris, (tx, ty)
+
+
+def shadow_frame(L: np.ndarray, Y: np.ndarray, size: int):
+    """Orthographic light view for the shadow map.
+
+    Returns (M (3,3) rows e1, e2, -L: camera frame -> light frame; offset (3,) so that
+    light-frame points are ``Y @ M.T + offset`` with depth > 0; a weak Camera of
+    ``size`` x ``size`` that fits the points with a 2-texel margin).
+    """
+    zl = -L / np.linalg.norm(L)
+    up = np.array([0.0, 1.0, 0.0]) if abs(zl[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = np.cross(up, zl)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(zl, e1)
+    M = np.stack([e1, e2, zl])
+    P = Y @ M.T
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    extent = max(hi[0] - lo[0], hi[1] - lo[1], 1e-6)
+    scale = (size - 4) / extent
+    centre = (lo + hi) / 2
+    offset = np.array([0.0, 0.0, 1.0 - lo[2]])
+    cam = Camera.weak(size, size, scale, size / 2 - scale * centre[0], size / 2 - scale * centre[1])
+    return M, offset, cam

@@ -1,0 +1,397 @@
+"""The OpenCL renderer: visibility buffer, shading, self-shadow map, analytic Jacobian.
+
+One ``Renderer`` owns an OpenCL context and queue (``facepipe.device.create_context``),
+the compiled program (built once per context and source, cached at module level) and the
+model's constant buffers (triangles, UVs, textures). Per call the host computes the
+per-vertex state in NumPy (``geometry.vertex_data``, well under 1 ms for 1.6k vertices)
+and everything per pixel runs in the kernels of ``kernels/*.cl``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from facepipe import KERNEL_DIR
+from facepipe.errors import InputError
+from facepipe.render import geometry as geo
+from facepipe.render.camera import Camera, Params
+from facepipe.render.model import RenderModel
+
+KERNEL_FILES = ("common.cl", "raster.cl", "shade.cl", "jacobian.cl", "image.cl")
+GRAM_CHUNK = 2048            # rows per partial Gram sum
+_PROGRAMS: dict = {}
+
+
+def kernel_source() -> str:
+    """All kernel files concatenated in dependency order (common.cl first)."""
+    return "\n".join((KERNEL_DIR / name).read_text() for name in KERNEL_FILES)
+
+
+def build_program(ctx):
+    """The compiled program for ``ctx``, built once per (context, source) and reused."""
+    import pyopencl as cl
+
+    src = kernel_source()
+    key = (ctx.int_ptr, hashlib.sha1(src.encode()).hexdigest())
+    if key not in _PROGRAMS:
+        _PROGRAMS[key] = cl.Program(ctx, src).build(options=["-cl-std=CL1.2"])
+    return _PROGRAMS[key]
+
+
+@dataclass
+class DepthIds:
+    """Visibility buffer: depth (H,W) float32 camera z in mm (inf where empty), tri_id (H,W)
+    int32 (-1 where empty), bary (H,W,3) float32 perspective-correct barycentrics."""
+
+    depth: np.ndarray
+    tri_id: np.ndarray
+    bary: np.ndarray
+
+
+@dataclass
+class RenderResult:
+    """image (H,W,C) float32 (0 on background), mask (H,W) bool face pixels, tri_id (H,W)
+    int32, depth (H,W) float32 mm, lit (H,W) int32 (1 lit, 0 self-shadowed, -1 empty)."""
+
+    image: np.ndarray
+    mask: np.ndarray
+    tri_id: np.ndarray
+    depth: np.ndarray
+    lit: np.ndarray
+
+
+class NormalEquations(tuple):
+    """``(JtJ (P,P) float64, Jtr (P,) float64, J (H,W,C,P) float32 or None)``; also ``rtr``
+    (sum of squared residuals over the rows) and ``rows`` (pixels x channels used)."""
+
+    def __new__(cls, JtJ, Jtr, J, rtr, rows):
+        obj = super().__new__(cls, (JtJ, Jtr, J))
+        obj.rtr, obj.rows = rtr, rows
+        return obj
+
+
+def light_block(light: np.ndarray, channels: int):
+    """Kernel light constants: lp = [L(3), ambient, diffuse, specular, shininess, col(3)] and
+    dlp = [dL/daz(3), dL/del(3), dcol/dbalance(3)] (float32)."""
+    L, dLa, dLe = geo.light_direction(light[0], light[1])
+    b = light[6]
+    col, dcol = (np.array([1 + b, 1.0, 1 - b]), np.array([1.0, 0.0, -1.0])) if channels == 3 else \
+        (np.array([1.0, 0, 0]), np.zeros(3))
+    lp = np.concatenate([L, light[2:6], col]).astype(np.float32)
+    return lp, np.concatenate([dLa, dLe, dcol]).astype(np.float32)
+
+
+class Renderer:
+    """OpenCL renderer of a ``RenderModel`` seen by a ``Camera``.
+
+    ``Renderer()`` with no model still serves ``depth_and_ids`` (scanner simulation) and the
+    image kernels (``pyramid``, ``blur``, ``bands``). ``shadow_size`` is the edge of the
+    square self-shadow map (texels); 0 disables self-shadowing.
+    """
+
+    def __init__(self, model: RenderModel | None = None, camera: Camera | None = None,
+                 device: str | None = None, shadow_size: int = 256):
+        import pyopencl as cl
+
+        from facepipe.device import create_context
+
+        self.cl = cl
+        self.ctx, self.device, self.device_info = create_context(device)
+        self.queue = cl.CommandQueue(self.ctx)
+        self.prog = build_program(self.ctx)
+        self._k = {name: getattr(self.prog, name) for name in
+                   ("rasterize", "interpolate", "texture_lookup", "shade", "jacobian", "gram",
+                    "blur5", "pyr_down", "bands")}
+        self._pool: dict = {}
+        self.model, self.camera, self.shadow_size = model, camera, shadow_size
+        self._texture_key = None
+        if model is not None:
+            if camera is None:
+                raise InputError(None, "a Renderer with a model needs a camera", "Renderer")
+            self.topology = geo.Topology(model.triangles, model.mean.shape[0])
+            self._upload("tris", model.triangles.astype(np.int32))
+            self._upload("uv", model.uv.astype(np.float32))
+            modes = model.texture_modes if model.n_texture else np.zeros((1,) + model.texture_mean.shape)
+            self._upload("tex_modes", modes.astype(np.float32))
+
+    # ---- device buffers -------------------------------------------------------------------
+    def _buf(self, name: str, nbytes: int):
+        """A pooled device buffer of at least ``nbytes`` (reallocated when too small)."""
+        buf = self._pool.get(name)
+        if buf is None or buf.size < nbytes:
+            buf = self.cl.Buffer(self.ctx, self.cl.mem_flags.READ_WRITE, max(int(nbytes), 4))
+            self._pool[name] = buf
+        return buf
+
+    def _upload(self, name: str, array: np.ndarray):
+        a = np.ascontiguousarray(array)
+        buf = self._buf(name, a.nbytes)
+        if a.nbytes:
+            self.cl.enqueue_copy(self.queue, buf, a)
+        return buf
+
+    def _download(self, name: str, shape, dtype):
+        out = np.empty(shape, dtype=dtype)
+        if out.nbytes:
+            self.cl.enqueue_copy(self.queue, out, self._pool[name])
+        return out
+
+    def _constant(self, array: np.ndarray):
+        mf = self.cl.mem_flags
+        return self.cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(array))
+
+    # ---- rasterization ---------------------------------------------------------------------
+    def _raster(self, prefix: str, q, z, triangles, tris_buf, camera: Camera):
+        """Rasterize projected vertices into device buffers ``prefix``_tri/_depth/_bary."""
+        w, h = camera.width, camera.height
+        valid = geo.vertex_valid(q, z, camera)
+        qfix = geo.snap(q)
+        start, tile_tris, (tx, ty) = geo.bin_triangles(qfix, valid, triangles, w, h)
+        args = [self._upload(prefix + "_qfix", qfix), self._upload(prefix + "_q", q.astype(np.float32)),
+                self._upload(prefix + "_z", z.astype(np.float32)), tris_buf,
+                self._upload(prefix + "_start", start), self._upload(prefix + "_list", tile_tris)]
+        outs = [self._buf(prefix + "_tri", 4 * w * h), self._buf(prefix + "_depth", 4 * w * h),
+                self._buf(prefix + "_bary", 12 * w * h)]
+        gw, gh = tx * geo.TILE, ty * geo.TILE
+        self._k["rasterize"](self.queue, (gw, gh), (geo.TILE, geo.TILE), *args, np.int32(w), np.int32(h),
+                             np.int32(tx), np.int32(camera.is_weak), *outs)
+
+    def depth_and_ids(self, vertices: np.ndarray, triangles: np.ndarray, camera: Camera) -> DepthIds:
+        """Visibility buffer of camera-frame ``vertices`` (N,3) mm and ``triangles`` (M,3).
+
+        Triangles with a vertex at z <= 1e-3 mm (pinhole) or beyond +-16384 px are dropped
+        (no clipping). Works on a Renderer without a model.
+        """
+        v = np.asarray(vertices, dtype=np.float64)
+        t = np.asarray(triangles)
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise InputError(None, f"vertices must be (N,3), got {v.shape}", "depth_and_ids")
+        if t.ndim != 2 or t.shape[1] != 3 or (t.size and (t.min() < 0 or t.max() >= v.shape[0])):
+            raise InputError(None, f"triangles must be (M,3) indices into {v.shape[0]} vertices",
+                             "depth_and_ids")
+        q, z = geo.project(v, camera)
+        tbuf = self._upload("dz_tris", t.astype(np.int32))
+        self._raster("dz", q, z, t, tbuf, camera)
+        h, w = camera.height, camera.width
+        return DepthIds(self._download("dz_depth", (h, w), np.float32),
+                        self._download("dz_tri", (h, w), np.int32),
+                        self._download("dz_bary", (h, w, 3), np.float32))
+
+    # ---- rendering ---------------------------------------------------------------------------
+    def _check_params(self, params: Params):
+        if self.model is None:
+            raise InputError(None, "this Renderer has no model", "render")
+        if params.shape.size > self.model.n_shape or params.texture.size > self.model.n_texture:
+            raise InputError(None, f"params have {params.shape.size} shape / {params.texture.size} texture "
+                             f"coefficients, the model {self.model.n_shape} / {self.model.n_texture}", "Params")
+
+    def _texture(self, params: Params):
+        """Upload mean + modes . coefficients when the coefficients changed."""
+        key = params.texture.tobytes()
+        if key != self._texture_key:
+            m = self.model
+            tex = m.texture_mean + np.tensordot(params.texture.astype(np.float32),
+                                                m.texture_modes[:params.texture.size], axes=1)
+            self._upload("tex", tex.astype(np.float32))
+            self._texture_key = key
+
+    def _forward(self, params: Params, vd: geo.VertexData):
+        """Raster, shadow map and shade into device buffers (main_tri, main_bary, image, lit)."""
+        m, cam = self.model, vd.camera
+        self._texture(params)
+        self._upload("Y", vd.Y.astype(np.float32))
+        self._upload("nrm", vd.normals.astype(np.float32))
+        self._raster("main", vd.q, vd.z, m.triangles, self._pool["tris"], cam)
+        lp, dlp = light_block(params.light, m.channels)
+        S = self.shadow_size
+        if S:
+            M, offset, lcam = geo.shadow_frame(lp[:3].astype(np.float64), vd.Y, S)
+            ql, zl = geo.project(vd.Y @ M.T + offset, lcam)
+            self._raster("shadow", ql, zl, m.triangles, self._pool["tris"], lcam)
+            sm = np.concatenate([M.ravel(), offset, [lcam.fx, lcam.cx, lcam.cy, 1.0 / lcam.fx]])
+        else:
+            self._buf("shadow_depth", 4)
+            sm = np.zeros(16)
+        smbuf = self._constant(sm.astype(np.float32))
+        lpbuf = self._constant(lp)
+        npx = cam.width * cam.height
+        th, tw, C = m.texture_mean.shape
+        self._k["shade"](self.queue, (npx,), None, self._pool["main_tri"], self._pool["main_bary"],
+                         self._pool["tris"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
+                         self._pool["tex"], np.int32(tw), np.int32(th), np.int32(C), lpbuf,
+                         np.int32(cam.is_weak), self._pool["shadow_depth"], np.int32(S), smbuf,
+                         np.int32(S > 0), self._buf("image", 4 * npx * C), self._buf("lit", 4 * npx))
+        return lp, dlp
+
+    def render(self, params: Params) -> RenderResult:
+        """Render the model with ``params`` (see ``facepipe.render.camera`` for conventions)."""
+        self._check_params(params)
+        vd = geo.vertex_data(self.model, self.topology, params, self.camera)
+        self._forward(params, vd)
+        h, w, C = self.camera.height, self.camera.width, self.model.channels
+        tri = self._download("main_tri", (h, w), np.int32)
+        return RenderResult(self._download("image", (h, w, C), np.float32), tri >= 0, tri,
+                            self._download("main_depth", (h, w), np.float32),
+                            self._download("lit", (h, w), np.int32))
+
+    def jacobian(self, params: Params, target: np.ndarray | None = None, mask: np.ndarray | None = None,
+                 full: bool = False) -> NormalEquations:
+        """Gauss-Newton normal equations of r = I_model(params) - target over face pixels.
+
+        ``target`` (H,W,C) (None: zeros), ``mask`` (H,W) bool restricts the pixels (it is
+        intersected with the rendered face). Columns follow ``Params.to_vector`` order.
+        J^T J and J^T r are reduced on the device; the full Jacobian (H,W,C,P) is read back
+        only with ``full=True`` (zero outside the used pixels).
+        """
+        self._check_params(params)
+        m, cam = self.model, self.camera
+        h, w, C = cam.height, cam.width, m.channels
+        vd = geo.vertex_data(m, self.topology, params, cam, derivatives=True)
+        lp, dlp = self._forward(params, vd)
+        tri = self._download("main_tri", (h, w), np.int32)
+        sel = tri >= 0
+        if mask is not None:
+            mask = np.asarray(mask, dtype=bool)
+            if mask.shape != (h, w):
+                raise InputError(None, f"mask must be {(h, w)}, got {mask.shape}", "jacobian")
+            sel &= mask
+        if target is None:
+            target = np.zeros((h, w, C), np.float32)
+        target = np.asarray(target, dtype=np.float32)
+        if target.shape != (h, w, C):
+            raise InputError(None, f"target must be {(h, w, C)}, got {target.shape}", "jacobian")
+        pix = np.flatnonzero(sel).astype(np.int32)
+        npix, K, Lm = pix.size, params.shape.size, params.texture.size
+        ncol = 14 + K + Lm
+        rows = npix * C
+        stride = max(16, -(-rows // 16) * 16)
+        G = 7 + K
+        self._upload("pix", pix)
+        self._upload("deriv", vd.deriv.astype(np.float32))
+        self._upload("target", target)
+        jbuf = self._buf("J", 4 * (ncol + 1) * stride)
+        th, tw, _ = m.texture_mean.shape
+        if npix:
+            self._k["jacobian"](self.queue, (npix,), None, self._pool["pix"], np.int32(npix), np.int32(w),
+                                self._pool["main_tri"], self._pool["lit"], self._pool["tris"],
+                                self._pool["main_q"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
+                                self._pool["deriv"], np.int32(G), self._pool["tex"], self._pool["tex_modes"],
+                                np.int32(Lm), np.int32(tw), np.int32(th), np.int32(C), self._constant(lp),
+                                self._constant(dlp), np.int32(cam.is_weak), self._pool["target"], jbuf,
+                                np.int32(stride))
+        nc = ncol + 1
+        nchunks = max(1, -(-rows // GRAM_CHUNK))
+        npairs = nc * (nc + 1) // 2
+        part = self._buf("partial", 4 * nchunks * npairs)
+        self._k["gram"](self.queue, (nchunks,), (1,), jbuf, np.int32(nc), np.int32(rows), np.int32(stride),
+                        np.int32(GRAM_CHUNK), part)
+        partial = self._download("partial", (nchunks, npairs), np.float32)
+        gram = np.zeros((nc, nc))
+        iu = np.triu_indices(nc)
+        gram[iu] = partial.astype(np.float64).sum(axis=0)
+        gram = gram + np.triu(gram, 1).T
+        J = None
+        if full:
+            cols = self._download("J", (nc, stride), np.float32)[:ncol, :rows]
+            J = np.zeros((h * w, C, ncol), np.float32)
+            J[pix] = cols.T.reshape(npix, C, ncol)
+            J = J.reshape(h, w, C, ncol)
+        return NormalEquations(gram[:ncol, :ncol], gram[:ncol, ncol], J, float(gram[ncol, ncol]), rows)
+
+    def gauss_newton_step(self, params: Params, target: np.ndarray, mask: np.ndarray | None = None,
+                          active: np.ndarray | None = None, damping: float = 1e-3):
+        """One damped Gauss-Newton step dp = -(JtJ + damping diag(JtJ))^-1 Jtr on the ``active``
+        parameter indices (default all). Returns (new Params, rtr at ``params``)."""
+        JtJ, Jtr, _ = ne = self.jacobian(params, target, mask)
+        idx = np.arange(Jtr.size) if active is None else np.asarray(active)
+        A = JtJ[np.ix_(idx, idx)]
+        A = A + damping * np.diag(np.diag(A)) + 1e-12 * np.eye(idx.size) * max(np.trace(A), 1.0)
+        x = params.to_vector()
+        x[idx] -= np.linalg.solve(A, Jtr[idx])
+        return params.from_vector(x), ne.rtr
+
+    # ---- image kernels ---------------------------------------------------------------------
+    def _image_in(self, image):
+        im = np.asarray(image, dtype=np.float32)
+        if im.ndim == 2:
+            im = im[:, :, None]
+        if im.ndim != 3:
+            raise InputError(None, f"image must be (H,W) or (H,W,C), got {im.shape}", "image")
+        return np.ascontiguousarray(im)
+
+    def blur(self, image: np.ndarray) -> np.ndarray:
+        """5x5 binomial blur (sigma 1 px, clamp to edge) of (H,W[,C]) -> (H,W,C) float32."""
+        im = self._image_in(image)
+        h, w, C = im.shape
+        self._upload("img_in", im)
+        self._k["blur5"](self.queue, (w, h), None, self._pool["img_in"], np.int32(w), np.int32(h), np.int32(C),
+                         self._buf("img_out", im.nbytes))
+        return self._download("img_out", (h, w, C), np.float32)
+
+    def pyramid(self, image: np.ndarray, levels: int) -> list[np.ndarray]:
+        """Gaussian pyramid: [image, down(image), ...] (``levels`` images, each (H_l,W_l,C))."""
+        out = [self._image_in(image)]
+        for _ in range(levels - 1):
+            im = out[-1]
+            h, w, C = im.shape
+            oh, ow = max(1, h // 2), max(1, w // 2)
+            self._upload("img_in", im)
+            self._k["pyr_down"](self.queue, (ow, oh), None, self._pool["img_in"], np.int32(w), np.int32(h),
+                                np.int32(C), self._buf("img_out", 4 * oh * ow * C), np.int32(ow), np.int32(oh))
+            out.append(self._download("img_out", (oh, ow, C), np.float32))
+        return out
+
+    def bands(self, image: np.ndarray) -> np.ndarray:
+        """Colour bands (H,W,7) = I, R, G, B, H, S, V of an RGB (H,W,3) image in [0,1]
+        (a one-channel image is taken as grey)."""
+        im = self._image_in(image)
+        if im.shape[2] == 1:
+            im = np.repeat(im, 3, axis=2)
+        if im.shape[2] != 3:
+            raise InputError(None, f"bands need 1 or 3 channels, got {im.shape[2]}", "image")
+        h, w, _ = im.shape
+        self._upload("img_in", np.ascontiguousarray(im))
+        self._k["bands"](self.queue, (h * w,), None, self._pool["img_in"], self._buf("img_out", 28 * h * w))
+        return self._download("img_out", (h, w, 7), np.float32)
+
+    def interpolate(self, tri_id: np.ndarray, bary: np.ndarray, triangles: np.ndarray,
+                    attr: np.ndarray) -> np.ndarray:
+        """Per-vertex attributes (N,D) through a visibility buffer -> (H,W,D) (0 where empty)."""
+        tri_id = np.ascontiguousarray(tri_id, dtype=np.int32)
+        attr = np.asarray(attr, dtype=np.float32).reshape(np.asarray(attr).shape[0], -1)
+        h, w = tri_id.shape
+        d = attr.shape[1]
+        self._k["interpolate"](self.queue, (h * w,), None, self._upload("ip_tri", tri_id),
+                               self._upload("ip_bary", np.asarray(bary, np.float32)),
+                               self._upload("ip_tris", np.asarray(triangles, np.int32)),
+                               self._upload("ip_attr", attr), np.int32(d), self._buf("ip_out", 4 * h * w * d))
+        return self._download("ip_out", (h, w, d), np.float32)
+
+    def texture_lookup(self, s: np.ndarray, texture: np.ndarray):
+        """Bilinear lookup at coordinates s (...,2) of texture (Ht,Wt,C): value (...,C) and
+        gradient (...,C,2) = (dT/du, dT/dv)."""
+        s = np.asarray(s, dtype=np.float32)
+        tex = self._image_in(texture)
+        th, tw, C = tex.shape
+        n = s.size // 2
+        self._k["texture_lookup"](self.queue, (n,), None, self._upload("tl_s", s.reshape(n, 2)),
+                                  self._upload("tl_tex", tex), np.int32(tw), np.int32(th), np.int32(C),
+                                  self._buf("tl_val", 4 * n * C), self._buf("tl_grad", 8 * n * C))
+        lead = s.shape[:-1]
+        return (self._download("tl_val", lead + (C,), np.float32),
+                self._download("tl_grad", lead + (C, 2), np.float32))
+
+
+_DEFAULT: Renderer | None = None
+
+
+def depth_and_ids(vertices: np.ndarray, triangles: np.ndarray, camera: Camera) -> DepthIds:
+    """``Renderer.depth_and_ids`` on a module-level default Renderer (created on first use,
+    on the device chosen by ``$FACEPIPE_DEVICE``)."""
+    global _DEFAULT
+    if _DEFAULT is None:
+        _DEFAULT = Renderer()
+    return _DEFAULT.depth_and_ids(vertices, triangles, camera)
