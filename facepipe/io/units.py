@@ -22,7 +22,7 @@ LANDMARK_CUES = (
     ("39", "42", "inner eye corners", (22.0, 50.0)),
     ("48", "54", "mouth corners", (38.0, 70.0)),
     ("31", "35", "alar points", (25.0, 50.0)),
-    ("30", "8", "nose tip to chin", (45.0, 100.0)),
+    ("30", "8", "nose tip to chin", (50.0, 125.0)),
 )
 BBOX_RANGE_MM = (120.0, 1100.0)
 """Plausible bounding-box diagonal of a face scan (face only up to head and shoulders)."""
