@@ -134,12 +134,16 @@ def test_ply_polygons_big_endian_and_extra_properties(tmp_path):
     np.testing.assert_array_equal(m.faces, [[0, 1, 2], [0, 1, 2], [0, 2, 3], [0, 1, 2], [0, 2, 3], [0, 3, 4]])
 
 
-def test_ascii_ply_quads(tmp_path):
+def test_ascii_ply_polygons(tmp_path):
+    head = ("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+            "element face {}\nproperty list uchar int vertex_index\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n")
     p = tmp_path / "q.ply"
-    p.write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
-                 "element face 1\nproperty list uchar int vertex_index\nend_header\n"
-                 "0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n")
+    p.write_text(head.format(1) + "4 0 1 2 3\n")  # uniform rows: the table path
     np.testing.assert_array_equal(read_mesh(p).faces, [[0, 1, 2], [0, 2, 3]])
+    p.write_text(head.format(2) + "3 3 2 1\n4 0 1 2 3\n")  # ragged rows: the line-by-line path
+    np.testing.assert_array_equal(read_mesh(p).faces, [[3, 2, 1], [0, 1, 2], [0, 2, 3]])
+    p.write_text(head.format(2) + "3 3 2 1\n4 0 1 2 3 9\n")
+    _expect(p, "values more than the header declares")
 
 
 def _expect(path, *words):

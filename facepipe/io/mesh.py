@@ -7,6 +7,7 @@ the mesh does not carry (normals, extra per-vertex data, groups) are ignored.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import re
 from dataclasses import dataclass
@@ -69,6 +70,7 @@ def write_mesh(path: str | Path, mesh: Mesh, binary: bool = True) -> None:
     beside as ``<stem>.png`` (PLY: ``comment TextureFile``; OBJ: ``<stem>.mtl`` + ``map_Kd``).
     """
     path = Path(path)
+    mesh = dataclasses.replace(mesh)  # _validate normalises dtypes on a copy, not the caller's
     _validate(mesh, path)
     ext = path.suffix.lower()
     texname = None
@@ -327,6 +329,8 @@ def _ply_binary_walk(path, data, offset, el, endian):
 
 
 def _ply_ascii_elements(path, body: bytes, elements):
+    """Decode ASCII elements: one np.loadtxt table per element when every row has the
+    same layout (all list lengths equal), else a line-by-line parse."""
     lines = [ln for ln in body.decode("latin-1").splitlines() if ln.strip()]
     out, row = {}, 0
     for el in elements:
@@ -335,18 +339,50 @@ def _ply_ascii_elements(path, body: bytes, elements):
         if len(chunk) < n:
             raise InputError(path, f"truncated: element {el['name']!r} has {len(chunk)} of {n} lines")
         try:
-            if all(p[1] is None for p in props):
-                vals = np.array(" ".join(chunk).split(), dtype=np.float64)
-                if vals.size != n * len(props):
-                    raise ValueError(f"expected {len(props)} values per line")
-                vals = vals.reshape(n, len(props))
-                out[el["name"]] = {p[0]: vals[:, i].astype(p[2]) if p[2][0] in "iu" else vals[:, i] for i, p in enumerate(props)}
-            else:
-                out[el["name"]] = _ply_ascii_lists(chunk, props)
+            out[el["name"]] = _ply_ascii_table(chunk, props) if n else {p[0]: np.zeros(0) for p in props}
         except ValueError as e:
             raise InputError(path, f"bad values in element {el['name']!r}: {e}", f"lines after header {row + 1}..{row + n}") from e
         row += n
     return out
+
+
+def _ply_ascii_table(chunk, props):
+    first, ks, i = chunk[0].split(), [], 0
+    for _, ctype, _ in props:  # list lengths from the first row
+        k = 0 if ctype is None else int(float(first[i]))
+        ks.append(k)
+        i += 1 if ctype is None else 1 + k
+    has_lists = any(p[1] is not None for p in props)
+    try:
+        vals = np.loadtxt(chunk, dtype=np.float64, ndmin=2, comments=None)
+    except ValueError:
+        if not has_lists:
+            raise
+        vals = None  # ragged rows: lists of different lengths
+    if vals is not None and vals.shape[1] != i:
+        if not has_lists:
+            raise ValueError(f"expected {len(props)} values per line, got {vals.shape[1]}")
+        vals = None
+    table, col = {}, 0
+    for (name, ctype, vtype), k in zip(props, ks):
+        if vals is None:
+            break
+        if ctype is None:
+            table[name] = vals[:, col]
+            col += 1
+        elif (vals[:, col] != k).any():
+            vals = None
+        else:
+            table[name] = (vals[:, col + 1 : col + 1 + k].reshape(-1), np.full(len(vals), k))
+            col += 1 + k
+    if vals is None:
+        return _ply_ascii_lists(chunk, props)
+    for name, ctype, vtype in props:
+        if vtype[0] in "iu":
+            v = table[name] if ctype is None else table[name][0]
+            v = v.astype(np.int64)
+            table[name] = v if ctype is None else (v, table[name][1])
+    return table
 
 
 def _ply_ascii_lists(chunk, props):
@@ -365,6 +401,8 @@ def _ply_ascii_lists(chunk, props):
                 cols[name].extend(float(t) for t in tok[i + 1 : i + 1 + k])
                 cnts[name].append(k)
                 i += 1 + k
+        if i != len(tok):
+            raise ValueError(f"line {line!r} has {len(tok) - i} values more than the header declares")
     table = {}
     for name, ctype, vtype in props:
         arr = np.array(cols[name], np.float64)
@@ -462,8 +500,8 @@ def _read_obj(path: Path, data: bytes) -> Mesh:
     if not verts:
         raise InputError(path, "no vertices ('v' lines)")
     lens = {len(v) for v in verts}
-    if not lens <= {3, 6} or len(lens) != 1:
-        raise InputError(path, f"vertex lines must all have 3 (x y z) or 6 (x y z r g b) values, found {sorted(lens)}")
+    if not lens <= {3, 4, 6} or len(lens) != 1:
+        raise InputError(path, f"vertex lines must all have 3 (x y z), 4 (x y z w) or 6 (x y z r g b) values, found {sorted(lens)}")
     v = np.array(verts, np.float64)
     colors = v[:, 3:6].astype(np.float32) if v.shape[1] == 6 else None
     if not counts:
