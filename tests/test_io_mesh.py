@@ -85,16 +85,22 @@ def test_ply_written_is_read_by_meshlab(tmp_path):
     np.testing.assert_allclose(c[:, :3], mesh.colors, atol=1e-6)
 
 
-def test_obj_round_trip_with_texture(tmp_path):
+@pytest.mark.parametrize("ext", [".obj", ".ply"])
+def test_round_trip_with_texture(tmp_path, ext):
     rng = np.random.default_rng(3)
     mesh = _random_mesh(rng, colors=False, uv="corner")
     mesh.texture = (rng.integers(0, 256, size=(16, 24, 3)) / 255.0).astype(np.float32)
-    write_mesh(tmp_path / "tex.obj", mesh)
-    assert (tmp_path / "tex.mtl").is_file() and (tmp_path / "tex.png").is_file()
-    back = read_mesh(tmp_path / "tex.obj")
+    write_mesh(tmp_path / f"tex{ext}", mesh)
+    assert (tmp_path / "tex.png").is_file() and (tmp_path / "tex.mtl").is_file() == (ext == ".obj")
+    back = read_mesh(tmp_path / f"tex{ext}")
     np.testing.assert_array_equal(back.vertices, mesh.vertices)
     np.testing.assert_array_equal(back.faces, mesh.faces)
-    np.testing.assert_array_equal(back.corner_uv(), mesh.corner_uv())
+    # OBJ: 17 significant digits; PLY: float32 texcoord
+    np.testing.assert_allclose(back.corner_uv(), mesh.corner_uv(), rtol=0, atol=0 if ext == ".obj" else 1e-7)
+    ms = pymeshlab.MeshSet()  # MeshLab finds the texture and the per-corner uv too
+    ms.load_new_mesh(str(tmp_path / f"tex{ext}"))
+    assert ms.current_mesh().texture_number() == 1
+    np.testing.assert_allclose(ms.current_mesh().wedge_tex_coord_matrix().reshape(-1, 3, 2), mesh.corner_uv(), atol=1e-7)
     np.testing.assert_array_equal(back.texture, mesh.texture)  # k/255 survives 8-bit PNG
     assert back.texture_path == tmp_path / "tex.png"
     assert not list(tmp_path.glob(".tmp-*"))

@@ -17,6 +17,7 @@ import numpy as np
 
 from facepipe.atomic import atomic_path, write_text
 from facepipe.errors import InputError
+from facepipe.io.image import read_image, write_image
 
 
 @dataclass
@@ -71,27 +72,25 @@ def write_mesh(path: str | Path, mesh: Mesh, binary: bool = True) -> None:
     """
     path = Path(path)
     mesh = dataclasses.replace(mesh)  # _validate normalises dtypes on a copy, not the caller's
-    _validate(mesh, path)
     ext = path.suffix.lower()
+    if ext not in (".ply", ".obj"):
+        raise InputError(path, f"unknown mesh format {ext!r} (expected .ply or .obj)")
+    _validate(mesh, path)
     texname = None
     if mesh.texture is not None:
-        from facepipe.io.image import write_image
-
         texname = path.stem + ".png"
         write_image(path.with_name(texname), mesh.texture, bits=8)
     if ext == ".ply":
         data = _ply_bytes(mesh, binary, texname)
         with atomic_path(path) as tmp:
             tmp.write_bytes(data)
-    elif ext == ".obj":
+    else:
         mtlname = None
         if texname is not None:
             mtlname = path.stem + ".mtl"
             write_text(path.with_name(mtlname), f"newmtl material_0\nKd 1 1 1\nmap_Kd {texname}\n")
         with atomic_path(path) as tmp:
             tmp.write_text(_obj_text(mesh, mtlname), encoding="utf-8")
-    else:
-        raise InputError(path, f"unknown mesh format {ext!r} (expected .ply or .obj)")
 
 
 # ----------------------------------------------------------------------------- checks
@@ -141,11 +140,9 @@ def _check_index(path: Path, idx: np.ndarray, n: int, row: str, what: str) -> No
         raise InputError(path, f"{what} index out of range 0..{n - 1}: {idx[i].tolist()}", f"{row} {i}")
 
 
-def _fan(counts: np.ndarray, path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Fan triangulation of polygons with ``counts`` corners stored back to back.
-
-    Returns (T,3) positions into the flat corner array and (T,) polygon index per triangle.
-    """
+def _fan(counts: np.ndarray, path: Path) -> np.ndarray:
+    """Fan triangulation (0, j, j+1) of polygons with ``counts`` corners stored back to back:
+    (T,3) positions into the flat corner array."""
     counts = np.asarray(counts, dtype=np.int64)
     if (counts < 3).any():
         i = int(np.flatnonzero(counts < 3)[0])
@@ -155,7 +152,7 @@ def _fan(counts: np.ndarray, path: Path) -> tuple[np.ndarray, np.ndarray]:
     poly = np.repeat(np.arange(len(counts)), ntri)
     j = np.arange(len(poly)) - np.repeat(np.cumsum(ntri) - ntri, ntri) + 1
     s = start[poly]
-    return np.stack([s, s + j, s + j + 1], axis=1), poly
+    return np.stack([s, s + j, s + j + 1], axis=1)
 
 
 # ----------------------------------------------------------------------------- PLY
@@ -229,7 +226,7 @@ def _read_ply(path: Path, data: bytes) -> Mesh:
     if key not in face:
         raise InputError(path, "no faces ('face' element with 'vertex_indices')")
     flat, counts = face[key]
-    tri, poly = _fan(counts, path)
+    tri = _fan(counts, path)
     faces = np.asarray(flat, np.int64)[tri]
     if "texcoord" in face and uv is None:
         tflat, tcounts = face["texcoord"]
@@ -506,7 +503,7 @@ def _read_obj(path: Path, data: bytes) -> Mesh:
     colors = v[:, 3:6].astype(np.float32) if v.shape[1] == 6 else None
     if not counts:
         raise InputError(path, "no faces ('f' lines)")
-    tri, _ = _fan(np.array(counts), path)
+    tri = _fan(np.array(counts), path)
     faces = np.array(fv, np.int64)[tri]
     uv = face_uv = None
     if ft:
@@ -546,8 +543,6 @@ def _obj_texture_path(path: Path, mtllibs: list[str], usemtl: list[str]) -> Path
 
 
 def _load_texture(path: Path, texture_path: Path) -> np.ndarray:
-    from facepipe.io.image import read_image
-
     if not texture_path.is_file():
         raise InputError(path, f"texture image {str(texture_path)!r} does not exist", "texture")
     return read_image(texture_path)
