@@ -3,7 +3,10 @@
 A landmark set is ``dict[str, np.ndarray]``: name -> (3,) or (2,) float64. Names are iBUG-68
 indices as strings (0-based, ``"36"`` = right eye outer corner, see ``IBUG68_NAMES``); any
 subset of the 68 is allowed. Formats that store unnamed points in order (``.ljson``, ``.pts``)
-name them by position; CSV files without a name column need ``names=``.
+name them by position; CSV files without a name column need ``names=``. An ``.ljson`` whose
+labels are menpo's seven iBUG-68 groups is named through the labels instead: menpo files may
+store the points group by group (``james.ljson``: chin, leye, reye, leyebrow, nose, reyebrow,
+mouth), and menpo's "l"/"left" is the image left, i.e. the subject's right (iBUG 36-41).
 
 iBUG ``.pts`` coordinates are 1-based pixel positions (the centre of the top-left pixel is
 (1,1)); ``read_landmarks`` returns 0-based (x, y) with origin at the top-left pixel centre
@@ -61,7 +64,8 @@ def read_landmarks(path: str | Path, names: Sequence[str] | None = None) -> dict
     """Read ``.pp``/``.ljson``/``.csv`` (3D) or ``.pts`` (2D) landmarks: name -> (3,)/(2,) float64.
 
     names: names for the file's points in order; required for CSV without a name column,
-    optional for ``.ljson``/``.pts`` (default: position index), not allowed for named files.
+    optional for ``.ljson``/``.pts`` (default: position index, or iBUG index via an ``.ljson``'s
+    group labels), not allowed for files that name their points.
     """
     path = Path(path)
     ext = path.suffix.lower()
