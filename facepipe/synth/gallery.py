@@ -1,0 +1,47 @@
+"""Figure of raw scans (like the paper's Fig. 1a/1b): shaded renders that show holes,
+surroundings, outliers and fused lips."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from facepipe.synth.raster import Pinhole, depth_and_ids
+from facepipe.synth.scans import rotation
+
+BACKGROUND = np.array([0.12, 0.13, 0.16])
+BACKFACE = np.array([0.55, 0.25, 0.2])
+
+
+def render_scan(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, yaw_deg: float = 35.0,
+                pitch_deg: float = -15.0, size: int = 320, centre: np.ndarray | None = None,
+                span_mm: float = 300.0, colour_weight: float = 0.6) -> np.ndarray:
+    """A (size,size,3) view of a mesh (scan frame: y up, facing +z) turned by yaw/pitch.
+
+    Shaded by a light from the upper left; per-vertex colour (if given) is blended in by ``colour_weight``;
+    back faces (seen through holes) are tinted red-brown, empty pixels are dark.
+    ``centre`` (3,) mm is the look-at point (default: the median vertex), ``span_mm`` the
+    width of the field of view there.
+    """
+    c = np.median(vertices, axis=0) if centre is None else np.asarray(centre, np.float64)
+    R = rotation(np.radians(yaw_deg), np.radians(pitch_deg), 0.0)
+    X = (vertices - c) @ R.T
+    dist = 1500.0
+    Y = X * np.array([1.0, -1.0, -1.0]) + np.array([0.0, 0.0, dist])
+    f = size * dist / span_mm
+    hit = depth_and_ids(Y, faces, Pinhole(size, size, f, f, size / 2, size / 2))
+    img = np.tile(BACKGROUND, (size, size, 1))
+    m = hit.tri_id >= 0
+    t = faces[hit.tri_id[m]]
+    n = np.cross(Y[t[:, 1]] - Y[t[:, 0]], Y[t[:, 2]] - Y[t[:, 0]])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    P = np.einsum("pk,pkd->pd", hit.bary[m], Y[t])
+    cosv = -(n * P).sum(1) / np.linalg.norm(P, axis=1)
+    front = cosv > 0
+    light = np.array([-0.35, -0.45, -1.0]) / np.linalg.norm([-0.35, -0.45, -1.0])   # upper left, camera frame
+    shade = 0.12 + 0.88 * np.abs(n @ light)
+    base = np.where(front[:, None], 0.85, 1.0) * np.where(front[:, None], np.ones(3), BACKFACE)
+    if colors is not None:
+        col = np.einsum("pk,pkd->pd", hit.bary[m], colors[t])
+        base = np.where(front[:, None], (1 - colour_weight) * base + colour_weight * col, base)
+    img[m] = np.clip(base * shade[:, None], 0, 1)
+    return img.astype(np.float32)
