@@ -28,7 +28,7 @@ from scipy.interpolate import RBFInterpolator
 
 from facepipe.errors import InputError
 from facepipe.synth.ict import IctModel
-from facepipe.synth.raster import Pinhole, depth_and_ids
+from facepipe.render import Camera, depth_and_ids
 
 COVER_MM = 4.0            # a texel is covered by James when its closest James point is nearer
 HAIR_COLOUR = np.array([0.10, 0.07, 0.05])
@@ -50,7 +50,7 @@ def uv_layout(model: IctModel, size: int) -> UvLayout:
     """Rasterize the ICT UV layout into a ``size``×``size`` texture grid."""
     uv = model.uv.astype(np.float64)
     corners = np.stack([uv[:, 0] * size, (1.0 - uv[:, 1]) * size, np.ones(len(uv))], 1)
-    hit = depth_and_ids(corners, model.triangles_uv, Pinhole(size, size, 1.0, 1.0, 0.0, 0.0), near=0.5)
+    hit = depth_and_ids(corners, model.triangles_uv, Camera.weak(size, size, 1.0, 0.0, 0.0))
     tri, bary = hit.tri_id, hit.bary.astype(np.float64)
     inside = tri >= 0
     pts = np.einsum("hwk,hwkd->hwd", bary, model.neutral[model.triangles[np.maximum(tri, 0)]])

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from facepipe.synth.raster import Pinhole, depth_and_ids
+from facepipe.render import Camera, depth_and_ids
 from facepipe.synth.scans import rotation
 
 BACKGROUND = np.array([0.12, 0.13, 0.16])
@@ -28,7 +28,7 @@ def render_scan(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
     dist = 1500.0
     Y = X * np.array([1.0, -1.0, -1.0]) + np.array([0.0, 0.0, dist])
     f = size * dist / span_mm
-    hit = depth_and_ids(Y, faces, Pinhole(size, size, f, f, size / 2, size / 2))
+    hit = depth_and_ids(Y, faces, Camera(size, size, f, f, size / 2, size / 2))
     img = np.tile(BACKGROUND, (size, size, 1))
     m = hit.tri_id >= 0
     t = faces[hit.tri_id[m]]

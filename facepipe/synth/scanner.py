@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 from scipy import ndimage
 
-from facepipe.synth.raster import Pinhole, depth_and_ids
+from facepipe.render import Camera, depth_and_ids
 
 PROJECTOR_ZOOM = 0.7     # the projector's focal length relative to the camera's (wider field)
 
@@ -42,8 +42,8 @@ class ScannerConfig:
     near: float = 300.0
     far: float = 1100.0
 
-    def camera(self) -> Pinhole:
-        return Pinhole(self.width, self.height, self.focal, self.focal, self.width / 2, self.height / 2)
+    def camera(self) -> Camera:
+        return Camera(self.width, self.height, self.focal, self.focal, self.width / 2, self.height / 2)
 
     def scaled(self, factor: float) -> "ScannerConfig":
         """The same scanner with the image scaled by ``factor`` (for small tests)."""
@@ -101,7 +101,7 @@ def scan(vertices_cam: np.ndarray, triangles: np.ndarray, albedo_luminance: Call
     cos_cam = -(fn * view).sum(1)
     # the projector: a second pinhole at `baseline`; the point must be the first surface it lights
     base = np.asarray(cfg.baseline)
-    pcam = Pinhole(W, H, cam.fx * PROJECTOR_ZOOM, cam.fy * PROJECTOR_ZOOM, cam.cx, cam.cy)   # lights the whole view
+    pcam = Camera(W, H, cam.fx * PROJECTOR_ZOOM, cam.fy * PROJECTOR_ZOOM, cam.cx, cam.cy)   # lights the whole view
     proj = depth_and_ids(vertices_cam - base, triangles, pcam)
     Q = P - base
     qu = np.floor(pcam.fx * Q[:, 0] / Q[:, 2] + pcam.cx).astype(np.int64)
