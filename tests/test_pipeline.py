@@ -1,0 +1,82 @@
+"""End to end: the project's own pipeline.toml on a reduced sample, through the CLI.
+
+Every stage of the chain runs together on a few scans and small images; a rerun does
+no work; a changed parameter reruns exactly the stages it affects.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from facepipe import PROJECT_ROOT
+from facepipe.config import load_pipeline
+
+# a reduced sample: a few scans, small range images and textures
+REDUCED = {
+    "synth_albedo.texture_size": "128",
+    "synth_scans.n_expressions": "3",
+    "synth_scans.n_identities": "2",
+    "synth_scans.image_scale": "0.5",
+    "synth_gallery.n_scans": "4",
+    "synth_images.n_images": "2",
+    "synth_images.size": "96",
+}
+
+
+def _sets(pipeline) -> list[str]:
+    """--set flags for the reduced sample, for the stages and params this chain has."""
+    out = []
+    for key, value in REDUCED.items():
+        stage, param = key.split(".")
+        if stage in pipeline.stages and param in pipeline.stages[stage].params:
+            out += ["--set", f"{key}={value}"]
+    return out
+
+
+def facepipe(build, *args, extra_sets=()) -> subprocess.CompletedProcess:
+    pipeline = load_pipeline(PROJECT_ROOT / "pipeline.toml")
+    cmd = [sys.executable, "-m", "facepipe", "--build-dir", str(build), *_sets(pipeline), *extra_sets, *args]
+    return subprocess.run(cmd, cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    build = tmp_path_factory.mktemp("e2e") / "build"
+    first = facepipe(build, "run", "-j", "2")
+    assert first.returncode == 0, first.stdout + first.stderr
+    return build, first
+
+
+def test_every_stage_of_the_chain_is_done(built):
+    build, _ = built
+    status = facepipe(build, "status")
+    assert status.returncode == 0, status.stderr
+    pipeline = load_pipeline(PROJECT_ROOT / "pipeline.toml")
+    lines = {ln.split()[0]: ln.split() for ln in status.stdout.splitlines()[1:] if ln and not ln.startswith(" ")}
+    for stage in pipeline.stages:
+        done, stale, failed, missing, waiting = map(int, lines[stage][2:7])
+        assert done >= 1 and stale == failed == missing == waiting == 0, status.stdout
+        for manifest in (build / ".facepipe/manifest" / stage).glob("*.json"):
+            for path in json.loads(manifest.read_text())["outputs"].values():
+                assert (build / path).is_file() if not path.startswith("/") else True
+
+
+def test_rerun_does_no_work(built):
+    build, _ = built
+    again = facepipe(build, "run", "-j", "2")
+    assert again.returncode == 0, again.stderr
+    assert " ran " not in again.stderr, again.stderr
+    assert "up to date" in again.stderr
+
+
+def test_changed_param_reruns_only_what_it_affects(built):
+    build, _ = built
+    pipeline = load_pipeline(PROJECT_ROOT / "pipeline.toml")
+    changed = facepipe(build, "run", "-j", "2", extra_sets=["--set", "synth_gallery.columns=2"])
+    assert changed.returncode == 0, changed.stderr
+    ran = {ln.split(":")[0] for ln in changed.stderr.splitlines() if ": ran " in ln}
+    assert ran == {"synth_gallery"} | set(pipeline.downstream("synth_gallery")), changed.stderr
