@@ -10,7 +10,7 @@ import scipy.sparse as sp
 from facepipe import DATA_DIR
 from facepipe.io import read_landmarks, read_mesh
 from facepipe.synth import scans
-from facepipe.synth.albedo import save_albedo, texture_basis, transfer_texture
+from facepipe.synth.albedo import albedo_from_james, save_albedo
 from facepipe.synth.closure import KIND_MODEL, Closure
 from facepipe.synth.ict import load_ict
 from facepipe.synth.scanner import ScannerConfig
@@ -27,11 +27,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def albedo(tmp_path_factory, model):
-    j = read_mesh(JAMES / "james.obj")
-    lm = read_landmarks(JAMES / "james.ljson")
-    L = np.array([lm[str(i)] for i in range(68)])
-    mean, lay, numbers = transfer_texture(model, j.vertices, j.faces, j.corner_uv(), j.texture, L, size=128)
-    modes = texture_basis(mean, lay, 4, seed=1)
+    mean, modes, numbers = albedo_from_james(model, JAMES / "james.obj", JAMES / "james.ljson", 128, 4, 1)
     path = tmp_path_factory.mktemp("albedo") / "albedo.npz"
     save_albedo(path, mean, modes, numbers)
     return path

@@ -172,3 +172,21 @@ def load_albedo(path) -> tuple[np.ndarray, np.ndarray]:
 
     d = load_npz(path, ("texture_mean", "texture_modes"))
     return d["texture_mean"].astype(np.float32), d["texture_modes"].astype(np.float32)
+
+
+def albedo_from_james(model: IctModel, obj_path, landmarks_path, size: int = 512, n_modes: int = 6,
+                      seed: int = 7) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Read the James scan (OBJ + texture, 68 landmarks) and build (mean, modes, numbers)."""
+    from facepipe.io import read_landmarks, read_mesh
+
+    james = read_mesh(obj_path)
+    if james.texture is None or james.uv is None:
+        raise InputError(obj_path, "needs texture coordinates and a texture image")
+    lm = read_landmarks(landmarks_path)
+    try:
+        L = np.array([lm[str(i)] for i in range(68)])
+    except KeyError as e:
+        raise InputError(landmarks_path, f"needs the 68 iBUG landmarks, lacks {e}") from None
+    mean, layout, numbers = transfer_texture(model, james.vertices, james.faces, james.corner_uv(), james.texture,
+                                             L, size=size, path=str(obj_path))
+    return mean, texture_basis(mean, layout, n_modes, seed), numbers
