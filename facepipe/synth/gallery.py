@@ -78,7 +78,9 @@ def raw_scans_figure(path, scans: dict[str, tuple[np.ndarray, np.ndarray, np.nda
     for k, name in enumerate(names):
         V, F, C, nose = scans[name]
         r, c = divmod(k, columns)
-        wide = render_scan(V, F, C, yaw_deg=30.0, pitch_deg=-10.0, size=cell, centre=nose + [0, -40, 0], span_mm=330)
+        head = np.median(V[np.linalg.norm(V - nose, axis=1) < 140.0], axis=0)      # centre of the scanned head
+        wide = render_scan(V, F, C, yaw_deg=30.0, pitch_deg=-10.0, size=cell, centre=head + [0, -20, 0], span_mm=330,
+                           colour_weight=0.8)
         close = render_scan(V, F, None, yaw_deg=-20.0, pitch_deg=25.0, size=cell, centre=nose + [0, -25, 0], span_mm=110)
         axes[2 * r, c].imshow(wide)
         axes[2 * r, c].set_title(f"{name}: {len(V) // 1000}k vertices", fontsize=8)

@@ -130,8 +130,11 @@ def scan(vertices_cam: np.ndarray, triangles: np.ndarray, albedo_luminance: Call
     for _ in range(cfg.n_outliers):
         c = rng.integers(len(P))
         r = int(rng.integers(1, 3))
-        sel = grid[max(ii[c] - r, 0): ii[c] + r + 1, max(jj[c] - r, 0): jj[c] + r + 1].ravel()
-        sel = sel[sel >= 0]
+        di, dj = np.mgrid[-r: r + 1, -r: r + 1]
+        disc = di ** 2 + dj ** 2 <= r * r + r          # a small round cluster of pixels
+        pi, pj = np.clip(ii[c] + di[disc], 0, H - 1), np.clip(jj[c] + dj[disc], 0, W - 1)
+        sel = grid[pi, pj]
+        sel = np.unique(sel[sel >= 0])
         shift = rng.uniform(*cfg.outlier_mm) * rng.choice([-1.0, 1.0])
         dist[sel] += shift + rng.normal(0.0, 0.5, len(sel))
         outlier[sel] = True
