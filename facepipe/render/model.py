@@ -122,11 +122,13 @@ def _decimate(vertices, triangles, max_triangles):
 
 def face_model_from_ict(path: str | Path = ICT_LITE, n_shape: int = 8, max_triangles: int | None = None,
                         texture: tuple[np.ndarray, np.ndarray] | None = None, n_texture: int = 0,
-                        channels: int = 3) -> RenderModel:
+                        channels: int = 3, region: str = "narrow") -> RenderModel:
     """A ``RenderModel`` of the ICT-FaceKit face (test and benchmark mesh).
 
-    Face region = the ``narrow_face`` vertices (0–6705; forehead to chin, no ears/neck),
-    triangles with all three corners in it. Units converted from cm to mm. Shape modes =
+    ``region="narrow"``: the ``narrow_face`` vertices (0–6705; forehead to chin, no ears or
+    neck; 13,120 triangles, no UV seams); ``region="face"``: ``region == 0`` (vertices
+    0–9408 with ears and the mouth/eye sockets; 18,461 triangles, 141 seam vertices split).
+    Triangles with all three corners in the region are kept. Units converted from cm to mm. Shape modes =
     the first ``n_shape`` identity modes (already scaled by sqrt(eigenvalue), so c ~ N(0,1)).
     ``max_triangles`` (e.g. 3000, the paper's ~1.6k vertices / ~3k triangles) decimates
     deterministically with vertices kept in place, carrying modes and UVs by vertex.
@@ -143,7 +145,9 @@ def face_model_from_ict(path: str | Path = ICT_LITE, n_shape: int = 8, max_trian
     if n_shape > d["identity_modes"].shape[0]:
         raise InputError(path, f"only {d['identity_modes'].shape[0]} identity modes, asked for {n_shape}",
                          "identity_modes")
-    keep = d["narrow_face"].astype(bool)
+    if region not in ("narrow", "face"):
+        raise InputError(path, f"unknown region {region!r} (narrow or face)", "region")
+    keep = d["narrow_face"].astype(bool) if region == "narrow" else d["region"] == 0
     tri_all = d["triangles"]
     tsel = keep[tri_all].all(axis=1)
     tri, tri_uv = tri_all[tsel], d["triangles_uv"][tsel]

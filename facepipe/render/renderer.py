@@ -10,6 +10,7 @@ and everything per pixel runs in the kernels of ``kernels/*.cl``.
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,24 +21,33 @@ from facepipe.render import geometry as geo
 from facepipe.render.camera import Camera, Params
 from facepipe.render.model import RenderModel
 
-KERNEL_FILES = ("common.cl", "raster.cl", "shade.cl", "jacobian.cl", "image.cl")
+# programs: (kernel files in dependency order, build options). The per-pixel kernels keep IEEE
+# semantics (the rasterizer relies on INFINITY); the Jacobian and the reduction allow
+# reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize them (gram: ~15x faster).
+PROGRAMS = {
+    "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"), ["-cl-mad-enable"]),
+    "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math"]),
+    "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math"]),
+}
+LOCAL = int(os.environ.get("FP_LOCAL", "64"))
 GRAM_CHUNK = 2048            # rows per partial Gram sum
 _PROGRAMS: dict = {}
 
 
-def kernel_source() -> str:
-    """All kernel files concatenated in dependency order (common.cl first)."""
-    return "\n".join((KERNEL_DIR / name).read_text() for name in KERNEL_FILES)
+def kernel_source(files) -> str:
+    """The kernel files concatenated in order."""
+    return "\n".join((KERNEL_DIR / name).read_text() for name in files)
 
 
-def build_program(ctx):
-    """The compiled program for ``ctx``, built once per (context, source) and reused."""
+def build_program(ctx, name: str):
+    """Program ``name`` of ``PROGRAMS`` for ``ctx``, built once per (context, source, options)."""
     import pyopencl as cl
 
-    src = kernel_source()
-    key = (ctx.int_ptr, hashlib.sha1(src.encode()).hexdigest())
+    files, options = PROGRAMS[name]
+    src = kernel_source(files)
+    key = (ctx.int_ptr, hashlib.sha1(src.encode()).hexdigest(), tuple(options))
     if key not in _PROGRAMS:
-        _PROGRAMS[key] = cl.Program(ctx, src).build(options=["-cl-std=CL1.2"])
+        _PROGRAMS[key] = cl.Program(ctx, src).build(options=["-cl-std=CL1.2"] + options)
     return _PROGRAMS[key]
 
 
@@ -102,10 +112,9 @@ class Renderer:
         self.cl = cl
         self.ctx, self.device, self.device_info = create_context(device)
         self.queue = cl.CommandQueue(self.ctx)
-        self.prog = build_program(self.ctx)
-        self._k = {name: getattr(self.prog, name) for name in
-                   ("rasterize", "interpolate", "texture_lookup", "shade", "jacobian", "gram",
-                    "blur5", "pyr_down", "bands")}
+        kernels = {"render": ("rasterize", "interpolate", "texture_lookup", "shade", "blur5", "pyr_down",
+                              "bands"), "jacobian": ("jacobian",), "reduce": ("gram",)}
+        self._k = {k: getattr(build_program(self.ctx, prog), k) for prog, ks in kernels.items() for k in ks}
         self._pool: dict = {}
         self.model, self.camera, self.shadow_size = model, camera, shadow_size
         self._texture_key = None
@@ -276,7 +285,7 @@ class Renderer:
         jbuf = self._buf("J", 4 * (ncol + 1) * stride)
         th, tw, _ = m.texture_mean.shape
         if npix:
-            self._k["jacobian"](self.queue, (npix,), None, self._pool["pix"], np.int32(npix), np.int32(w),
+            self._k["jacobian"](self.queue, (-(-npix // LOCAL) * LOCAL,), (LOCAL,), self._pool["pix"], np.int32(npix), np.int32(w),
                                 self._pool["main_tri"], self._pool["lit"], self._pool["tris"],
                                 self._pool["main_q"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
                                 self._pool["deriv"], np.int32(G), self._pool["tex"], self._pool["tex_modes"],

@@ -1,0 +1,75 @@
+"""Benchmarks of the OpenCL renderer (``benchmarks(quick)`` as ``facepipe.bench`` expects).
+
+Meshes: the paper-resolution ICT face (narrow face decimated to 3,000 triangles, 1,646
+vertices) and the full ICT face region (18,461 triangles, the "20k" variants). Camera:
+pinhole, 20 deg field of view, face at 600 mm (it fills ~60 % of the image). Parameters:
+the paper's 22 (7 pose + 7 light + 8 shape), RGB. Every time is the median of repeats
+measured in this one run, ratios side by side.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from facepipe.render import Camera, Params, Renderer, face_model_from_ict
+from facepipe.render import reference as ref
+from facepipe.render.fd import default_steps, fd_jacobian
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()                                            # warm-up (buffer allocation)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(times))
+
+
+def _params(camera: Camera) -> Params:
+    p = Params.default(camera, 8, 0)
+    p.pose[:3] = [0.1, 0.3, 0.05]
+    p.light[:] = [0.6, 0.25, 0.3, 0.7, 0.2, 10.0, 0.1]
+    p.shape[:] = 0.5 * np.sin(np.arange(8) + 1)
+    return p
+
+
+def _suite(model, size: int, suffix: str, repeats: int, full: bool) -> list[dict]:
+    cam = Camera.pinhole_fov(size, size, 20.0)
+    r = Renderer(model, cam)
+    p = _params(cam)
+    target = r.render(p.from_vector(p.to_vector() + 0.01)).image
+    face = r.render(p).mask
+    ctx = {"device": r.device_info.name, "image": f"{size}x{size}", "triangles": int(model.triangles.shape[0]),
+           "vertices": int(model.mean.shape[0]), "face_pixels": int(face.sum()), "params": 22,
+           "channels": model.channels, "repeats": repeats}
+    rec = lambda name, value, unit="ms", better="lower": {  # noqa: E731
+        "name": name + suffix, "value": float(value), "unit": unit, "better": better, "context": ctx}
+    out = [rec(f"render_ms_{size}", _median_ms(lambda: r.render(p), repeats))]
+    if not full:
+        return out
+    jac = _median_ms(lambda: r.jacobian(p, target), repeats)
+    steps = default_steps(p, cam, scale=100.0)
+    fd = _median_ms(lambda: fd_jacobian(r.render, p, steps), max(1, repeats // 5))
+    numpy_ms = _median_ms(lambda: ref.render(model, r.topology, p, cam), max(1, repeats // 5))
+    gn = _median_ms(lambda: r.gauss_newton_step(p, target), repeats)
+    out += [rec(f"jacobian_ms_{size}", jac), rec(f"fd_jacobian_ms_{size}", fd),
+            rec(f"jacobian_speedup_vs_fd_{size}", fd / jac, "x", "higher"),
+            rec(f"numpy_render_ms_{size}", numpy_ms),
+            rec(f"render_speedup_vs_numpy_{size}", numpy_ms / out[0]["value"], "x", "higher"),
+            rec(f"gn_step_ms_{size}", gn)]
+    return out
+
+
+def benchmarks(quick: bool = False) -> list[dict]:
+    """Paper mesh at 256² (render, analytic JᵀJ/Jᵀr, FD Jacobian, NumPy render, GN step) and
+    512² (render); with ``quick=False`` also the 18k-triangle face (``*_20k``) at 256² and 512²."""
+    repeats = 5 if quick else 15
+    paper = face_model_from_ict(n_shape=8, max_triangles=3000)
+    records = _suite(paper, 256, "", repeats, True) + _suite(paper, 512, "", repeats, False)
+    if not quick:
+        big = face_model_from_ict(n_shape=8, region="face")
+        records += _suite(big, 256, "_20k", repeats, True) + _suite(big, 512, "_20k", repeats, False)
+    return records
