@@ -3,7 +3,6 @@ and ``.pp`` landmarks; photographs to PNG with iBUG ``.pts`` landmarks."""
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 from scipy import ndimage

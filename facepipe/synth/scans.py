@@ -155,8 +155,8 @@ def torso(model_vertices: np.ndarray, rows: int = 24, cols: int = 48) -> tuple[n
     b = 80.0 + 40.0 * widen
     x = a * np.cos(th)
     z = -45.0 + b * np.sin(th)
-    y = ymin + 40.0 - 200.0 * h - 25 * widen * np.cos(th) ** 2 + 0 * th
-    V = np.stack([x, y + 0 * th, z], -1).reshape(-1, 3)
+    y = ymin + 40.0 - 200.0 * h - 25 * widen * np.cos(th) ** 2      # shoulders slope down
+    V = np.stack([x, y, z], -1).reshape(-1, 3)
     g = np.arange(rows * cols).reshape(rows, cols)
     a_, b_, c_, d_ = g[:-1, :-1], g[:-1, 1:], g[1:, :-1], g[1:, 1:]
     T = np.concatenate([np.stack([a_, b_, d_], -1).reshape(-1, 3), np.stack([a_, d_, c_], -1).reshape(-1, 3)])
@@ -186,7 +186,7 @@ def make_scan(model: IctModel, closure: Closure, albedo_mean: np.ndarray, albedo
     tv, tt = torso(model.neutral)
     R, t = subject.rotation, subject.translation
     head_scan = closed.vertices @ R.T + t
-    torso_scan = tv + np.array([0.0, t[1], t[2]]) + np.array([0.0, 0.0, 0.0])
+    torso_scan = tv + np.array([0.0, t[1], t[2]])          # the body does not turn with the head
     verts = np.concatenate([head_scan, torso_scan])
     tris = np.concatenate([closed.triangles, tt + len(head_scan)])
     kind = np.concatenate([closed.tri_kind, np.full(len(tt), KIND_TORSO, np.uint8)])
