@@ -6,15 +6,16 @@
  * channel c, so each column is contiguous for the reduction (gram) and the host never reads
  * it unless the full Jacobian is asked for.
  *
- * The triangle and self-shadow flag of a pixel are held fixed (the visibility buffer from the
- * render); the surface point moves with the triangle's vertices: its barycentrics depend on
+ * The triangle and self-shadow flag of a pixel are held fixed (the visibility buffer of the
+ * render; the shadow test is repeated here with the same shadow map); the surface point moves with the triangle's vertices: its barycentrics depend on
  * the projected vertices (dlambda from the edge functions, then the perspective correction),
  * so every geometric derivative includes the image-space motion term
  * (texture gradient, normal and position change through dbeta).
  * deriv (N, G, 8), G = 7 + K: per vertex and geometric parameter [dY(3), dq(2), dn(3)].
  */
 __kernel void jacobian(__global const int *pix, int npix, int width,
-                       __global const int *tri_id, __global const int *lit_buf,
+                       __global const int *tri_id, __global const float *smap, int ssize,
+                       __constant float *sm, int use_shadow,
                        __global const int *tris, __global const float *q, __global const float *Y,
                        __global const float *nrm, __global const float *uv,
                        __global const float *deriv, int G,
@@ -48,13 +49,17 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     float be[3] = {beta3.x, beta3.y, beta3.z};
     float3 P = be[0] * Yk[0] + be[1] * Yk[1] + be[2] * Yk[2];
     float3 n = be[0] * nk[0] + be[1] * nk[1] + be[2] * nk[2];
-    float nlen = length(n);
-    float3 N = n / nlen;
+    float inv_n = 1.0f / length(n);
+    float3 N = n * inv_n;
     float2 s = be[0] * uvk[0] + be[1] * uvk[1] + be[2] * uvk[2];
-    float plen = length(P);
-    float3 V = weak ? (float3)(0.0f, 0.0f, -1.0f) : -P / plen;
+    float inv_p = 1.0f / length(P);
+    float3 V = weak ? (float3)(0.0f, 0.0f, -1.0f) : -P * inv_p;
     float3 L = (float3)(lp[0], lp[1], lp[2]);
-    int lit = lit_buf[o] > 0;
+    int lit = use_shadow ? shadow_lit(smap, ssize, sm, P, dot(N, L)) : 1;
+    float inv_A = 1.0f / A, inv_z[3] = {1.0f / zk[0], 1.0f / zk[1], 1.0f / zk[2]};
+    float w[3], W = 0.0f;
+    for (int k = 0; k < 3; ++k) { w[k] = lm[k] * inv_z[k]; W += w[k]; }
+    float inv_W = 1.0f / W;
     float kd = lp[4], ks = lp[5], alpha = lp[6];
 
     float nl = dot(N, L);
@@ -91,17 +96,14 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         float dA = dE[0] + dE[1] + dE[2];
         float dbe[3];
         if (weak) {
-            for (int k = 0; k < 3; ++k) dbe[k] = (dE[k] - lm[k] * dA) / A;
+            for (int k = 0; k < 3; ++k) dbe[k] = (dE[k] - lm[k] * dA) * inv_A;
         } else {
-            float w[3], dw[3], W = 0.0f, dW = 0.0f;
+            float dw[3], dW = 0.0f;
             for (int k = 0; k < 3; ++k) {
-                float dl = (dE[k] - lm[k] * dA) / A;
-                w[k] = lm[k] / zk[k];
-                dw[k] = (dl - w[k] * dz[k]) / zk[k];
-                W += w[k];
+                dw[k] = ((dE[k] - lm[k] * dA) * inv_A - w[k] * dz[k]) * inv_z[k];
                 dW += dw[k];
             }
-            for (int k = 0; k < 3; ++k) dbe[k] = (dw[k] - w[k] / W * dW) / W;
+            for (int k = 0; k < 3; ++k) dbe[k] = (dw[k] - be[k] * dW) * inv_W;
         }
         float3 dP = (float3)(0.0f), dnn = (float3)(0.0f);
         float2 ds = (float2)(0.0f);
@@ -110,8 +112,8 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
             dnn += dbe[k] * nk[k] + be[k] * dn[k];
             ds += dbe[k] * uvk[k];
         }
-        float3 dN = (dnn - N * dot(N, dnn)) / nlen;
-        float3 dV = weak ? (float3)(0.0f) : (-dP - V * dot(V, -dP)) / plen;
+        float3 dN = (dnn - N * dot(N, dnn)) * inv_n;
+        float3 dV = weak ? (float3)(0.0f) : (V * dot(V, dP) - dP) * inv_p;
         float dnl = dot(dN, L);
         float drv = dot(2.0f * dnl * N + 2.0f * nl * dN, V) + dot(Rv, dV);
         float ddirect = lit ? kd * (front ? dnl : 0.0f) + ks * dspec_drv * drv : 0.0f;

@@ -46,13 +46,14 @@ inline void phong(float3 N, float3 V, __constant float *lp, int lit, int C, floa
 }
 
 /* Full render: image (H*W*C), lit (H*W: 1 lit, 0 self-shadowed, -1 empty). Y, normals: (N,3) camera frame. */
-__kernel void shade(__global const int *tri_id, __global const float *bary, __global const int *tris,
+__kernel void shade(int npx, __global const int *tri_id, __global const float *bary, __global const int *tris,
                     __global const float *Y, __global const float *nrm, __global const float *uv,
                     __global const float *tex, int tw, int th, int C, __constant float *lp, int weak,
                     __global const float *smap, int ssize, __constant float *sm, int use_shadow,
                     __global float *image, __global int *lit_out)
 {
     int o = get_global_id(0);
+    if (o >= npx) return;
     int t = tri_id[o];
     if (t < 0) {
         for (int c = 0; c < C; ++c) image[o * C + c] = 0.0f;

@@ -10,7 +10,6 @@ and everything per pixel runs in the kernels of ``kernels/*.cl``.
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +28,7 @@ PROGRAMS = {
     "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math"]),
     "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math"]),
 }
-LOCAL = int(os.environ.get("FP_LOCAL", "64"))
+LOCAL = 128                  # work-group size of the 1-D per-pixel kernels (PoCL: 1 is ~2x slower)
 GRAM_CHUNK = 2048            # rows per partial Gram sum
 _PROGRAMS: dict = {}
 
@@ -82,6 +81,11 @@ class NormalEquations(tuple):
         obj = super().__new__(cls, (JtJ, Jtr, J))
         obj.rtr, obj.rows, obj.used = rtr, rows, used
         return obj
+
+
+def _pad(n: int) -> int:
+    """n rounded up to a multiple of LOCAL (kernels bound-check their index)."""
+    return -(-n // LOCAL) * LOCAL
 
 
 def light_block(light: np.ndarray, channels: int):
@@ -208,8 +212,9 @@ class Renderer:
             self._upload("tex", tex.astype(np.float32))
             self._texture_key = key
 
-    def _forward(self, params: Params, vd: geo.VertexData):
-        """Raster, shadow map and shade into device buffers (main_tri, main_bary, image, lit)."""
+    def _forward(self, params: Params, vd: geo.VertexData, shade: bool = True):
+        """Raster, shadow map and (if ``shade``) shading into device buffers (main_tri,
+        main_bary, image, lit). Returns (lp, dlp, shadow constants buffer)."""
         m, cam = self.model, vd.camera
         self._texture(params)
         self._upload("Y", vd.Y.astype(np.float32))
@@ -226,15 +231,15 @@ class Renderer:
             self._buf("shadow_depth", 4)
             sm = np.zeros(16)
         smbuf = self._constant(sm.astype(np.float32))
-        lpbuf = self._constant(lp)
-        npx = cam.width * cam.height
-        th, tw, C = m.texture_mean.shape
-        self._k["shade"](self.queue, (npx,), None, self._pool["main_tri"], self._pool["main_bary"],
-                         self._pool["tris"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
-                         self._pool["tex"], np.int32(tw), np.int32(th), np.int32(C), lpbuf,
-                         np.int32(cam.is_weak), self._pool["shadow_depth"], np.int32(S), smbuf,
-                         np.int32(S > 0), self._buf("image", 4 * npx * C), self._buf("lit", 4 * npx))
-        return lp, dlp
+        if shade:
+            npx = cam.width * cam.height
+            th, tw, C = m.texture_mean.shape
+            self._k["shade"](self.queue, (_pad(npx),), (LOCAL,), np.int32(npx), self._pool["main_tri"],
+                             self._pool["main_bary"], self._pool["tris"], self._pool["Y"], self._pool["nrm"],
+                             self._pool["uv"], self._pool["tex"], np.int32(tw), np.int32(th), np.int32(C),
+                             self._constant(lp), np.int32(cam.is_weak), self._pool["shadow_depth"], np.int32(S),
+                             smbuf, np.int32(S > 0), self._buf("image", 4 * npx * C), self._buf("lit", 4 * npx))
+        return lp, dlp, smbuf
 
     def render(self, params: Params) -> RenderResult:
         """Render the model with ``params`` (see ``facepipe.render.camera`` for conventions)."""
@@ -260,7 +265,7 @@ class Renderer:
         m, cam = self.model, self.camera
         h, w, C = cam.height, cam.width, m.channels
         vd = geo.vertex_data(m, self.topology, params, cam, derivatives=True)
-        lp, dlp = self._forward(params, vd)
+        lp, dlp, smbuf = self._forward(params, vd, shade=False)
         tri = self._download("main_tri", (h, w), np.int32)
         sel = tri >= 0
         if mask is not None:
@@ -285,8 +290,9 @@ class Renderer:
         jbuf = self._buf("J", 4 * (ncol + 1) * stride)
         th, tw, _ = m.texture_mean.shape
         if npix:
-            self._k["jacobian"](self.queue, (-(-npix // LOCAL) * LOCAL,), (LOCAL,), self._pool["pix"], np.int32(npix), np.int32(w),
-                                self._pool["main_tri"], self._pool["lit"], self._pool["tris"],
+            self._k["jacobian"](self.queue, (_pad(npix),), (LOCAL,), self._pool["pix"], np.int32(npix), np.int32(w),
+                                self._pool["main_tri"], self._pool["shadow_depth"], np.int32(self.shadow_size),
+                                smbuf, np.int32(self.shadow_size > 0), self._pool["tris"],
                                 self._pool["main_q"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
                                 self._pool["deriv"], np.int32(G), self._pool["tex"], self._pool["tex_modes"],
                                 np.int32(Lm), np.int32(tw), np.int32(th), np.int32(C), self._constant(lp),
