@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -91,6 +93,15 @@ def test_pp_has_meshlab_header(tmp_path):
     text = (tmp_path / "x.pp").read_text()
     assert text.startswith("<!DOCTYPE PickedPoints>") and "<DocumentData>" in text
     assert '<DataFileName name="x.ply"' in text and 'active="1"' in text and 'name="36"' in text
+
+
+def test_pp_bytes_are_deterministic(tmp_path):
+    """Same points, same bytes: downstream stages hash landmark files by content."""
+    lm = {"36": np.array([1.0, 2.0, 3.0]), "45": np.array([90.5, 2.0, 3.0])}
+    write_landmarks(tmp_path / "a.pp", lm, mesh_name="x.ply")
+    time.sleep(1.1)
+    write_landmarks(tmp_path / "b.pp", lm, mesh_name="x.ply")
+    assert (tmp_path / "a.pp").read_bytes() == (tmp_path / "b.pp").read_bytes()
 
 
 def test_meshlab_pp_with_inactive_point(tmp_path):

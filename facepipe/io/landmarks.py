@@ -15,7 +15,6 @@ iBUG ``.pts`` coordinates are 1-based pixel positions (the centre of the top-lef
 
 from __future__ import annotations
 
-import datetime
 import io
 import json
 import xml.etree.ElementTree as ET
@@ -267,10 +266,10 @@ def _read_pts(path: Path, text: str):
 
 
 def _pp_text(pts: dict[str, np.ndarray], mesh_name: str | None) -> str:
-    now = datetime.datetime.now()
+    # No <DateTime>: the same points must give the same bytes, or content-hashed reruns
+    # would redo everything downstream of an unchanged landmark file.
     root = ET.Element("PickedPoints")
     doc = ET.SubElement(root, "DocumentData")
-    ET.SubElement(doc, "DateTime", time=now.strftime("%H:%M:%S"), date=now.strftime("%Y-%m-%d"))
     ET.SubElement(doc, "User", name="facepipe")
     ET.SubElement(doc, "DataFileName", name=mesh_name or "")
     ET.SubElement(doc, "templateName", name="")
