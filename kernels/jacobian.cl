@@ -78,48 +78,61 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     for (int c = 0; c < C; ++c)
         J[ncol * stride + slot * C + c] = l[c] * T[c] - target[o * C + c];
 
-    /* geometric parameters: pose (columns 0..6) and shape (columns 14..) */
+    /* Geometric parameters (pose: columns 0..6, shape: columns 14..). Every geometric
+     * derivative of I_c is linear in the triangle's vertex derivatives (dY_k, dq_k, dn_k), so
+     * per pixel we fold the chain once into weights and per parameter take dot products:
+     *   d direct = dn . a' + dP . b'   with  dN = (dn - N (N.dn)) / |n|,  dV = (V (V.dP) - dP) / |P|,
+     *     a = lit (kd [N.L > 0] L + ks spec' (2 (N.V) L + 2 (N.L) V)),  b = lit ks spec' R,
+     *     a' = (a - N (N.a)) / |n|,  b' = (V (V.b) - b) / |P|  (b' = 0 in weak perspective);
+     *   dI_c = sum_k dbeta_k h_ck + col_c T_c sum_k beta_k (dn_k . a' + dY_k . b'),
+     *     h_ck = col_c T_c (n_k . a' + Y_k . b') + l_c (dT_c/ds . uv_k);
+     * and sum_k dbeta_k h_ck is pulled back (reverse mode) through the perspective correction
+     * and the edge functions to weights on dq_k (2) and dz_k. */
+    float3 a = lit ? kd * (front ? 1.0f : 0.0f) * L
+                     + ks * dspec_drv * (2.0f * dot(N, V) * L + 2.0f * nl * V) : (float3)(0.0f);
+    float3 bvec = lit ? ks * dspec_drv * Rv : (float3)(0.0f);
+    float3 a1 = (a - N * dot(N, a)) * inv_n;
+    float3 b1 = weak ? (float3)(0.0f) : (V * dot(V, bvec) - bvec) * inv_p;
+    float3 an[3], bY[3];
+    float2 wq[MAXC][3];
+    float wz[MAXC][3], ct[MAXC];
+    for (int k = 0; k < 3; ++k) { an[k] = be[k] * a1; bY[k] = be[k] * b1; }
+    float2 pp[3];
+    for (int k = 0; k < 3; ++k) pp[k] = (float2)(bb[k].y, -bb[k].x);    /* cross2(d, b_k) = d . pp[k] */
+    for (int c = 0; c < C; ++c) {
+        ct[c] = col[c] * T[c];
+        float h[3], g[3], gl[3], ge[3], hb = 0.0f, gll = 0.0f;
+        for (int k = 0; k < 3; ++k) {
+            h[k] = ct[c] * (dot(nk[k], a1) + dot(Yk[k], b1)) + l[c] * (Tu[c] * uvk[k].x + Tv[c] * uvk[k].y);
+            hb += h[k] * be[k];
+        }
+        for (int k = 0; k < 3; ++k) {
+            g[k] = weak ? h[k] : (h[k] - hb) * inv_W;           /* d/d w_k (pinhole) or d/d lambda_k */
+            gl[k] = weak ? g[k] : g[k] * inv_z[k];              /* d/d lambda_k */
+            wz[c][k] = weak ? 0.0f : -g[k] * w[k] * inv_z[k];   /* d/d z_k */
+            gll += gl[k] * lm[k];
+        }
+        for (int k = 0; k < 3; ++k) ge[k] = (gl[k] - gll) * inv_A;    /* d/d E_k */
+        /* E_0 = cross2(b1,b2), E_1 = cross2(b2,b0), E_2 = cross2(b0,b1) */
+        wq[c][0] = ge[2] * pp[1] - ge[1] * pp[2];
+        wq[c][1] = ge[0] * pp[2] - ge[2] * pp[0];
+        wq[c][2] = ge[1] * pp[0] - ge[0] * pp[1];
+    }
     for (int g = 0; g < G; ++g) {
-        float3 dY[3], dn[3];
-        float2 db[3];
-        float dz[3];
+        float S = 0.0f, dzv[3];
+        float2 dq[3];
         for (int k = 0; k < 3; ++k) {
             __global const float *d = deriv + ((long)vi[k] * G + g) * 8;
-            dY[k] = (float3)(d[0], d[1], d[2]);
-            db[k] = (float2)(d[3], d[4]);
-            dn[k] = (float3)(d[5], d[6], d[7]);
-            dz[k] = d[2];
+            S += an[k].x * d[5] + an[k].y * d[6] + an[k].z * d[7] + bY[k].x * d[0] + bY[k].y * d[1] + bY[k].z * d[2];
+            dq[k] = (float2)(d[3], d[4]);
+            dzv[k] = d[2];
         }
-        float dE[3] = {cross2(db[1], bb[2]) + cross2(bb[1], db[2]),
-                       cross2(db[2], bb[0]) + cross2(bb[2], db[0]),
-                       cross2(db[0], bb[1]) + cross2(bb[0], db[1])};
-        float dA = dE[0] + dE[1] + dE[2];
-        float dbe[3];
-        if (weak) {
-            for (int k = 0; k < 3; ++k) dbe[k] = (dE[k] - lm[k] * dA) * inv_A;
-        } else {
-            float dw[3], dW = 0.0f;
-            for (int k = 0; k < 3; ++k) {
-                dw[k] = ((dE[k] - lm[k] * dA) * inv_A - w[k] * dz[k]) * inv_z[k];
-                dW += dw[k];
-            }
-            for (int k = 0; k < 3; ++k) dbe[k] = (dw[k] - be[k] * dW) * inv_W;
-        }
-        float3 dP = (float3)(0.0f), dnn = (float3)(0.0f);
-        float2 ds = (float2)(0.0f);
-        for (int k = 0; k < 3; ++k) {
-            dP += dbe[k] * Yk[k] + be[k] * dY[k];
-            dnn += dbe[k] * nk[k] + be[k] * dn[k];
-            ds += dbe[k] * uvk[k];
-        }
-        float3 dN = (dnn - N * dot(N, dnn)) * inv_n;
-        float3 dV = weak ? (float3)(0.0f) : (V * dot(V, dP) - dP) * inv_p;
-        float dnl = dot(dN, L);
-        float drv = dot(2.0f * dnl * N + 2.0f * nl * dN, V) + dot(Rv, dV);
-        float ddirect = lit ? kd * (front ? dnl : 0.0f) + ks * dspec_drv * drv : 0.0f;
         int colm = g < 7 ? g : 14 + (g - 7);
-        for (int c = 0; c < C; ++c)
-            J[colm * stride + slot * C + c] = col[c] * ddirect * T[c] + l[c] * (Tu[c] * ds.x + Tv[c] * ds.y);
+        for (int c = 0; c < C; ++c) {
+            float v = ct[c] * S;
+            for (int k = 0; k < 3; ++k) v += dot(wq[c][k], dq[k]) + wz[c][k] * dzv[k];
+            J[colm * stride + slot * C + c] = v;
+        }
     }
 
     /* light parameters (columns 7..13); dlp = [dL/daz (3), dL/del (3), dcol/dbalance (3)] */
