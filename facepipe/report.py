@@ -76,7 +76,8 @@ def mesh_summary(vertices: np.ndarray, faces: np.ndarray) -> dict:
     faces = np.asarray(faces, dtype=np.int64)
     n = len(vertices)
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    keys, counts = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)  # 1-D: far faster than axis=0
+    uniq = np.stack([keys // n, keys % n], axis=1)
     boundary = uniq[counts == 1]
     used = np.unique(faces)
 

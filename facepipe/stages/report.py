@@ -1,0 +1,107 @@
+"""Stage report: one HTML page with the figures and tables of everything the chain made."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from facepipe.io import read_image, read_json, read_landmarks, read_mesh
+from facepipe.report import Section, landmark_overlay, mesh_summary, write_html
+from facepipe.synth.gallery import render_scan
+
+SUMMARY_COLUMNS = ["vertices", "triangles", "components", "boundary_loops", "bbox_diag_mm"]
+
+
+def _png(image: np.ndarray) -> bytes:
+    return landmark_overlay(image, {}, width=image.shape[1])
+
+
+def _mesh_rows(meshes: dict, progress) -> list[list]:
+    rows = []
+    for item, path in progress(sorted(meshes.items()), total=len(meshes), desc="report: meshes"):
+        mesh = read_mesh(path)
+        s = mesh_summary(mesh.vertices, mesh.faces)
+        rows.append([item] + [s[c] for c in SUMMARY_COLUMNS])
+    return rows
+
+
+def _scans_section(ctx) -> Section:
+    rows = _mesh_rows(ctx.inputs["scans"], ctx.progress)
+    loops = [r[4] for r in rows]
+    return Section(
+        "Simulated raw scans",
+        f"{len(rows)} scans from the virtual triangulation scanner: holes where the surface is shadowed, "
+        f"grazing or dark ({min(loops)}-{max(loops)} boundary loops per scan), surroundings (neck, shoulders), "
+        "outliers, and lips fused where they touch. Numbers measured on the written PLY files.",
+        [("raw scans (synth_gallery)", ctx.inputs["gallery"]),
+         ("albedo transferred from the james scan onto the model's texture layout", ctx.inputs["albedo_preview"])],
+        ["scan"] + SUMMARY_COLUMNS, rows)
+
+
+def _images_section(ctx) -> Section:
+    figures, rows = [], []
+    for item, path in sorted(ctx.inputs["images"].items()):
+        truth = read_json(ctx.inputs["image_truth"][item])
+        lm = read_landmarks(ctx.inputs["image_landmarks"][item])
+        visible = truth.get("landmarks_visible")
+        if visible is not None:
+            lm = {k: v for k, v in lm.items() if visible[int(k)]}
+        figures.append((item, landmark_overlay(read_image(path), lm, width=192)))
+        rx, ry, rz = np.degrees(truth["pose"][:3])
+        rows.append([item, rx, ry, rz, truth["pose"][5], truth["pose"][6], len(truth["shape"]), len(truth["texture"])])
+    return Section(
+        "Synthetic photographs with known parameters",
+        "Rendered by the OpenCL renderer from the model with known pose, light, shape and texture coefficients, "
+        "with background clutter, sensor noise and JPEG compression; visible 2D landmarks in red.",
+        figures, ["image", "rot x (deg)", "rot y (deg)", "rot z (deg)", "t z (mm)", "focal (px)", "shape coeffs",
+                  "texture coeffs"], rows)
+
+
+def _real_scans_section(ctx) -> Section:
+    figures, rows = [], []
+    for item, path in sorted(ctx.inputs["real_meshes"].items()):
+        mesh = read_mesh(path)
+        lm = read_landmarks(ctx.inputs["real_landmarks"][item])
+        span = 1.3 * float(np.linalg.norm(np.ptp(mesh.vertices, axis=0))) / np.sqrt(3)
+        centre = lm["30"] if "30" in lm else None
+        figures.append((item, _png(render_scan(mesh.vertices, mesh.faces, mesh.colors, yaw_deg=20, pitch_deg=-5,
+                                               size=256, centre=centre, span_mm=span))))
+        s = mesh_summary(mesh.vertices, mesh.faces)
+        rows.append([item] + [s[c] for c in SUMMARY_COLUMNS] + [", ".join(sorted(lm, key=int))])
+    return Section("Real scans", "Imported in millimetres with per-vertex colour and their landmarks (iBUG indices).",
+                   figures, ["scan"] + SUMMARY_COLUMNS + ["landmarks"], rows)
+
+
+def _photos_section(ctx) -> Section:
+    figures = []
+    for item, path in sorted(ctx.inputs["photos"].items()):
+        lm = read_landmarks(ctx.inputs["photo_landmarks"][item])
+        image, offset = _crop_around(read_image(path), np.array(list(lm.values())))
+        shown = {k: v - offset for k, v in lm.items()}
+        figures.append((f"{item} ({len(lm)} landmarks)", landmark_overlay(image, shown, width=300)))
+    return Section("Real photographs", "With their hand-placed 68-point landmarks.", figures)
+
+
+def _crop_around(image: np.ndarray, points: np.ndarray, margin: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+    """The part of ``image`` around ``points`` (K,2) px, grown by ``margin`` of their extent; and its (x,y) offset."""
+    lo, hi = points.min(0), points.max(0)
+    pad = margin * (hi - lo).max()
+    x0, y0 = np.maximum(np.floor(lo - pad), 0).astype(int)
+    x1, y1 = np.ceil(hi + pad).astype(int)
+    return image[y0:y1, x0:x1], np.array([x0, y0], float)
+
+
+def _bench_section(path) -> Section:
+    records = json.loads(path.read_text())
+    rows = [[r["name"], r["value"], r["unit"], r["better"]] for r in records]
+    return Section("Benchmarks", "From the last `make bench` (build/bench/results.json).", [],
+                   ["record", "value", "unit", "better"], rows)
+
+
+def run(ctx):
+    sections = [_scans_section(ctx), _images_section(ctx), _real_scans_section(ctx), _photos_section(ctx)]
+    if ctx.inputs.get("bench") is not None:
+        sections.append(_bench_section(ctx.inputs["bench"]))
+    write_html(ctx.outputs["html"], "facepipe report: sample dataset", sections)
+    return {"sections": len(sections), "scans": len(ctx.inputs["scans"]), "left_out": ctx.left_out}
