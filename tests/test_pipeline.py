@@ -8,39 +8,17 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
+from pathlib import Path
 
 import pytest
 
 from facepipe import PROJECT_ROOT
+from facepipe.bench.pipeline import reduced_sample_flags, run_cli
 from facepipe.config import load_pipeline
-
-# a reduced sample: a few scans, small range images and textures
-REDUCED = {
-    "synth_albedo.texture_size": "128",
-    "synth_scans.n_expressions": "3",
-    "synth_scans.n_identities": "2",
-    "synth_scans.image_scale": "0.5",
-    "synth_gallery.n_scans": "4",
-    "synth_images.n_images": "2",
-    "synth_images.size": "96",
-}
-
-
-def _sets(pipeline) -> list[str]:
-    """--set flags for the reduced sample, for the stages and params this chain has."""
-    out = []
-    for key, value in REDUCED.items():
-        stage, param = key.split(".")
-        if stage in pipeline.stages and param in pipeline.stages[stage].params:
-            out += ["--set", f"{key}={value}"]
-    return out
 
 
 def facepipe(build, *args, extra_sets=()) -> subprocess.CompletedProcess:
-    pipeline = load_pipeline(PROJECT_ROOT / "pipeline.toml")
-    cmd = [sys.executable, "-m", "facepipe", "--build-dir", str(build), *_sets(pipeline), *extra_sets, *args]
-    return subprocess.run(cmd, cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=900)
+    return run_cli(build, *args, flags=reduced_sample_flags() + list(extra_sets), timeout=900)
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +40,10 @@ def test_every_stage_of_the_chain_is_done(built):
         assert done >= 1 and stale == failed == missing == waiting == 0, status.stdout
         for manifest in (build / ".facepipe/manifest" / stage).glob("*.json"):
             for path in json.loads(manifest.read_text())["outputs"].values():
-                assert (build / path).is_file() if not path.startswith("/") else True
+                assert Path(path).is_file() and Path(path).is_relative_to(build), path
+    report = (build / "report/index.html").read_text()
+    for title in ("Simulated raw scans", "Synthetic photographs", "Real scans", "Real photographs"):
+        assert title in report
 
 
 def test_rerun_does_no_work(built):
