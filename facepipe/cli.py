@@ -77,6 +77,23 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_import_scan(args) -> int:
+    """One file: a real scan + landmarks -> ``--out X.ply`` (mm, per-vertex colour), ``X.pp``, ``X.json``."""
+    from facepipe.io import side_paths, write_json, write_landmarks, write_mesh
+    from facepipe.synth.real import import_scan
+
+    mesh, landmarks, scale = import_scan(args.mesh, args.landmarks, args.names, args.units)
+    side = side_paths(args.out)
+    write_mesh(args.out, mesh)
+    write_landmarks(side.landmarks, landmarks, mesh_name=Path(args.out).name)
+    write_json(side.json, {"command": "import-scan", "mesh": str(args.mesh), "landmarks": str(args.landmarks),
+                           "units": args.units, "scale_to_mm": scale, "vertices": len(mesh.vertices),
+                           "triangles": len(mesh.faces), "landmark_names": sorted(landmarks, key=int),
+                           "coloured": mesh.colors is not None})
+    print(f"wrote {args.out}, {side.landmarks}, {side.json}")
+    return 0
+
+
 def cmd_stage(args) -> int:
     runner = _runner(args)
     return runner.run([args.stage_name], force=args.force, dry_run=args.dry_run)
@@ -113,6 +130,14 @@ def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
     p.add_argument("--only", nargs="*", help="benchmark modules to run (default: all)")
     p.add_argument("--out", default="build/bench", help="output folder")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("import-scan", help="one real scan (OBJ/PLY + landmarks) to PLY in mm with .pp and .json")
+    p.add_argument("mesh", type=Path)
+    p.add_argument("--landmarks", type=Path, required=True, help=".pp, .ljson or .csv")
+    p.add_argument("--names", nargs="*", help="iBUG indices of the points of an unnamed (CSV) landmark file")
+    p.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
+    p.add_argument("--out", type=Path, required=True, help="X.ply; X.pp and X.json are written beside it")
+    p.set_defaults(func=cmd_import_scan)
 
     for name in stage_names:
         p = sub.add_parser(name.replace("_", "-"), help=f"run stage {name} (and what it needs)")

@@ -41,3 +41,33 @@ def test_bad_override_is_a_clear_error(tmp_path, capsys):
     assert "params.upper.delay" in err and "expected float" in err
     assert cli.main(["--pipeline", str(pipeline), "--set", "upper.nope=1", "status"]) == 2
     assert "stage upper has no such parameter" in capsys.readouterr().err
+
+
+def test_per_file_command_writes_side_files_by_the_output_stem(tmp_path, capsys):
+    from facepipe import DATA_DIR
+    from facepipe.io import read_json, read_landmarks, read_mesh
+
+    out = tmp_path / "demo.ply"
+    src = DATA_DIR / "scans/meshmonk-demoface"
+    code = cli.main(["import-scan", str(src / "DemoFace_10K.obj"), "--landmarks", str(src / "DemoFaceLandmarks.csv"),
+                     "--names", "39", "42", "30", "48", "54", "--out", str(out)])
+    assert code == 0
+    assert len(read_mesh(out).vertices) == 10000
+    assert set(read_landmarks(tmp_path / "demo.pp")) == {"39", "42", "30", "48", "54"}
+    record = read_json(tmp_path / "demo.json")
+    assert record["scale_to_mm"] == 1.0 and record["triangles"] == 18324
+
+
+def test_per_file_command_refuses_a_scan_in_the_wrong_units(tmp_path, capsys):
+    from facepipe import DATA_DIR
+    from facepipe.io import read_landmarks, write_landmarks
+
+    src = DATA_DIR / "scans/meshmonk-demoface"
+    lm = read_landmarks(src / "DemoFaceLandmarks.csv", names=["39", "42", "30", "48", "54"])
+    write_landmarks(tmp_path / "tiny.pp", {k: v * 0.03 for k, v in lm.items()})  # neither mm, cm nor m
+    code = cli.main(["import-scan", str(src / "DemoFace_10K.obj"), "--landmarks", str(tmp_path / "tiny.pp"),
+                     "--out", str(tmp_path / "x.ply")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "tiny.pp" in err or "DemoFace_10K.obj" in err
+    assert not (tmp_path / "x.ply").exists()
