@@ -2,9 +2,12 @@
  *
  * Column layout (ncol = 14 + K + L, then the residual as column ncol):
  *   0..6 pose, 7..13 light, 14..14+K-1 shape, 14+K.. texture.
- * Output J is column-major: J[col * stride + slot * C + c] for the pixel's slot in pix[] and
- * channel c, so each column is contiguous for the reduction (gram) and the host never reads
- * it unless the full Jacobian is asked for.
+ * Output J uses a panel layout: row r = slot * C + c (pixel slot in pix[], channel c) of
+ * column col is at JIDX(r, col) = ((r / ROWBLOCK) * nc + col) * ROWBLOCK + r % ROWBLOCK,
+ * nc = ncol + 1: column-major inside panels of ROWBLOCK rows, so a work-group's stores stay
+ * within a few pages (plain column-major stores, 480 kB apart, made this kernel 2x slower on
+ * PoCL) and the reduction still reads contiguous column segments. The host never reads J
+ * unless the full Jacobian is asked for.
  *
  * The triangle and self-shadow flag of a pixel are held fixed (the visibility buffer of the
  * render; the shadow test is repeated here with the same shadow map); the surface point moves with the triangle's vertices: its barycentrics depend on
@@ -13,6 +16,8 @@
  * (texture gradient, normal and position change through dbeta).
  * deriv (N, G, 8), G = 7 + K: per vertex and geometric parameter [dY(3), dq(2), dn(3)].
  */
+#define JIDX(r, col) ((((r) / ROWBLOCK) * nc + (col)) * ROWBLOCK + (r) % ROWBLOCK)
+
 __kernel void jacobian(__global const int *pix, int npix, int width,
                        __global const int *tri_id, __global const float *smap, int ssize,
                        __constant float *sm, int use_shadow,
@@ -21,7 +26,7 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
                        __global const float *deriv, int G,
                        __global const float *tex, __global const float *tex_modes, int L_modes,
                        int tw, int th, int C, __constant float *lp, __constant float *dlp, int weak,
-                       __global const float *target, __global float *J, int stride)
+                       __global const float *target, __global float *J, int nc)
 {
     int slot = get_global_id(0);
     if (slot >= npix) return;
@@ -76,7 +81,7 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
 
     int K = G - 7, ncol = 14 + K + L_modes;
     for (int c = 0; c < C; ++c)
-        J[ncol * stride + slot * C + c] = l[c] * T[c] - target[o * C + c];
+        J[JIDX(slot * C + c, ncol)] = l[c] * T[c] - target[o * C + c];
 
     /* Geometric parameters (pose: columns 0..6, shape: columns 14..). Every geometric
      * derivative of I_c is linear in the triangle's vertex derivatives (dY_k, dq_k, dn_k), so
@@ -131,7 +136,7 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         for (int c = 0; c < C; ++c) {
             float v = ct[c] * S;
             for (int k = 0; k < 3; ++k) v += dot(wq[c][k], dq[k]) + wz[c][k] * dzv[k];
-            J[colm * stride + slot * C + c] = v;
+            J[JIDX(slot * C + c, colm)] = v;
         }
     }
 
@@ -141,22 +146,22 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         float dnl = dot(N, dL);
         float drv = dot(2.0f * dnl * N - dL, V);
         float ddirect = lit ? kd * (front ? dnl : 0.0f) + ks * dspec_drv * drv : 0.0f;
-        for (int c = 0; c < C; ++c) J[(7 + a) * stride + slot * C + c] = col[c] * ddirect * T[c];
+        for (int c = 0; c < C; ++c) J[JIDX(slot * C + c, 7 + a)] = col[c] * ddirect * T[c];
     }
     float lnrv = shiny ? log(rv) : 0.0f;
     for (int c = 0; c < C; ++c) {
         int r = slot * C + c;
-        J[9 * stride + r] = T[c];
-        J[10 * stride + r] = lit ? col[c] * diff * T[c] : 0.0f;
-        J[11 * stride + r] = lit ? col[c] * spec * T[c] : 0.0f;
-        J[12 * stride + r] = lit ? col[c] * ks * spec * lnrv * T[c] : 0.0f;
-        J[13 * stride + r] = dlp[6 + c] * direct * T[c];
+        J[JIDX(r, 9)] = T[c];
+        J[JIDX(r, 10)] = lit ? col[c] * diff * T[c] : 0.0f;
+        J[JIDX(r, 11)] = lit ? col[c] * spec * T[c] : 0.0f;
+        J[JIDX(r, 12)] = lit ? col[c] * ks * spec * lnrv * T[c] : 0.0f;
+        J[JIDX(r, 13)] = dlp[6 + c] * direct * T[c];
     }
 
     /* texture coefficients (columns 14+K..): linear */
     for (int m = 0; m < L_modes; ++m) {
         float Tm[MAXC], mu[MAXC], mv[MAXC];
         tex_bilinear(tex_modes + (long)m * tw * th * C, tw, th, C, s, Tm, mu, mv);
-        for (int c = 0; c < C; ++c) J[(14 + K + m) * stride + slot * C + c] = l[c] * Tm[c];
+        for (int c = 0; c < C; ++c) J[JIDX(slot * C + c, 14 + K + m)] = l[c] * Tm[c];
     }
 }

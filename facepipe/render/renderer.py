@@ -25,11 +25,12 @@ from facepipe.render.model import RenderModel
 # reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize them (gram: ~15x faster).
 PROGRAMS = {
     "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"), ["-cl-mad-enable"]),
-    "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math"]),
-    "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math"]),
+    "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math", "-DROWBLOCK=128"]),
+    "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math", "-DROWBLOCK=128"]),
 }
 LOCAL = 128                  # work-group size of the 1-D per-pixel kernels (PoCL: 1 is ~2x slower)
-GRAM_CHUNK = 2048            # rows per partial Gram sum
+ROWBLOCK = 128               # rows per panel of the device Jacobian (-DROWBLOCK above)
+GRAM_PANELS = 16             # panels per partial Gram sum
 _PROGRAMS: dict = {}
 
 
@@ -281,39 +282,37 @@ class Renderer:
         pix = np.flatnonzero(sel).astype(np.int32)
         npix, K, Lm = pix.size, params.shape.size, params.texture.size
         ncol = 14 + K + Lm
+        nc = ncol + 1                                   # + residual column
         rows = npix * C
-        stride = max(16, -(-rows // 16) * 16)
-        G = 7 + K
+        npanels = max(1, -(-rows // ROWBLOCK))
         self._upload("pix", pix)
         self._upload("deriv", vd.deriv.astype(np.float32))
         self._upload("target", target)
-        jbuf = self._buf("J", 4 * (ncol + 1) * stride)
+        jbuf = self._buf("J", 4 * npanels * ROWBLOCK * nc)
         th, tw, _ = m.texture_mean.shape
         if npix:
             self._k["jacobian"](self.queue, (_pad(npix),), (LOCAL,), self._pool["pix"], np.int32(npix), np.int32(w),
                                 self._pool["main_tri"], self._pool["shadow_depth"], np.int32(self.shadow_size),
                                 smbuf, np.int32(self.shadow_size > 0), self._pool["tris"],
                                 self._pool["main_q"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
-                                self._pool["deriv"], np.int32(G), self._pool["tex"], self._pool["tex_modes"],
+                                self._pool["deriv"], np.int32(7 + K), self._pool["tex"], self._pool["tex_modes"],
                                 np.int32(Lm), np.int32(tw), np.int32(th), np.int32(C), self._constant(lp),
                                 self._constant(dlp), np.int32(cam.is_weak), self._pool["target"], jbuf,
-                                np.int32(stride))
-        nc = ncol + 1
-        nchunks = max(1, -(-rows // GRAM_CHUNK))
+                                np.int32(nc))
+        nchunks = -(-npanels // GRAM_PANELS)
         npairs = nc * (nc + 1) // 2
-        part = self._buf("partial", 4 * nchunks * npairs)
-        self._k["gram"](self.queue, (nchunks,), (1,), jbuf, np.int32(nc), np.int32(rows), np.int32(stride),
-                        np.int32(GRAM_CHUNK), part)
+        self._k["gram"](self.queue, (nchunks,), (1,), jbuf, np.int32(nc), np.int32(rows), np.int32(GRAM_PANELS),
+                        self._buf("partial", 4 * nchunks * npairs))
         partial = self._download("partial", (nchunks, npairs), np.float32)
         gram = np.zeros((nc, nc))
-        iu = np.triu_indices(nc)
-        gram[iu] = partial.astype(np.float64).sum(axis=0)
+        gram[np.triu_indices(nc)] = partial.astype(np.float64).sum(axis=0)
         gram = gram + np.triu(gram, 1).T
         J = None
         if full:
-            cols = self._download("J", (nc, stride), np.float32)[:ncol, :rows]
+            panels = self._download("J", (npanels, nc, ROWBLOCK), np.float32)
+            block = panels.transpose(0, 2, 1).reshape(npanels * ROWBLOCK, nc)[:rows, :ncol]
             J = np.zeros((h * w, C, ncol), np.float32)
-            J[pix] = cols.T.reshape(npix, C, ncol)
+            J[pix] = block.reshape(npix, C, ncol)
             J = J.reshape(h, w, C, ncol)
         return NormalEquations(gram[:ncol, :ncol], gram[:ncol, ncol], J, float(gram[ncol, ncol]), rows, sel)
 
