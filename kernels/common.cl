@@ -2,8 +2,8 @@
  * Arrays are flat float/int buffers (no float3 buffers: their 16-byte stride differs from NumPy).
  * Conventions: pixel (row i, col j) centre at (j + 0.5, i + 0.5); texture coordinates
  * s = (u, v) in [0,1], v up: texel (row r, col c) centre at ((c + 0.5)/Wt, 1 - (r + 0.5)/Ht).
+ * Build options: -DTILE (rasterizer tile edge, = geometry.TILE).
  */
-#define TILE 8
 #define MAXC 3
 
 inline float cross2(float2 a, float2 b) { return a.x * b.y - a.y * b.x; }

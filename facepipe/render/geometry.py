@@ -157,16 +157,43 @@ def snap(q: np.ndarray) -> np.ndarray:
     return np.round(np.clip(qs, -GUARD_PX, GUARD_PX) * (1 << SUBPIXEL_BITS)).astype(np.int32)
 
 
-def bin_triangles(qfix: np.ndarray, valid: np.ndarray, triangles: np.ndarray, width: int, height: int):
+def edge_setup(qfix: np.ndarray, triangles: np.ndarray):
+    """Integer edge functions of every triangle for the coverage test (exact, int64).
+
+    With the corners ordered to positive area, edge (a -> b) gives
+    E(p) = A px + B py + C, A = -(by - ay), B = bx - ax, C = (by - ay) ax - (bx - ax) ay + tie,
+    p in fixed point; a pixel centre is covered when all three E > 0. ``tie`` = 1 when
+    (dy > 0 or (dy == 0 and dx > 0)), else 0, resolves E = 0 as a symbolic perturbation of p
+    by (-eps, eps^2): shared edges and vertices are covered exactly once.
+    Returns (edges (M,9) int64 [A0,B0,C0,A1,...], doubled signed area (M,) int64).
+    """
+    t = np.asarray(triangles, dtype=np.int64)
+    a, b, c = (qfix[t[:, k]].astype(np.int64) for k in range(3))
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    flip = (area < 0)[:, None]
+    b, c = np.where(flip, c, b), np.where(flip, b, c)
+    edges = []
+    for p, q in ((a, b), (b, c), (c, a)):
+        dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
+        tie = ((dy > 0) | ((dy == 0) & (dx > 0))).astype(np.int64)
+        edges += [-dy, dx, dy * p[:, 0] - dx * p[:, 1] + tie]
+    return np.stack(edges, axis=1), area
+
+
+def bin_triangles(qfix: np.ndarray, valid: np.ndarray, triangles: np.ndarray, width: int, height: int,
+                  area: np.ndarray | None = None):
     """Per-tile triangle lists (TILE x TILE pixel tiles, row-major).
 
-    A triangle enters every tile its pixel-centre bounding box touches; invalid or
-    off-screen triangles are left out. Lists keep increasing triangle order.
+    A triangle enters every tile its pixel-centre bounding box touches; invalid, degenerate
+    (``area`` == 0, when given) or off-screen triangles are left out. Lists keep increasing
+    triangle order.
     Returns (tile_start (ntiles+1) int32, tile_tris int32, (tiles_x, tiles_y)).
     """
     tx, ty = -(-width // TILE), -(-height // TILE)
     t = np.asarray(triangles, dtype=np.int64)
     ok = valid[t].all(axis=1)
+    if area is not None:
+        ok &= area != 0
     one = 1 << SUBPIXEL_BITS
     half = one // 2
     c = qfix[t].astype(np.int64)                                   # (M,3,2)

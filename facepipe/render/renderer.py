@@ -24,7 +24,7 @@ from facepipe.render.model import RenderModel
 # semantics (the rasterizer relies on INFINITY); the Jacobian and the reduction allow
 # reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize them (gram: ~15x faster).
 PROGRAMS = {
-    "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"), ["-cl-mad-enable"]),
+    "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"), ["-cl-mad-enable", f"-DTILE={geo.TILE}"]),
     "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math", "-DROWBLOCK=128"]),
     "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math", "-DROWBLOCK=128"]),
 }
@@ -164,14 +164,15 @@ class Renderer:
         w, h = camera.width, camera.height
         valid = geo.vertex_valid(q, z, camera)
         qfix = geo.snap(q)
-        start, tile_tris, (tx, ty) = geo.bin_triangles(qfix, valid, triangles, w, h)
-        args = [self._upload(prefix + "_qfix", qfix), self._upload(prefix + "_q", q.astype(np.float32)),
+        edges, area = geo.edge_setup(qfix, triangles)
+        start, tile_tris, (tx, ty) = geo.bin_triangles(qfix, valid, triangles, w, h, area)
+        args = [self._upload(prefix + "_edges", edges), self._upload(prefix + "_q", q.astype(np.float32)),
                 self._upload(prefix + "_z", z.astype(np.float32)), tris_buf,
                 self._upload(prefix + "_start", start), self._upload(prefix + "_list", tile_tris)]
         outs = [self._buf(prefix + "_tri", 4 * w * h), self._buf(prefix + "_depth", 4 * w * h),
                 self._buf(prefix + "_bary", 12 * w * h)]
-        gw, gh = tx * geo.TILE, ty * geo.TILE
-        self._k["rasterize"](self.queue, (gw, gh), (geo.TILE, geo.TILE), *args, np.int32(w), np.int32(h),
+        gw, gh = -(-w // 8) * 8, -(-h // 8) * 8
+        self._k["rasterize"](self.queue, (gw, gh), (8, 8), *args, np.int32(w), np.int32(h),
                              np.int32(tx), np.int32(camera.is_weak), *outs)
 
     def depth_and_ids(self, vertices: np.ndarray, triangles: np.ndarray, camera: Camera) -> DepthIds:
