@@ -190,14 +190,14 @@ def bin_triangles(qfix: np.ndarray, valid: np.ndarray, triangles: np.ndarray, wi
     Returns (tile_start (ntiles+1) int32, tile_tris int32, (tiles_x, tiles_y)).
     """
     tx, ty = -(-width // TILE), -(-height // TILE)
-    t = np.asarray(triangles, dtype=np.int64)
-    ok = valid[t].all(axis=1)
+    t = np.asarray(triangles)
+    ok = valid[t[:, 0]] & valid[t[:, 1]] & valid[t[:, 2]]
     if area is not None:
         ok &= area != 0
     one = 1 << SUBPIXEL_BITS
     half = one // 2
-    c = qfix[t].astype(np.int64)                                   # (M,3,2)
-    lo, hi = c.min(axis=1), c.max(axis=1)
+    c0, c1, c2 = qfix[t[:, 0]], qfix[t[:, 1]], qfix[t[:, 2]]        # int32, |.| < 2^23
+    lo, hi = np.minimum(np.minimum(c0, c1), c2), np.maximum(np.maximum(c0, c1), c2)
     jmin = np.maximum(-((half - lo[:, 0]) // one), 0)              # ceil((lo - half) / one)
     jmax = np.minimum((hi[:, 0] - half) // one, width - 1)
     imin = np.maximum(-((half - lo[:, 1]) // one), 0)
@@ -211,7 +211,8 @@ def bin_triangles(qfix: np.ndarray, valid: np.ndarray, triangles: np.ndarray, wi
     rep = np.repeat(np.arange(ids.size), count)
     local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
     tile = (y0[rep] + local // nx[rep]) * tx + x0[rep] + local % nx[rep]
-    order = np.argsort(tile, kind="stable")
+    # stable sort keeps increasing triangle order per tile (radix sort for 16-bit keys)
+    order = np.argsort(tile.astype(np.uint16) if tx * ty < 65536 else tile, kind="stable")
     tile_tris = ids[rep][order].astype(np.int32)
     start = np.searchsorted(tile[order], np.arange(tx * ty + 1)).astype(np.int32)
     return start, tile_tris, (tx, ty)
