@@ -53,6 +53,13 @@ class Topology:
         self.incidence = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, m))
 
 
+def _cross(a, b):
+    """Cross product over the last axis (faster than np.cross for many small vectors)."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+
+
 def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = None):
     """Unit area-weighted vertex normals (N,3) and, if ``modes`` (K,N,3), dn/dc (K,N,3).
 
@@ -61,14 +68,14 @@ def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = Non
     """
     t = topo.triangles
     e1, e2 = X[t[:, 1]] - X[t[:, 0]], X[t[:, 2]] - X[t[:, 0]]
-    m = topo.incidence @ np.cross(e1, e2)
+    m = topo.incidence @ _cross(e1, e2)
     norm = np.linalg.norm(m, axis=1, keepdims=True)
     norm[norm == 0] = 1.0
     n = m / norm
     if modes is None:
         return n, None
     d1, d2 = modes[:, t[:, 1]] - modes[:, t[:, 0]], modes[:, t[:, 2]] - modes[:, t[:, 0]]
-    dmf = np.cross(d1, e2[None]) + np.cross(e1[None], d2)          # (K,M,3)
+    dmf = _cross(d1, e2[None]) + _cross(e1[None], d2)              # (K,M,3)
     k = modes.shape[0]
     dm = (topo.incidence @ dmf.transpose(1, 0, 2).reshape(t.shape[0], 3 * k)).reshape(-1, k, 3)
     dm = dm.transpose(1, 0, 2)                                        # (K,N,3)
