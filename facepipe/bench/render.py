@@ -63,12 +63,27 @@ def _suite(model, size: int, suffix: str, repeats: int, full: bool) -> list[dict
     return out
 
 
+def _depth_ids(repeats: int) -> dict:
+    """Scanner-style range image: the whole ICT head (22,288 triangles) at 640x480."""
+    from facepipe.render.model import ICT_LITE
+
+    d = np.load(ICT_LITE)
+    V = d["neutral"].astype(np.float64) * 10.0 @ np.diag([1.0, -1.0, -1.0]) + [0.0, 0.0, 500.0]
+    cam = Camera.pinhole_fov(640, 480, 40.0)
+    r = Renderer()
+    ms = _median_ms(lambda: r.depth_and_ids(V, d["triangles"], cam), repeats)
+    ctx = {"device": r.device_info.name, "image": "640x480", "triangles": int(d["triangles"].shape[0]),
+           "repeats": repeats}
+    return {"name": "depth_and_ids_ms_640x480", "value": ms, "unit": "ms", "better": "lower", "context": ctx}
+
+
 def benchmarks(quick: bool = False) -> list[dict]:
     """Paper mesh at 256² (render, analytic JᵀJ/Jᵀr, FD Jacobian, NumPy render, GN step) and
-    512² (render); with ``quick=False`` also the 18k-triangle face (``*_20k``) at 256² and 512²."""
+    512² (render); the scanner's 640x480 visibility buffer of the 22k-triangle head; with ``quick=False`` also the 18k-triangle face (``*_20k``) at 256² and 512²."""
     repeats = 5 if quick else 15
     paper = face_model_from_ict(n_shape=8, max_triangles=3000)
     records = _suite(paper, 256, "", repeats, True) + _suite(paper, 512, "", repeats, False)
+    records.append(_depth_ids(repeats))
     if not quick:
         big = face_model_from_ict(n_shape=8, region="face")
         records += _suite(big, 256, "_20k", repeats, True) + _suite(big, 512, "_20k", repeats, False)
