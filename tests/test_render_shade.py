@@ -141,3 +141,22 @@ def test_jacobian_exr_round_trip(model, tmp_path):
         assert sorted(ch) == sorted(p.names())
         np.testing.assert_array_equal(ch["ry"].pixels, J[:, :, :, 1])
         np.testing.assert_array_equal(ch["shape3"].pixels, J[:, :, :, 17])
+
+
+def test_bad_model_and_params(model):
+    from facepipe.errors import InputError
+
+    with pytest.raises(InputError, match="texture_mean"):
+        RenderModel(model.mean, model.shape_modes, model.triangles, model.uv, np.zeros((1, 1, 3)),
+                    np.zeros((0, 1, 1, 3)))
+    with pytest.raises(InputError, match="triangles"):
+        RenderModel(model.mean, model.shape_modes, model.triangles + 10_000, model.uv, model.texture_mean,
+                    model.texture_modes)
+    cam = Camera.pinhole_fov(16, 16, 22.0)
+    r = Renderer(model, cam)
+    with pytest.raises(InputError, match="shape"):
+        r.render(Params.default(cam, 9, 0))
+    with pytest.raises(InputError, match="pose"):
+        Params([0, 0, 0], np.zeros(7))
+    with pytest.raises(InputError, match="target"):
+        r.jacobian(Params.default(cam, 8, 0), np.zeros((16, 16, 1)))

@@ -46,7 +46,9 @@ class RenderModel:
             (self.triangles.size == 0 or (self.triangles.min() >= 0 and self.triangles.max() < n),
              "triangles", f"indices must lie in [0, {n})"),
             (self.uv.shape == (n, 2), "uv", f"must be ({n},2)"),
-            (tex.shape[2] in (1, 3), "texture_mean", "must have 1 or 3 channels"),
+            (tex.ndim == 3 and tex.shape[2] in (1, 3), "texture_mean", "must be (Ht,Wt,C) with C = 1 or 3"),
+            (tex.shape[0] >= 2 and tex.shape[1] >= 2, "texture_mean", "must be at least 2x2 texels"),
+            (self.shape_modes.shape[1:] == (n, 3), "shape_modes", f"must be (K,{n},3)"),
         ]
         for ok, item, what in checks:
             if not ok:
