@@ -123,20 +123,23 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         wq[c][1] = ge[0] * pp[2] - ge[2] * pp[0];
         wq[c][2] = ge[1] * pp[0] - ge[0] * pp[1];
     }
+    /* all of it as one 8-vector of weights per channel and corner, matching deriv's
+     * [dY(3), dq(2), dn(3)] entries: dI_c/dp_g = sum_k Wt[c][k] . deriv[v_k, g, :] */
+    float8 Wt[MAXC][3];
+    for (int c = 0; c < C; ++c)
+        for (int k = 0; k < 3; ++k)
+            Wt[c][k] = (float8)(ct[c] * bY[k].x, ct[c] * bY[k].y, ct[c] * bY[k].z + wz[c][k],
+                               wq[c][k].x, wq[c][k].y, ct[c] * an[k].x, ct[c] * an[k].y, ct[c] * an[k].z);
     for (int g = 0; g < G; ++g) {
-        float S = 0.0f, dzv[3];
-        float2 dq[3];
-        for (int k = 0; k < 3; ++k) {
-            __global const float *d = deriv + ((long)vi[k] * G + g) * 8;
-            S += an[k].x * d[5] + an[k].y * d[6] + an[k].z * d[7] + bY[k].x * d[0] + bY[k].y * d[1] + bY[k].z * d[2];
-            dq[k] = (float2)(d[3], d[4]);
-            dzv[k] = d[2];
-        }
+        float8 d0 = vload8(0, deriv + ((long)vi[0] * G + g) * 8);
+        float8 d1 = vload8(0, deriv + ((long)vi[1] * G + g) * 8);
+        float8 d2 = vload8(0, deriv + ((long)vi[2] * G + g) * 8);
         int colm = g < 7 ? g : 14 + (g - 7);
         for (int c = 0; c < C; ++c) {
-            float v = ct[c] * S;
-            for (int k = 0; k < 3; ++k) v += dot(wq[c][k], dq[k]) + wz[c][k] * dzv[k];
-            J[JIDX(slot * C + c, colm)] = v;
+            float8 acc = Wt[c][0] * d0 + Wt[c][1] * d1 + Wt[c][2] * d2;
+            float4 h4 = acc.lo + acc.hi;
+            float2 h2 = h4.lo + h4.hi;
+            J[JIDX(slot * C + c, colm)] = h2.x + h2.y;
         }
     }
 
