@@ -1,7 +1,8 @@
 """The OpenCL renderer: visibility buffer, shading, self-shadow map, analytic Jacobian.
 
 One ``Renderer`` owns an OpenCL context and queue (``facepipe.device.create_context``),
-the compiled program (built once per context and source, cached at module level) and the
+the compiled programs (built once per context, source and options, cached at module level;
+pyopencl's on-disk binary cache makes later processes start fast) and the
 model's constant buffers (triangles, UVs, textures). Per call the host computes the
 per-vertex state in NumPy (``geometry.vertex_data``, well under 1 ms for 1.6k vertices)
 and everything per pixel runs in the kernels of ``kernels/*.cl``.
@@ -20,16 +21,16 @@ from facepipe.render import geometry as geo
 from facepipe.render.camera import Camera, Params
 from facepipe.render.model import RenderModel
 
+ROWBLOCK = 128               # rows per panel of the device Jacobian (see kernels/jacobian.cl)
 # programs: (kernel files in dependency order, build options). The per-pixel kernels keep IEEE
 # semantics (the rasterizer relies on INFINITY); the Jacobian and the reduction allow
 # reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize them (gram: ~15x faster).
 PROGRAMS = {
     "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"), ["-cl-mad-enable", f"-DTILE={geo.TILE}"]),
-    "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math", "-DROWBLOCK=128"]),
-    "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math", "-DROWBLOCK=128"]),
+    "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),
+    "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),
 }
 LOCAL = 128                  # work-group size of the 1-D per-pixel kernels (PoCL: 1 is ~2x slower)
-ROWBLOCK = 128               # rows per panel of the device Jacobian (-DROWBLOCK above)
 GRAM_PANELS = 16             # panels per partial Gram sum
 _PROGRAMS: dict = {}
 
