@@ -72,8 +72,9 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     float rv = dot(Rv, V);
     int front = nl > 0.0f, shiny = front && rv > 0.0f;
     float diff = front ? nl : 0.0f;
-    float spec = shiny ? pow(rv, alpha) : 0.0f;
-    float dspec_drv = shiny ? alpha * pow(rv, alpha - 1.0f) : 0.0f;
+    float lnrv = shiny ? log(rv) : 0.0f;
+    float spec = shiny ? exp(alpha * lnrv) : 0.0f;            /* pow() is ~2x slower on PoCL */
+    float dspec_drv = shiny ? alpha * spec / rv : 0.0f;
     float direct = lit ? kd * diff + ks * spec : 0.0f;
     float T[MAXC], Tu[MAXC], Tv[MAXC], l[MAXC], col[MAXC];
     tex_bilinear(tex, tw, th, C, s, T, Tu, Tv);
@@ -151,7 +152,6 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         float ddirect = lit ? kd * (front ? dnl : 0.0f) + ks * dspec_drv * drv : 0.0f;
         for (int c = 0; c < C; ++c) J[JIDX(slot * C + c, 7 + a)] = col[c] * ddirect * T[c];
     }
-    float lnrv = shiny ? log(rv) : 0.0f;
     for (int c = 0; c < C; ++c) {
         int r = slot * C + c;
         J[JIDX(r, 9)] = T[c];

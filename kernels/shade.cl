@@ -38,7 +38,7 @@ inline void phong(float3 N, float3 V, __constant float *lp, int lit, int C, floa
     float diff = max(nl, 0.0f), spec = 0.0f;
     if (nl > 0.0f) {
         float rv = dot(2.0f * nl * N - L, V);
-        if (rv > 0.0f) spec = pow(rv, lp[6]);
+        if (rv > 0.0f) spec = exp2(lp[6] * log2(rv));     /* pow() is ~2x slower on PoCL */
     }
     float direct = lit ? lp[4] * diff + lp[5] * spec : 0.0f;
     for (int c = 0; c < C; ++c) l[c] = lp[3] + lp[7 + c] * direct;
