@@ -8,6 +8,12 @@
 
 inline float cross2(float2 a, float2 b) { return a.x * b.y - a.y * b.x; }
 
+/* float3 helpers that are always inlined (PoCL's inliner remarks show its float3 dot()
+ * builtin called out of line). */
+inline float dot3(float3 a, float3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+inline float len3(float3 a) { return sqrt(dot3(a, a)); }
+inline float3 unit3(float3 a) { return a * (1.0f / len3(a)); }
+
 inline float3 load3(__global const float *a, int i) { return (float3)(a[3 * i], a[3 * i + 1], a[3 * i + 2]); }
 inline float2 load2(__global const float *a, int i) { return (float2)(a[2 * i], a[2 * i + 1]); }
 
@@ -23,7 +29,7 @@ inline float3 screen_bary(float2 p, float2 q0, float2 q1, float2 q2)
 /* Perspective-correct barycentrics (weak: unchanged) and depth of the surface point. */
 inline float3 persp_bary(float3 lam, float3 z, int weak, float *depth)
 {
-    if (weak) { *depth = dot(lam, z); return lam; }
+    if (weak) { *depth = dot3(lam, z); return lam; }
     float3 w = lam / z;
     float s = w.x + w.y + w.z;
     *depth = 1.0f / s;

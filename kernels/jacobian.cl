@@ -54,22 +54,22 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     float be[3] = {beta3.x, beta3.y, beta3.z};
     float3 P = be[0] * Yk[0] + be[1] * Yk[1] + be[2] * Yk[2];
     float3 n = be[0] * nk[0] + be[1] * nk[1] + be[2] * nk[2];
-    float inv_n = 1.0f / length(n);
+    float inv_n = 1.0f / len3(n);
     float3 N = n * inv_n;
     float2 s = be[0] * uvk[0] + be[1] * uvk[1] + be[2] * uvk[2];
-    float inv_p = 1.0f / length(P);
+    float inv_p = 1.0f / len3(P);
     float3 V = weak ? (float3)(0.0f, 0.0f, -1.0f) : -P * inv_p;
     float3 L = (float3)(lp[0], lp[1], lp[2]);
-    int lit = use_shadow ? shadow_lit(smap, ssize, sm, P, dot(N, L)) : 1;
+    int lit = use_shadow ? shadow_lit(smap, ssize, sm, P, dot3(N, L)) : 1;
     float inv_A = 1.0f / A, inv_z[3] = {1.0f / zk[0], 1.0f / zk[1], 1.0f / zk[2]};
     float w[3], W = 0.0f;
     for (int k = 0; k < 3; ++k) { w[k] = lm[k] * inv_z[k]; W += w[k]; }
     float inv_W = 1.0f / W;
     float kd = lp[4], ks = lp[5], alpha = lp[6];
 
-    float nl = dot(N, L);
+    float nl = dot3(N, L);
     float3 Rv = 2.0f * nl * N - L;
-    float rv = dot(Rv, V);
+    float rv = dot3(Rv, V);
     int front = nl > 0.0f, shiny = front && rv > 0.0f;
     float diff = front ? nl : 0.0f;
     float lnrv = shiny ? log(rv) : 0.0f;
@@ -95,10 +95,10 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
      * and sum_k dbeta_k h_ck is pulled back (reverse mode) through the perspective correction
      * and the edge functions to weights on dq_k (2) and dz_k. */
     float3 a = lit ? kd * (front ? 1.0f : 0.0f) * L
-                     + ks * dspec_drv * (2.0f * dot(N, V) * L + 2.0f * nl * V) : (float3)(0.0f);
+                     + ks * dspec_drv * (2.0f * dot3(N, V) * L + 2.0f * nl * V) : (float3)(0.0f);
     float3 bvec = lit ? ks * dspec_drv * Rv : (float3)(0.0f);
-    float3 a1 = (a - N * dot(N, a)) * inv_n;
-    float3 b1 = weak ? (float3)(0.0f) : (V * dot(V, bvec) - bvec) * inv_p;
+    float3 a1 = (a - N * dot3(N, a)) * inv_n;
+    float3 b1 = weak ? (float3)(0.0f) : (V * dot3(V, bvec) - bvec) * inv_p;
     float3 an[3], bY[3];
     float2 wq[MAXC][3];
     float wz[MAXC][3], ct[MAXC];
@@ -109,7 +109,7 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         ct[c] = col[c] * T[c];
         float h[3], g[3], gl[3], ge[3], hb = 0.0f, gll = 0.0f;
         for (int k = 0; k < 3; ++k) {
-            h[k] = ct[c] * (dot(nk[k], a1) + dot(Yk[k], b1)) + l[c] * (Tu[c] * uvk[k].x + Tv[c] * uvk[k].y);
+            h[k] = ct[c] * (dot3(nk[k], a1) + dot3(Yk[k], b1)) + l[c] * (Tu[c] * uvk[k].x + Tv[c] * uvk[k].y);
             hb += h[k] * be[k];
         }
         for (int k = 0; k < 3; ++k) {
@@ -147,8 +147,8 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     /* light parameters (columns 7..13); dlp = [dL/daz (3), dL/del (3), dcol/dbalance (3)] */
     for (int a = 0; a < 2; ++a) {
         float3 dL = (float3)(dlp[3 * a], dlp[3 * a + 1], dlp[3 * a + 2]);
-        float dnl = dot(N, dL);
-        float drv = dot(2.0f * dnl * N - dL, V);
+        float dnl = dot3(N, dL);
+        float drv = dot3(2.0f * dnl * N - dL, V);
         float ddirect = lit ? kd * (front ? dnl : 0.0f) + ks * dspec_drv * drv : 0.0f;
         for (int c = 0; c < C; ++c) J[JIDX(slot * C + c, 7 + a)] = col[c] * ddirect * T[c];
     }

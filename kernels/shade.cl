@@ -34,10 +34,10 @@ __kernel void texture_lookup(__global const float *s, __global const float *tex,
 inline void phong(float3 N, float3 V, __constant float *lp, int lit, int C, float *ndotl, float *l)
 {
     float3 L = (float3)(lp[0], lp[1], lp[2]);
-    float nl = dot(N, L);
+    float nl = dot3(N, L);
     float diff = max(nl, 0.0f), spec = 0.0f;
     if (nl > 0.0f) {
-        float rv = dot(2.0f * nl * N - L, V);
+        float rv = dot3(2.0f * nl * N - L, V);
         if (rv > 0.0f) spec = exp2(lp[6] * log2(rv));     /* pow() is ~2x slower on PoCL */
     }
     float direct = lit ? lp[4] * diff + lp[5] * spec : 0.0f;
@@ -63,11 +63,11 @@ __kernel void shade(int npx, __global const int *tri_id, __global const float *b
     int v0 = tris[3 * t], v1 = tris[3 * t + 1], v2 = tris[3 * t + 2];
     float3 b = load3(bary, o);
     float3 P = b.x * load3(Y, v0) + b.y * load3(Y, v1) + b.z * load3(Y, v2);
-    float3 N = normalize(b.x * load3(nrm, v0) + b.y * load3(nrm, v1) + b.z * load3(nrm, v2));
+    float3 N = unit3(b.x * load3(nrm, v0) + b.y * load3(nrm, v1) + b.z * load3(nrm, v2));
     float2 s = b.x * load2(uv, v0) + b.y * load2(uv, v1) + b.z * load2(uv, v2);
-    float3 V = weak ? (float3)(0.0f, 0.0f, -1.0f) : -normalize(P);
+    float3 V = weak ? (float3)(0.0f, 0.0f, -1.0f) : -unit3(P);
     float3 L = (float3)(lp[0], lp[1], lp[2]);
-    int lit = use_shadow ? shadow_lit(smap, ssize, sm, P, dot(N, L)) : 1;
+    int lit = use_shadow ? shadow_lit(smap, ssize, sm, P, dot3(N, L)) : 1;
     float T[MAXC], du[MAXC], dv[MAXC], l[MAXC], nl;
     tex_bilinear(tex, tw, th, C, s, T, du, dv);
     phong(N, V, lp, lit, C, &nl, l);
