@@ -51,6 +51,17 @@ class Topology:
         rows = self.triangles.ravel()
         cols = np.repeat(np.arange(m), 3)
         self.incidence = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, m))
+        self._mode_edges: tuple | None = None
+
+    def mode_edges(self, modes: np.ndarray):
+        """Edge vectors (X1-X0, X2-X0) of the shape modes (K,M,3) each, cached per modes array
+        (modes are model constants; the cache is keyed by identity and size)."""
+        key = (id(modes), modes.shape)
+        if self._mode_edges is None or self._mode_edges[0] != key:
+            t = self.triangles
+            d1, d2 = modes[:, t[:, 1]] - modes[:, t[:, 0]], modes[:, t[:, 2]] - modes[:, t[:, 0]]
+            self._mode_edges = (key, d1, d2, modes)     # holding modes keeps its id unique
+        return self._mode_edges[1], self._mode_edges[2]
 
 
 def _cross(a, b):
@@ -60,8 +71,9 @@ def _cross(a, b):
     return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
-def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = None):
-    """Unit area-weighted vertex normals (N,3) and, if ``modes`` (K,N,3), dn/dc (K,N,3).
+def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = None, k: int | None = None):
+    """Unit area-weighted vertex normals (N,3) and, if ``modes`` (K,N,3), dn/dc (k,N,3) for
+    the first ``k`` (default all) modes.
 
     Face normal m_f = (X1-X0) x (X2-X0) (length = twice the area, orientation from the
     winding); vertex normal n = sum_f m_f / |sum_f m_f|.
@@ -74,9 +86,10 @@ def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = Non
     n = m / norm
     if modes is None:
         return n, None
-    d1, d2 = modes[:, t[:, 1]] - modes[:, t[:, 0]], modes[:, t[:, 2]] - modes[:, t[:, 0]]
+    d1, d2 = topo.mode_edges(modes)
+    k = modes.shape[0] if k is None else k
+    d1, d2 = d1[:k], d2[:k]
     dmf = _cross(d1, e2[None]) + _cross(e1[None], d2)              # (K,M,3)
-    k = modes.shape[0]
     dm = (topo.incidence @ dmf.transpose(1, 0, 2).reshape(t.shape[0], 3 * k)).reshape(-1, k, 3)
     dm = dm.transpose(1, 0, 2)                                        # (K,N,3)
     dn = (dm - n[None] * np.sum(n[None] * dm, axis=2, keepdims=True)) / norm[None]
@@ -129,7 +142,7 @@ def vertex_data(model, topo: Topology, params: Params, camera: Camera, derivativ
     Y = X @ RF.T + params.pose[3:6]
     cam = camera.with_focal(params.pose[6])
     q, z = project(Y, cam)
-    n_model, dn_model = vertex_normals(topo, X, modes if derivatives else None)
+    n_model, dn_model = vertex_normals(topo, X, model.shape_modes if derivatives else None, k)
     normals = n_model @ RF.T
     if not derivatives:
         return VertexData(Y, q, z, normals, cam)
