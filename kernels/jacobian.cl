@@ -9,11 +9,13 @@
  * PoCL) and the reduction still reads contiguous column segments. The host never reads J
  * unless the full Jacobian is asked for.
  *
- * The triangle and self-shadow flag of a pixel are held fixed (the visibility buffer of the
- * render; the shadow test is repeated here with the same shadow map); the surface point moves with the triangle's vertices: its barycentrics depend on
- * the projected vertices (dlambda from the edge functions, then the perspective correction),
- * so every geometric derivative includes the image-space motion term
- * (texture gradient, normal and position change through dbeta).
+ * The triangle and self-shadow flag of a pixel are held fixed (the render's visibility
+ * buffer; the shadow test is repeated here on the same shadow map). The surface point moves
+ * with the triangle's vertices: its barycentrics depend on the projected vertices (dlambda
+ * from the edge functions, then the perspective correction), so every geometric derivative
+ * includes the image-space motion term (texture gradient, normal and position change
+ * through dbeta). The residual column is this kernel's own rendering (same formulas as
+ * shade.cl, built with -cl-fast-relaxed-math: equal to ~1e-6) minus the target.
  * deriv (N, G, 8), G = 7 + K: per vertex and geometric parameter [dY(3), dq(2), dn(3)].
  */
 #define JIDX(r, col) ((((r) / ROWBLOCK) * nc + (col)) * ROWBLOCK + (r) % ROWBLOCK)
