@@ -2,8 +2,10 @@
 
 They follow the kernels' definitions exactly (same fixed-point coverage rule, same
 barycentrics, texture addressing, Phong model and shadow test) but are written
-independently per triangle / vectorized over pixels. The per-vertex host step
-(``geometry.vertex_data``) is shared, as it is host code already.
+independently, vectorized over (triangle, pixel) pairs or pixels. The per-vertex host step
+(``geometry.vertex_data``) is shared, as it is host code already. The reference of the
+Jacobian kernel is central differences of :func:`render` in float64
+(``fd.fd_jacobian(lambda p: render(...), ...)``), not a second analytic derivation.
 """
 
 from __future__ import annotations
