@@ -54,13 +54,14 @@ class Topology:
         self._mode_edges: tuple | None = None
 
     def mode_edges(self, modes: np.ndarray):
-        """Edge vectors (X1-X0, X2-X0) of the shape modes (K,M,3) each, cached per modes array
-        (modes are model constants; the cache is keyed by identity and size)."""
+        """Edge vectors (X1-X0, X2-X0) of the shape modes, component-major (3,K,M) each,
+        cached per modes array (modes are model constants; keyed by identity and size)."""
         key = (id(modes), modes.shape)
         if self._mode_edges is None or self._mode_edges[0] != key:
             t = self.triangles
             d1, d2 = modes[:, t[:, 1]] - modes[:, t[:, 0]], modes[:, t[:, 2]] - modes[:, t[:, 0]]
-            self._mode_edges = (key, d1, d2, modes)     # holding modes keeps its id unique
+            self._mode_edges = (key, np.ascontiguousarray(d1.transpose(2, 0, 1)),
+                                np.ascontiguousarray(d2.transpose(2, 0, 1)), modes)  # modes: keeps id unique
         return self._mode_edges[1], self._mode_edges[2]
 
 
@@ -86,14 +87,18 @@ def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = Non
     n = m / norm
     if modes is None:
         return n, None
-    d1, d2 = topo.mode_edges(modes)
+    d1, d2 = topo.mode_edges(modes)                                 # (3,K,M)
     k = modes.shape[0] if k is None else k
-    d1, d2 = d1[:k], d2[:k]
-    dmf = _cross(d1, e2[None]) + _cross(e1[None], d2)              # (K,M,3)
-    dm = (topo.incidence @ dmf.transpose(1, 0, 2).reshape(t.shape[0], 3 * k)).reshape(-1, k, 3)
-    dm = dm.transpose(1, 0, 2)                                        # (K,N,3)
-    dn = (dm - n[None] * np.sum(n[None] * dm, axis=2, keepdims=True)) / norm[None]
-    return n, dn
+    d1, d2 = d1[:, :k], d2[:, :k]
+    a, b = e1.T[:, None], e2.T[:, None]                               # (3,1,M)
+    dmf = np.stack([d1[1] * b[2] - d1[2] * b[1] + a[1] * d2[2] - a[2] * d2[1],
+                    d1[2] * b[0] - d1[0] * b[2] + a[2] * d2[0] - a[0] * d2[2],
+                    d1[0] * b[1] - d1[1] * b[0] + a[0] * d2[1] - a[1] * d2[0]])   # (3,K,M)
+    dm = (topo.incidence @ dmf.reshape(3 * k, -1).T).T.reshape(3, k, -1)       # (3,K,N)
+    nT = n.T[:, None]                                                 # (3,1,N)
+    along = nT[0] * dm[0] + nT[1] * dm[1] + nT[2] * dm[2]
+    dn = (dm - nT * along) / norm.T[None]
+    return n, dn.transpose(1, 2, 0)
 
 
 def project(Y: np.ndarray, camera: Camera):
@@ -147,28 +152,28 @@ def vertex_data(model, topo: Topology, params: Params, camera: Camera, derivativ
     if not derivatives:
         return VertexData(Y, q, z, normals, cam)
     nv = Y.shape[0]
-    dY = np.zeros((nv, 7 + k, 3))
-    dn = np.zeros((nv, 7 + k, 3))
-    for j in range(3):
-        dY[:, j] = X @ (dR[j] @ F_AXES).T
-        dn[:, j] = n_model @ (dR[j] @ F_AXES).T
-        dY[:, 3 + j, j] = 1.0
+    D = np.zeros((nv, 7 + k, 8))
+    dY, dq, dn = D[..., 0:3], D[..., 3:5], D[..., 5:8]
+    dRF = dR @ F_AXES                                                 # (3,3,3)
+    dY[:, :3] = (X @ dRF.transpose(0, 2, 1)).transpose(1, 0, 2)
+    dn[:, :3] = (n_model @ dRF.transpose(0, 2, 1)).transpose(1, 0, 2)
+    dY[:, 3:6] = np.eye(3)
     if k:
         dY[:, 7:] = (modes @ RF.T).transpose(1, 0, 2)
         dn[:, 7:] = (dn_model @ RF.T).transpose(1, 0, 2)
-    dq = np.zeros((nv, 7 + k, 2))
     if cam.is_weak:
         dq[..., 0] = cam.fx * dY[..., 0]
         dq[..., 1] = cam.fy * dY[..., 1]
         dq[:, 6, 0] = Y[:, 0]
         dq[:, 6, 1] = Y[:, 1] * cam.fy / cam.fx
     else:
-        zz = z[:, None]
-        dq[..., 0] = cam.fx * (dY[..., 0] / zz - Y[:, None, 0] * dY[..., 2] / zz**2)
-        dq[..., 1] = cam.fy * (dY[..., 1] / zz - Y[:, None, 1] * dY[..., 2] / zz**2)
+        iz = 1.0 / z[:, None]
+        dz = dY[..., 2] * iz
+        dq[..., 0] = cam.fx * iz * (dY[..., 0] - Y[:, None, 0] * dz)
+        dq[..., 1] = cam.fy * iz * (dY[..., 1] - Y[:, None, 1] * dz)
         dq[:, 6, 0] = (q[:, 0] - cam.cx) / cam.fx
         dq[:, 6, 1] = (q[:, 1] - cam.cy) / cam.fx
-    return VertexData(Y, q, z, normals, cam, np.concatenate([dY, dq, dn], axis=2))
+    return VertexData(Y, q, z, normals, cam, D)
 
 
 def snap(q: np.ndarray) -> np.ndarray:
