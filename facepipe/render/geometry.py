@@ -206,19 +206,19 @@ def edge_setup(qfix: np.ndarray, triangles: np.ndarray):
 
 
 def bin_triangles(qfix: np.ndarray, valid: np.ndarray, triangles: np.ndarray, width: int, height: int,
-                  area: np.ndarray | None = None):
+                  keep: np.ndarray | None = None):
     """Per-tile triangle lists (TILE x TILE pixel tiles, row-major).
 
-    A triangle enters every tile its pixel-centre bounding box touches; invalid, degenerate
-    (``area`` == 0, when given) or off-screen triangles are left out. Lists keep increasing
+    A triangle enters every tile its pixel-centre bounding box touches; triangles with an
+    invalid vertex, off screen or not in ``keep`` (M,) bool (when given) are left out. Lists keep increasing
     triangle order.
     Returns (tile_start (ntiles+1) int32, tile_tris int32, (tiles_x, tiles_y)).
     """
     tx, ty = -(-width // TILE), -(-height // TILE)
     t = np.asarray(triangles)
     ok = valid[t[:, 0]] & valid[t[:, 1]] & valid[t[:, 2]]
-    if area is not None:
-        ok &= area != 0
+    if keep is not None:
+        ok &= keep
     one = 1 << SUBPIXEL_BITS
     half = one // 2
     c0, c1, c2 = qfix[t[:, 0]], qfix[t[:, 1]], qfix[t[:, 2]]        # int32, |.| < 2^23
@@ -241,6 +241,16 @@ def bin_triangles(qfix: np.ndarray, valid: np.ndarray, triangles: np.ndarray, wi
     tile_tris = ids[rep][order].astype(np.int32)
     start = np.searchsorted(tile[order], np.arange(tx * ty + 1)).astype(np.int32)
     return start, tile_tris, (tx, ty)
+
+
+def facing(Y: np.ndarray, triangles: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """Triangles (M,) bool whose outward face normal (winding order) points towards L.
+
+    Only these cast self-shadows: along a ray towards the light, the first surface of a
+    consistently oriented face mesh is one that faces the light, so the shadow map skips
+    the others (about half the triangles)."""
+    t = np.asarray(triangles)
+    return _cross(Y[t[:, 1]] - Y[t[:, 0]], Y[t[:, 2]] - Y[t[:, 0]]) @ L > 0
 
 
 def shadow_frame(L: np.ndarray, Y: np.ndarray, size: int):

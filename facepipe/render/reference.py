@@ -27,8 +27,10 @@ def _covers(a, b, px, py):
     return (e > 0) | ((e == 0) & ((dy > 0) | ((dy == 0) & (dx > 0))))
 
 
-def rasterize(q: np.ndarray, z: np.ndarray, triangles: np.ndarray, camera: Camera) -> DepthIds:
-    """Visibility buffer of projected vertices q (N,2) px with depth z (N,).
+def rasterize(q: np.ndarray, z: np.ndarray, triangles: np.ndarray, camera: Camera,
+              keep: np.ndarray | None = None) -> DepthIds:
+    """Visibility buffer of projected vertices q (N,2) px with depth z (N,) (only the
+    triangles in ``keep`` (M,) bool, when given).
 
     Vectorized over all (triangle, pixel-in-bounding-box) pairs; the nearest covering
     triangle wins per pixel, the lower id on equal depth.
@@ -46,6 +48,8 @@ def rasterize(q: np.ndarray, z: np.ndarray, triangles: np.ndarray, camera: Camer
     j0, j1 = np.maximum(-((half - lo[:, 0]) // one), 0), np.minimum((hi[:, 0] - half) // one, w - 1)
     i0, i1 = np.maximum(-((half - lo[:, 1]) // one), 0), np.minimum((hi[:, 1] - half) // one, h - 1)
     ok = valid & (area != 0) & (j0 <= j1) & (i0 <= i1)
+    if keep is not None:
+        ok &= keep
     nx, ny = np.where(ok, j1 - j0 + 1, 0), np.where(ok, i1 - i0 + 1, 0)
     count = nx * ny
     t = np.repeat(np.arange(tri.shape[0]), count)
@@ -105,10 +109,11 @@ def texture_lookup(s: np.ndarray, tex: np.ndarray):
 
 def shadow_lit(P: np.ndarray, ndotl: np.ndarray, Y: np.ndarray, triangles: np.ndarray, L: np.ndarray,
                size: int) -> np.ndarray:
-    """Self-shadow visibility (bool) of camera-frame points P (n,3) against the light-view depth map."""
+    """Self-shadow visibility (bool) of camera-frame points P (n,3) against the light-view
+    depth map of the triangles facing the light."""
     M, offset, lcam = geo.shadow_frame(L, Y, size)
     ql, zl = geo.project(Y @ M.T + offset, lcam)
-    smap = rasterize(ql, zl, triangles, lcam).depth
+    smap = rasterize(ql, zl, triangles, lcam, geo.facing(Y, triangles, L)).depth
     pl = P @ M.T + offset
     jj = np.floor(lcam.fx * pl[:, 0] + lcam.cx).astype(int)
     ii = np.floor(lcam.fx * pl[:, 1] + lcam.cy).astype(int)

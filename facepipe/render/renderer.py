@@ -160,13 +160,15 @@ class Renderer:
         return self.cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(array))
 
     # ---- rasterization ---------------------------------------------------------------------
-    def _raster(self, prefix: str, q, z, triangles, tris_buf, camera: Camera):
-        """Rasterize projected vertices into device buffers ``prefix``_tri/_depth/_bary."""
+    def _raster(self, prefix: str, q, z, triangles, tris_buf, camera: Camera, keep=None):
+        """Rasterize projected vertices into device buffers ``prefix``_tri/_depth/_bary
+        (only the triangles in ``keep`` (M,) bool, when given)."""
         w, h = camera.width, camera.height
         valid = geo.vertex_valid(q, z, camera)
         qfix = geo.snap(q)
         edges, area = geo.edge_setup(qfix, triangles)
-        start, tile_tris, (tx, ty) = geo.bin_triangles(qfix, valid, triangles, w, h, area)
+        keep = area != 0 if keep is None else keep & (area != 0)
+        start, tile_tris, (tx, ty) = geo.bin_triangles(qfix, valid, triangles, w, h, keep)
         args = [self._upload(prefix + "_edges", edges), self._upload(prefix + "_q", q.astype(np.float32)),
                 self._upload(prefix + "_z", z.astype(np.float32)), tris_buf,
                 self._upload(prefix + "_start", start), self._upload(prefix + "_list", tile_tris)]
@@ -226,9 +228,10 @@ class Renderer:
         lp, dlp = light_block(params.light, m.channels)
         S = self.shadow_size
         if S:
-            M, offset, lcam = geo.shadow_frame(lp[:3].astype(np.float64), vd.Y, S)
+            L = lp[:3].astype(np.float64)
+            M, offset, lcam = geo.shadow_frame(L, vd.Y, S)
             ql, zl = geo.project(vd.Y @ M.T + offset, lcam)
-            self._raster("shadow", ql, zl, m.triangles, self._pool["tris"], lcam)
+            self._raster("shadow", ql, zl, m.triangles, self._pool["tris"], lcam, geo.facing(vd.Y, m.triangles, L))
             sm = np.concatenate([M.ravel(), offset, [lcam.fx, lcam.cx, lcam.cy, 1.0 / lcam.fx]])
         else:
             self._buf("shadow_depth", 4)
