@@ -15,6 +15,12 @@ from facepipe.errors import NoOpenCLError
 
 ENV_VAR = "FACEPIPE_DEVICE"
 
+# PoCL's CPU driver lets its worker threads migrate; on a 2-core machine two of them often
+# share one core and kernels then take twice as long, at random (measured: shade kernel
+# median 4.2 ms unpinned vs 2.0 ms pinned, same minimum). Pinning them is PoCL's own switch;
+# it must be set before the first OpenCL call of the process, and a user's value wins.
+os.environ.setdefault("POCL_AFFINITY", "1")
+
 INSTALL_HINT = (
     "no OpenCL platform found. Install PoCL, the portable CPU implementation: "
     "`pip install pocl-binary-distribution` inside the project's .venv (make does this), "
