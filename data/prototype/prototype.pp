@@ -1,7 +1,6 @@
 <!DOCTYPE PickedPoints>
 <PickedPoints>
  <DocumentData>
-  <DateTime time="00:16:58" date="2026-12-12" />
   <User name="facepipe" />
   <DataFileName name="prototype.ply" />
   <templateName name="" />
