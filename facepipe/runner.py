@@ -103,7 +103,9 @@ class HashCache:
         return digest
 
     def save(self) -> None:
+        """Write the cache (when it changed), dropping entries of files that are gone."""
         if self.dirty:
+            self.entries = {k: v for k, v in self.entries.items() if os.path.exists(k)}
             write_text(self.path, json.dumps(self.entries))
             self.dirty = False
 
