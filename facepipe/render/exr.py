@@ -6,15 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
-from facepipe.atomic import atomic_path
 from facepipe.errors import InputError
 
 
 def save_jacobian_exr(path: str | Path, J: np.ndarray, H: int, W: int, names: list[str]) -> None:
-    """Write J as FLOAT channels: J (H*W, P), (H,W,P) or (H,W,C,P) (as from
-    ``Renderer.jacobian(full=True)``); channel ``name`` per parameter, or ``name.R/G/B`` (or
-    ``name.c<k>``) per image channel when C > 1."""
-    import OpenEXR
+    """Write J as FLOAT channels (via ``facepipe.io.write_exr``): J (H*W, P), (H,W,P) or
+    (H,W,C,P) (as from ``Renderer.jacobian(full=True)``); channel ``name`` per parameter, or
+    ``name.R/G/B`` (or ``name.c<k>``) per image channel when C > 1."""
+    from facepipe.io import write_exr
 
     J = np.asarray(J, dtype=np.float32)
     P = len(names)
@@ -23,12 +22,6 @@ def save_jacobian_exr(path: str | Path, J: np.ndarray, H: int, W: int, names: li
     J = J.reshape(H, W, -1, P)
     C = J.shape[2]
     suffix = ["R", "G", "B"] if C == 3 else [f"c{k}" for k in range(C)]
-    channels = {}
-    for p, name in enumerate(names):
-        for c in range(C):
-            key = name if C == 1 else f"{name}.{suffix[c]}"
-            channels[key] = np.ascontiguousarray(J[:, :, c, p])
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    with atomic_path(path) as tmp:
-        with OpenEXR.File(header, channels) as f:
-            f.write(str(tmp))
+    channels = {(name if C == 1 else f"{name}.{suffix[c]}"): J[:, :, c, p]
+                for p, name in enumerate(names) for c in range(C)}
+    write_exr(path, channels)
