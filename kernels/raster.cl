@@ -1,38 +1,79 @@
 /* Rasterization to a visibility buffer (exact z-buffer, top-left-equivalent fill rule).
- * One work-item per pixel loops over its TILE x TILE tile's triangle list (binned on the host).
+ * One work-item per row of a TILE x TILE tile (TILE = 8) walks the tile's triangle list
+ * (binned on the host) with the row's 8 pixels as one long8/float8 vector, so every
+ * triangle's data is loaded once per 8 pixels and the tests run as SIMD (a per-pixel
+ * work-item loop stays scalar in PoCL: its loop vectorizer does not see across the list
+ * loop, and float2/float3 values block it; that version was 2x slower).
  * Coverage uses fixed-point (1/256 px) vertex positions and exact 64-bit edge functions set
  * up per triangle on the host (geometry.edge_setup, with the tie rule baked in: a pixel
  * centre on an edge belongs to the side given by a symbolic perturbation p + (-eps, eps^2),
- * so shared edges and vertices are covered exactly once). Barycentrics and depth use the
- * float positions; ties in depth go to the lower triangle id. */
+ * so shared edges and vertices are covered exactly once). Depth uses the float positions
+ * (screen_bary + persp_bary of common.cl written out per component: same operations, same
+ * results); ties in depth go to the lower triangle id. The barycentrics of the front-most
+ * triangle are computed once per pixel after the loop, and only when ``want_bary`` (the
+ * shadow map needs depth only; tri_id and bary are then left unwritten). */
+#if TILE != 8
+#error "raster.cl works on 8-pixel tile rows (float8)"
+#endif
+
+/* Depth of pixel centres (px[], py) in triangle (v0, v1, v2) and, through b0..b2, their
+ * perspective-correct barycentrics; T is float or float8 (8 pixels of a row). */
+#define RASTER_DEPTH(T, px, py, v0, v1, v2, b0, b1, b2, d)                                   \
+    {                                                                                         \
+        T x0 = q[2 * (v0)] - (px), x1 = q[2 * (v1)] - (px), x2 = q[2 * (v2)] - (px);         \
+        float y0 = q[2 * (v0) + 1] - (py), y1 = q[2 * (v1) + 1] - (py), y2 = q[2 * (v2) + 1] - (py); \
+        T e0 = x1 * y2 - y1 * x2, e1 = x2 * y0 - y2 * x0, e2 = x0 * y1 - y0 * x1;           \
+        T se = e0 + e1 + e2;                                                                  \
+        T l0 = e0 / se, l1 = e1 / se, l2 = e2 / se;                                           \
+        float z0 = z[v0], z1 = z[v1], z2 = z[v2];                                             \
+        if (weak) { b0 = l0; b1 = l1; b2 = l2; d = l0 * z0 + l1 * z1 + l2 * z2; }             \
+        else {                                                                                \
+            T w0 = l0 / z0, w1 = l1 / z1, w2 = l2 / z2;                                       \
+            T sw = w0 + w1 + w2;                                                              \
+            b0 = w0 / sw; b1 = w1 / sw; b2 = w2 / sw; d = 1.0f / sw;                          \
+        }                                                                                     \
+    }
 
 __kernel void rasterize(__global const long *edges, __global const float *q, __global const float *z,
                         __global const int *tris, __global const int *tile_start,
-                        __global const int *tile_tris, int width, int height, int tiles_x, int weak,
-                        __global int *tri_id, __global float *depth, __global float *bary)
+                        __global const int *tile_tris, int width, int height, int tiles_x, int ntiles,
+                        int weak, int want_bary, __global int *tri_id, __global float *depth,
+                        __global float *bary)
 {
-    int j = get_global_id(0), i = get_global_id(1);
-    if (j >= width || i >= height) return;
-    long px = ((long)j << 8) + 128, py = ((long)i << 8) + 128;
-    float2 pf = (float2)(j + 0.5f, i + 0.5f);
-    int tile = (i / TILE) * tiles_x + j / TILE;
-    float best = INFINITY;
-    int best_t = -1;
-    float3 best_b = (float3)(0.0f);
+    int g = get_global_id(0), tile = g / TILE;
+    if (tile >= ntiles) return;
+    int i = (tile / tiles_x) * TILE + g % TILE, j0 = (tile % tiles_x) * TILE;
+    if (i >= height) return;
+    const int8 lane = (int8)(0, 1, 2, 3, 4, 5, 6, 7);
+    long8 px = convert_long8(((j0 + lane) << 8) + 128);
+    long py = ((long)i << 8) + 128;
+    float8 pfx = convert_float8(j0 + lane) + 0.5f;
+    float pfy = i + 0.5f;
+    float8 best = INFINITY, b0, b1, b2, d;
+    int8 best_t = -1;
     for (int k = tile_start[tile]; k < tile_start[tile + 1]; ++k) {
         int t = tile_tris[k];
         __global const long *e = edges + 9 * t;
-        if (e[0] * px + e[1] * py + e[2] <= 0 || e[3] * px + e[4] * py + e[5] <= 0 ||
-            e[6] * px + e[7] * py + e[8] <= 0)
-            continue;
+        long8 in = (e[0] * px + (e[1] * py + e[2]) > 0) & (e[3] * px + (e[4] * py + e[5]) > 0) &
+                   (e[6] * px + (e[7] * py + e[8]) > 0);
         int v0 = tris[3 * t], v1 = tris[3 * t + 1], v2 = tris[3 * t + 2];
-        float3 lam = screen_bary(pf, load2(q, v0), load2(q, v1), load2(q, v2));
-        float d;
-        float3 beta = persp_bary(lam, (float3)(z[v0], z[v1], z[v2]), weak, &d);
-        if (d < best || (d == best && t < best_t)) { best = d; best_t = t; best_b = beta; }
+        RASTER_DEPTH(float8, pfx, pfy, v0, v1, v2, b0, b1, b2, d)
+        int8 take = convert_int8(in) & ((d < best) | ((d == best) & (t < best_t)));
+        best = select(best, d, take);
+        best_t = select(best_t, (int8)t, take);
     }
-    int o = i * width + j;
-    tri_id[o] = best_t;
-    depth[o] = best;
-    bary[3 * o] = best_b.x; bary[3 * o + 1] = best_b.y; bary[3 * o + 2] = best_b.z;
+    float dd[8];
+    int tt[8];
+    vstore8(best, 0, dd);
+    vstore8(best_t, 0, tt);
+    for (int l = 0; l < TILE && j0 + l < width; ++l) {
+        int o = i * width + j0 + l, t = tt[l];
+        depth[o] = dd[l];
+        if (!want_bary) continue;
+        tri_id[o] = t;
+        float c0 = 0.0f, c1 = 0.0f, c2 = 0.0f, dl;
+        if (t >= 0)
+            RASTER_DEPTH(float, pfx[l], pfy, tris[3 * t], tris[3 * t + 1], tris[3 * t + 2], c0, c1, c2, dl)
+        bary[3 * o] = c0; bary[3 * o + 1] = c1; bary[3 * o + 2] = c2;
+    }
 }

@@ -160,9 +160,9 @@ class Renderer:
         return self.cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(array))
 
     # ---- rasterization ---------------------------------------------------------------------
-    def _raster(self, prefix: str, q, z, triangles, tris_buf, camera: Camera, keep=None):
-        """Rasterize projected vertices into device buffers ``prefix``_tri/_depth/_bary
-        (only the triangles in ``keep`` (M,) bool, when given)."""
+    def _raster(self, prefix: str, q, z, triangles, tris_buf, camera: Camera, keep=None, want_bary=True):
+        """Rasterize projected vertices into device buffers ``prefix``_depth and (if
+        ``want_bary``) ``prefix``_tri/_bary (only the triangles in ``keep`` (M,) bool, when given)."""
         w, h = camera.width, camera.height
         valid = geo.vertex_valid(q, z, camera)
         qfix = geo.snap(q)
@@ -172,11 +172,12 @@ class Renderer:
         args = [self._upload(prefix + "_edges", edges), self._upload(prefix + "_q", q.astype(np.float32)),
                 self._upload(prefix + "_z", z.astype(np.float32)), tris_buf,
                 self._upload(prefix + "_start", start), self._upload(prefix + "_list", tile_tris)]
-        outs = [self._buf(prefix + "_tri", 4 * w * h), self._buf(prefix + "_depth", 4 * w * h),
-                self._buf(prefix + "_bary", 12 * w * h)]
-        gw, gh = -(-w // 8) * 8, -(-h // 8) * 8
-        self._k["rasterize"](self.queue, (gw, gh), (8, 8), *args, np.int32(w), np.int32(h),
-                             np.int32(tx), np.int32(camera.is_weak), *outs)
+        nb = w * h if want_bary else 1
+        outs = [self._buf(prefix + "_tri", 4 * nb), self._buf(prefix + "_depth", 4 * w * h),
+                self._buf(prefix + "_bary", 12 * nb)]
+        n = tx * ty * geo.TILE                         # one work-item per tile row
+        self._k["rasterize"](self.queue, (_pad(n),), (LOCAL,), *args, np.int32(w), np.int32(h), np.int32(tx),
+                             np.int32(tx * ty), np.int32(camera.is_weak), np.int32(want_bary), *outs)
 
     def depth_and_ids(self, vertices: np.ndarray, triangles: np.ndarray, camera: Camera) -> DepthIds:
         """Visibility buffer of camera-frame ``vertices`` (N,3) mm and ``triangles`` (M,3).
@@ -231,7 +232,8 @@ class Renderer:
             L = lp[:3].astype(np.float64)
             M, offset, lcam = geo.shadow_frame(L, vd.Y, S)
             ql, zl = geo.project(vd.Y @ M.T + offset, lcam)
-            self._raster("shadow", ql, zl, m.triangles, self._pool["tris"], lcam, geo.facing(vd.Y, m.triangles, L))
+            self._raster("shadow", ql, zl, m.triangles, self._pool["tris"], lcam, geo.facing(vd.Y, m.triangles, L),
+                         want_bary=False)
             sm = np.concatenate([M.ravel(), offset, [lcam.fx, lcam.cx, lcam.cy, 1.0 / lcam.fx]])
         else:
             self._buf("shadow_depth", 4)
