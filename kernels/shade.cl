@@ -30,47 +30,85 @@ __kernel void texture_lookup(__global const float *s, __global const float *tex,
     }
 }
 
-/* Phong light factor for one pixel: fills ndotl and returns per-channel light l[c]. */
-inline void phong(float3 N, float3 V, __constant float *lp, int lit, int C, float *ndotl, float *l)
-{
-    float3 L = (float3)(lp[0], lp[1], lp[2]);
-    float nl = dot3(N, L);
-    float diff = max(nl, 0.0f), spec = 0.0f;
-    if (nl > 0.0f) {
-        float rv = dot3(2.0f * nl * N - L, V);
-        if (rv > 0.0f) spec = exp2(lp[6] * log2(rv));     /* pow() is ~2x slower on PoCL */
-    }
-    float direct = lit ? lp[4] * diff + lp[5] * spec : 0.0f;
-    for (int c = 0; c < C; ++c) l[c] = lp[3] + lp[7 + c] * direct;
-    *ndotl = nl;
-}
+#ifdef CHANNELS
+/* Full render: image (H*W*CHANNELS), lit (H*W: 1 lit, 0 self-shadowed, -1 empty). Y, normals:
+ * (N,3) camera frame. Built per channel count (-DCHANNELS, program "shade"). One work-item
+ * shades 8 consecutive pixels as float8 vectors (per-lane gathers of the vertex data, then
+ * SIMD arithmetic incl. sqrt, division, exp2/log2): the per-pixel float3 version ran scalar
+ * in PoCL and took 2.0 ms at 256² (this one: see facepipe/bench/render.py). Same operations
+ * as the per-pixel helpers of common.cl (tex_bilinear's value, shadow_lit). */
+#define G8(a, i) ((float8)(a[(i).s0], a[(i).s1], a[(i).s2], a[(i).s3], a[(i).s4], a[(i).s5], a[(i).s6], a[(i).s7]))
+#define GI8(a, i) ((int8)(a[(i).s0], a[(i).s1], a[(i).s2], a[(i).s3], a[(i).s4], a[(i).s5], a[(i).s6], a[(i).s7]))
+#define LERP8(a, c) (b0 * G8(a, 3 * v0 + c) + b1 * G8(a, 3 * v1 + c) + b2 * G8(a, 3 * v2 + c))
 
-/* Full render: image (H*W*C), lit (H*W: 1 lit, 0 self-shadowed, -1 empty). Y, normals: (N,3) camera frame. */
 __kernel void shade(int npx, __global const int *tri_id, __global const float *bary, __global const int *tris,
                     __global const float *Y, __global const float *nrm, __global const float *uv,
-                    __global const float *tex, int tw, int th, int C, __constant float *lp, int weak,
+                    __global const float *tex, int tw, int th, __constant float *lp, int weak,
                     __global const float *smap, int ssize, __constant float *sm, int use_shadow,
                     __global float *image, __global int *lit_out)
 {
-    int o = get_global_id(0);
-    if (o >= npx) return;
-    int t = tri_id[o];
-    if (t < 0) {
-        for (int c = 0; c < C; ++c) image[o * C + c] = 0.0f;
-        lit_out[o] = -1;
-        return;
+    int o0 = 8 * get_global_id(0);
+    if (o0 >= npx) return;
+    int n = min(8, npx - o0);
+    int8 o = min(o0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7), npx - 1);
+    int8 t = GI8(tri_id, o);
+    float8 out[CHANNELS];
+    int8 lit = -1;
+    if (any(t >= 0)) {
+        int8 ts = max(t, 0);
+        int8 v0 = GI8(tris, 3 * ts), v1 = GI8(tris, 3 * ts + 1), v2 = GI8(tris, 3 * ts + 2);
+        float8 b0 = G8(bary, 3 * o), b1 = G8(bary, 3 * o + 1), b2 = G8(bary, 3 * o + 2);
+        float8 Px = LERP8(Y, 0), Py = LERP8(Y, 1), Pz = LERP8(Y, 2);
+        float8 nx = LERP8(nrm, 0), ny = LERP8(nrm, 1), nz = LERP8(nrm, 2);
+        float8 inv_n = 1.0f / sqrt(nx * nx + ny * ny + nz * nz);
+        float8 Nx = nx * inv_n, Ny = ny * inv_n, Nz = nz * inv_n;
+        float8 su = b0 * G8(uv, 2 * v0) + b1 * G8(uv, 2 * v1) + b2 * G8(uv, 2 * v2);
+        float8 sv = b0 * G8(uv, 2 * v0 + 1) + b1 * G8(uv, 2 * v1 + 1) + b2 * G8(uv, 2 * v2 + 1);
+        float8 Vx = 0.0f, Vy = 0.0f, Vz = -1.0f;
+        if (!weak) {
+            float8 inv_p = 1.0f / sqrt(Px * Px + Py * Py + Pz * Pz);
+            Vx = -(Px * inv_p); Vy = -(Py * inv_p); Vz = -(Pz * inv_p);
+        }
+        float Lx = lp[0], Ly = lp[1], Lz = lp[2];
+        float8 nl = Nx * Lx + Ny * Ly + Nz * Lz;
+        lit = 1;
+        if (use_shadow) {                                   /* shadow_lit of common.cl */
+            float8 plx = sm[0] * Px + sm[1] * Py + sm[2] * Pz + sm[9];
+            float8 ply = sm[3] * Px + sm[4] * Py + sm[5] * Pz + sm[10];
+            float8 plz = sm[6] * Px + sm[7] * Py + sm[8] * Pz + sm[11];
+            int8 jj = convert_int8(floor(sm[12] * plx + sm[13])), ii = convert_int8(floor(sm[12] * ply + sm[14]));
+            int8 off = jj < 0 | ii < 0 | jj >= ssize | ii >= ssize;
+            float8 c = clamp(nl, 0.1f, 1.0f);
+            float8 slope = min(sqrt(1.0f - c * c) / c, 8.0f);
+            float8 bias = sm[15] * (1.5f + 2.0f * slope);
+            float8 sd = G8(smap, select(ii * ssize + jj, (int8)0, off));
+            lit = select((int8)0, (int8)1, off | (plz <= sd + bias));
+        }
+        /* tex_bilinear of common.cl (value only) */
+        float8 x = su * tw - 0.5f, y = (1.0f - sv) * th - 0.5f;
+        x = clamp(x, 0.0f, tw - 1.0f);
+        y = clamp(y, 0.0f, th - 1.0f);
+        int8 x0 = min(convert_int8(floor(x)), tw - 2), y0 = min(convert_int8(floor(y)), th - 2);
+        float8 fx = x - convert_float8(x0), fy = y - convert_float8(y0);
+        int8 i00 = (y0 * tw + x0) * CHANNELS, i01 = i00 + tw * CHANNELS;
+        /* Phong: diffuse max(N.L, 0), specular (R.V)^shininess with R = 2 (N.L) N - L */
+        float8 diff = max(nl, 0.0f);
+        float8 rv = (2.0f * nl * Nx - Lx) * Vx + (2.0f * nl * Ny - Ly) * Vy + (2.0f * nl * Nz - Lz) * Vz;
+        float8 spec = select((float8)0.0f, exp2(lp[6] * log2(rv)), nl > 0.0f & rv > 0.0f);  /* pow() ~2x slower */
+        float8 direct = select((float8)0.0f, lp[4] * diff + lp[5] * spec, lit != 0);
+        for (int ch = 0; ch < CHANNELS; ++ch) {
+            float8 t00 = G8(tex, i00 + ch), t10 = G8(tex, i00 + CHANNELS + ch);
+            float8 t01 = G8(tex, i01 + ch), t11 = G8(tex, i01 + CHANNELS + ch);
+            float8 a = t00 + fx * (t10 - t00), b = t01 + fx * (t11 - t01);
+            out[ch] = select((float8)0.0f, (lp[3] + lp[7 + ch] * direct) * (a + fy * (b - a)), t >= 0);
+        }
+        lit = select((int8)-1, lit, t >= 0);
+    } else {
+        for (int ch = 0; ch < CHANNELS; ++ch) out[ch] = 0.0f;
     }
-    int v0 = tris[3 * t], v1 = tris[3 * t + 1], v2 = tris[3 * t + 2];
-    float3 b = load3(bary, o);
-    float3 P = b.x * load3(Y, v0) + b.y * load3(Y, v1) + b.z * load3(Y, v2);
-    float3 N = unit3(b.x * load3(nrm, v0) + b.y * load3(nrm, v1) + b.z * load3(nrm, v2));
-    float2 s = b.x * load2(uv, v0) + b.y * load2(uv, v1) + b.z * load2(uv, v2);
-    float3 V = weak ? (float3)(0.0f, 0.0f, -1.0f) : -unit3(P);
-    float3 L = (float3)(lp[0], lp[1], lp[2]);
-    int lit = use_shadow ? shadow_lit(smap, ssize, sm, P, dot3(N, L)) : 1;
-    float T[MAXC], du[MAXC], dv[MAXC], l[MAXC], nl;
-    tex_bilinear(tex, tw, th, C, s, T, du, dv);
-    phong(N, V, lp, lit, C, &nl, l);
-    for (int c = 0; c < C; ++c) image[o * C + c] = l[c] * T[c];
-    lit_out[o] = lit;
+    for (int l = 0; l < n; ++l) {
+        for (int ch = 0; ch < CHANNELS; ++ch) image[(o0 + l) * CHANNELS + ch] = out[ch][l];
+        lit_out[o0 + l] = lit[l];
+    }
 }
+#endif

@@ -27,6 +27,7 @@ ROWBLOCK = 128               # rows per panel of the device Jacobian (see kernel
 # reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize them (gram: ~15x faster).
 PROGRAMS = {
     "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"), ["-cl-mad-enable", f"-DTILE={geo.TILE}"]),
+    "shade": (("common.cl", "shade.cl"), ["-cl-mad-enable"]),          # + -DCHANNELS=C (see Renderer)
     "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),
     "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),
 }
@@ -40,11 +41,13 @@ def kernel_source(files) -> str:
     return "\n".join((KERNEL_DIR / name).read_text() for name in files)
 
 
-def build_program(ctx, name: str):
-    """Program ``name`` of ``PROGRAMS`` for ``ctx``, built once per (context, source, options)."""
+def build_program(ctx, name: str, extra: tuple = ()):
+    """Program ``name`` of ``PROGRAMS`` (plus build options ``extra``) for ``ctx``, built once
+    per (context, source, options)."""
     import pyopencl as cl
 
     files, options = PROGRAMS[name]
+    options = options + list(extra)
     src = kernel_source(files)
     key = (ctx.int_ptr, hashlib.sha1(src.encode()).hexdigest(), tuple(options))
     if key not in _PROGRAMS:
@@ -118,9 +121,11 @@ class Renderer:
         self.cl = cl
         self.ctx, self.device, self.device_info = create_context(device)
         self.queue = cl.CommandQueue(self.ctx)
-        kernels = {"render": ("rasterize", "interpolate", "texture_lookup", "shade", "blur5", "pyr_down",
-                              "bands"), "jacobian": ("jacobian",), "reduce": ("gram",)}
+        kernels = {"render": ("rasterize", "interpolate", "texture_lookup", "blur5", "pyr_down", "bands"),
+                   "jacobian": ("jacobian",), "reduce": ("gram",)}
         self._k = {k: getattr(build_program(self.ctx, prog), k) for prog, ks in kernels.items() for k in ks}
+        if model is not None:
+            self._k["shade"] = build_program(self.ctx, "shade", (f"-DCHANNELS={model.channels}",)).shade
         self._pool: dict = {}
         self.model, self.camera, self.shadow_size = model, camera, shadow_size
         self._texture_key = None
@@ -242,9 +247,9 @@ class Renderer:
         if shade:
             npx = cam.width * cam.height
             th, tw, C = m.texture_mean.shape
-            self._k["shade"](self.queue, (_pad(npx),), (LOCAL,), np.int32(npx), self._pool["main_tri"],
+            self._k["shade"](self.queue, (_pad(-(-npx // 8)),), (LOCAL,), np.int32(npx), self._pool["main_tri"],
                              self._pool["main_bary"], self._pool["tris"], self._pool["Y"], self._pool["nrm"],
-                             self._pool["uv"], self._pool["tex"], np.int32(tw), np.int32(th), np.int32(C),
+                             self._pool["uv"], self._pool["tex"], np.int32(tw), np.int32(th),
                              self._constant(lp), np.int32(cam.is_weak), self._pool["shadow_depth"], np.int32(S),
                              smbuf, np.int32(S > 0), self._buf("image", 4 * npx * C), self._buf("lit", 4 * npx))
         return lp, dlp, smbuf
