@@ -5,9 +5,9 @@
  * work-item loop stays scalar in PoCL: its loop vectorizer does not see across the list
  * loop, and float2/float3 values block it; that version was 2x slower).
  * Coverage uses fixed-point (1/256 px) vertex positions and exact 64-bit edge functions set
- * up per triangle on the host (geometry.edge_setup, with the tie rule baked in: a pixel
- * centre on an edge belongs to the side given by a symbolic perturbation p + (-eps, eps^2),
- * so shared edges and vertices are covered exactly once). Depth uses the float positions
+ * up per triangle by edge_setup (with the tie rule baked in: a pixel centre on an edge
+ * belongs to the side given by a symbolic perturbation p + (-eps, eps^2), so shared edges
+ * and vertices are covered exactly once). Depth uses the float positions
  * (screen_bary + persp_bary of common.cl written out per component: same operations, same
  * results); ties in depth go to the lower triangle id. The barycentrics of the front-most
  * triangle are computed once per pixel after the loop, and only when ``want_bary`` (the
@@ -15,6 +15,33 @@
 #if TILE != 8
 #error "raster.cl works on 8-pixel tile rows (float8)"
 #endif
+
+/* Integer edge functions of triangle t for the exact coverage test, from fixed-point vertex
+ * positions qfix (N,2) int (geometry.snap). With the corners ordered to positive area, edge
+ * (a -> b) gives E(p) = A px + B py + C, A = -(by - ay), B = bx - ax,
+ * C = (by - ay) ax - (bx - ax) ay + tie, p in fixed point; a pixel centre is covered when all
+ * three E > 0. tie = 1 when (dy > 0 or (dy == 0 and dx > 0)), else 0, resolves E = 0 as the
+ * perturbation above. A zero-area triangle gets E = 0 (covers nothing).
+ * edges (M, 9) long [A0, B0, C0, A1, ...]; one work-item per triangle. */
+__kernel void edge_setup(__global const int *qfix, __global const int *tris, int ntri, __global long *edges)
+{
+    int t = get_global_id(0);
+    if (t >= ntri) return;
+    long2 a = convert_long2(vload2(tris[3 * t], qfix)), b = convert_long2(vload2(tris[3 * t + 1], qfix));
+    long2 c = convert_long2(vload2(tris[3 * t + 2], qfix));
+    long area = (b.x - a.x) * (c.y - a.y) - (b.y - a.y) * (c.x - a.x);
+    if (area < 0) { long2 tmp = b; b = c; c = tmp; }
+    long2 p[3] = {a, b, c};
+    __global long *e = edges + 9 * t;
+    for (int k = 0; k < 3; ++k) {
+        long2 u = p[k], v = p[(k + 1) % 3];
+        long dx = v.x - u.x, dy = v.y - u.y;
+        long tie = (dy > 0 || (dy == 0 && dx > 0)) ? 1 : 0;
+        e[3 * k] = area ? -dy : 0;
+        e[3 * k + 1] = area ? dx : 0;
+        e[3 * k + 2] = area ? dy * u.x - dx * u.y + tie : 0;
+    }
+}
 
 /* Depth of pixel centres (px[], py) in triangle (v0, v1, v2) and, through b0..b2, their
  * perspective-correct barycentrics; T is float or float8 (8 pixels of a row). */

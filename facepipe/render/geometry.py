@@ -3,7 +3,8 @@
 For ~1.6k vertices the per-vertex part (shape blend, pose, projection, normals and their
 derivatives) costs well under a millisecond in NumPy, so it stays on the host; the
 per-pixel work runs in the kernels. Also here: fixed-point snapping and tile binning for
-the rasterizer, the light direction and the light's (orthographic) shadow-map frame.
+the rasterizer (its edge functions are set up on the device, kernels/raster.cl), the light
+direction and the light's (orthographic) shadow-map frame.
 """
 
 from __future__ import annotations
@@ -182,36 +183,14 @@ def snap(q: np.ndarray) -> np.ndarray:
     return np.round(np.clip(qs, -GUARD_PX, GUARD_PX) * (1 << SUBPIXEL_BITS)).astype(np.int32)
 
 
-def edge_setup(qfix: np.ndarray, triangles: np.ndarray):
-    """Integer edge functions of every triangle for the coverage test (exact, int64).
-
-    With the corners ordered to positive area, edge (a -> b) gives
-    E(p) = A px + B py + C, A = -(by - ay), B = bx - ax, C = (by - ay) ax - (bx - ax) ay + tie,
-    p in fixed point; a pixel centre is covered when all three E > 0. ``tie`` = 1 when
-    (dy > 0 or (dy == 0 and dx > 0)), else 0, resolves E = 0 as a symbolic perturbation of p
-    by (-eps, eps^2): shared edges and vertices are covered exactly once.
-    Returns (edges (M,9) int64 [A0,B0,C0,A1,...], doubled signed area (M,) int64).
-    """
-    t = np.asarray(triangles, dtype=np.int64)
-    a, b, c = (qfix[t[:, k]].astype(np.int64) for k in range(3))
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    flip = (area < 0)[:, None]
-    b, c = np.where(flip, c, b), np.where(flip, b, c)
-    edges = []
-    for p, q in ((a, b), (b, c), (c, a)):
-        dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
-        tie = ((dy > 0) | ((dy == 0) & (dx > 0))).astype(np.int64)
-        edges += [-dy, dx, dy * p[:, 0] - dx * p[:, 1] + tie]
-    return np.stack(edges, axis=1), area
-
-
 def bin_triangles(qfix: np.ndarray, valid: np.ndarray, triangles: np.ndarray, width: int, height: int,
                   keep: np.ndarray | None = None):
     """Per-tile triangle lists (TILE x TILE pixel tiles, row-major).
 
     A triangle enters every tile its pixel-centre bounding box touches; triangles with an
-    invalid vertex, off screen or not in ``keep`` (M,) bool (when given) are left out. Lists keep increasing
-    triangle order.
+    invalid vertex, off screen or not in ``keep`` (M,) bool (when given) are left out (zero-area
+    ones stay in: their edge functions cover nothing, see kernels/raster.cl). Lists keep
+    increasing triangle order (the rasterizer's result does not depend on it).
     Returns (tile_start (ntiles+1) int32, tile_tris int32, (tiles_x, tiles_y)).
     """
     tx, ty = -(-width // TILE), -(-height // TILE)

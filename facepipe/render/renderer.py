@@ -121,7 +121,7 @@ class Renderer:
         self.cl = cl
         self.ctx, self.device, self.device_info = create_context(device)
         self.queue = cl.CommandQueue(self.ctx)
-        kernels = {"render": ("rasterize", "interpolate", "texture_lookup", "blur5", "pyr_down", "bands"),
+        kernels = {"render": ("edge_setup", "rasterize", "interpolate", "texture_lookup", "blur5", "pyr_down", "bands"),
                    "jacobian": ("jacobian",), "reduce": ("gram",)}
         self._k = {k: getattr(build_program(self.ctx, prog), k) for prog, ks in kernels.items() for k in ks}
         if model is not None:
@@ -171,10 +171,12 @@ class Renderer:
         w, h = camera.width, camera.height
         valid = geo.vertex_valid(q, z, camera)
         qfix = geo.snap(q)
-        edges, area = geo.edge_setup(qfix, triangles)
-        keep = area != 0 if keep is None else keep & (area != 0)
         start, tile_tris, (tx, ty) = geo.bin_triangles(qfix, valid, triangles, w, h, keep)
-        args = [self._upload(prefix + "_edges", edges), self._upload(prefix + "_q", q.astype(np.float32)),
+        ntri = triangles.shape[0]
+        edges = self._buf(prefix + "_edges", 72 * ntri)
+        self._k["edge_setup"](self.queue, (_pad(ntri),), (LOCAL,), self._upload(prefix + "_qfix", qfix), tris_buf,
+                              np.int32(ntri), edges)
+        args = [edges, self._upload(prefix + "_q", q.astype(np.float32)),
                 self._upload(prefix + "_z", z.astype(np.float32)), tris_buf,
                 self._upload(prefix + "_start", start), self._upload(prefix + "_list", tile_tris)]
         nb = w * h if want_bary else 1
