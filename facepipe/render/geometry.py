@@ -194,31 +194,33 @@ def bin_triangles(qfix: np.ndarray, valid: np.ndarray, triangles: np.ndarray, wi
     Returns (tile_start (ntiles+1) int32, tile_tris int32, (tiles_x, tiles_y)).
     """
     tx, ty = -(-width // TILE), -(-height // TILE)
-    t = np.asarray(triangles)
-    ok = valid[t[:, 0]] & valid[t[:, 1]] & valid[t[:, 2]]
+    # component-major copies: 1-D gathers are several times faster in NumPy than (M,3,2) ones
+    t = np.ascontiguousarray(np.asarray(triangles, dtype=np.intp).T)          # (3,M)
+    ok = valid[t[0]] & valid[t[1]] & valid[t[2]]
     if keep is not None:
         ok &= keep
-    one = 1 << SUBPIXEL_BITS
-    half = one // 2
-    c0, c1, c2 = qfix[t[:, 0]], qfix[t[:, 1]], qfix[t[:, 2]]        # int32, |.| < 2^23
-    lo, hi = np.minimum(np.minimum(c0, c1), c2), np.maximum(np.maximum(c0, c1), c2)
-    jmin = np.maximum(-((half - lo[:, 0]) // one), 0)              # ceil((lo - half) / one)
-    jmax = np.minimum((hi[:, 0] - half) // one, width - 1)
-    imin = np.maximum(-((half - lo[:, 1]) // one), 0)
-    imax = np.minimum((hi[:, 1] - half) // one, height - 1)
+    half = 1 << (SUBPIXEL_BITS - 1)
+    box = []                                                        # pixel columns, then rows
+    for c, size in ((0, width), (1, height)):
+        corners = np.take(np.ascontiguousarray(qfix[:, c]), t)      # (3,M) int32, |.| <= 2^22
+        # first / last pixel centre in the box: ceil / floor((x - half) / 2^bits), as shifts
+        box.append((np.maximum(-((half - corners.min(axis=0)) >> SUBPIXEL_BITS), 0),
+                    np.minimum((corners.max(axis=0) - half) >> SUBPIXEL_BITS, size - 1)))
+    (jmin, jmax), (imin, imax) = box
     ok &= (jmin <= jmax) & (imin <= imax)
     ids = np.flatnonzero(ok)
-    x0, x1 = jmin[ids] // TILE, jmax[ids] // TILE
-    y0, y1 = imin[ids] // TILE, imax[ids] // TILE
-    nx, ny = x1 - x0 + 1, y1 - y0 + 1
-    count = nx * ny
+    x0, y0 = jmin[ids] // TILE, imin[ids] // TILE
+    nx = jmax[ids] // TILE - x0 + 1
+    count = nx * (imax[ids] // TILE - y0 + 1)
     rep = np.repeat(np.arange(ids.size), count)
-    local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    tile = (y0[rep] + local // nx[rep]) * tx + x0[rep] + local % nx[rep]
+    local = np.arange(rep.size, dtype=np.int32) - np.repeat((np.cumsum(count) - count).astype(np.int32), count)
+    row, col = np.divmod(local, nx[rep])
+    tile = (y0 * tx + x0)[rep] + row * tx + col
     # stable sort keeps increasing triangle order per tile (radix sort for 16-bit keys)
     order = np.argsort(tile.astype(np.uint16) if tx * ty < 65536 else tile, kind="stable")
-    tile_tris = ids[rep][order].astype(np.int32)
-    start = np.searchsorted(tile[order], np.arange(tx * ty + 1)).astype(np.int32)
+    tile_tris = ids[rep[order]].astype(np.int32)
+    start = np.zeros(tx * ty + 1, np.int32)
+    np.cumsum(np.bincount(tile, minlength=tx * ty), out=start[1:])
     return start, tile_tris, (tx, ty)
 
 
@@ -228,8 +230,10 @@ def facing(Y: np.ndarray, triangles: np.ndarray, L: np.ndarray) -> np.ndarray:
     Only these cast self-shadows: along a ray towards the light, the first surface of a
     consistently oriented face mesh is one that faces the light, so the shadow map skips
     the others (about half the triangles)."""
-    t = np.asarray(triangles)
-    return _cross(Y[t[:, 1]] - Y[t[:, 0]], Y[t[:, 2]] - Y[t[:, 0]]) @ L > 0
+    t = np.ascontiguousarray(np.asarray(triangles, dtype=np.intp).T)
+    P = np.take(np.ascontiguousarray(Y.T), t, axis=1)               # (3 xyz, 3 corners, M): fast 1-D gathers
+    e1, e2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]
+    return _cross(e1.T, e2.T) @ L > 0
 
 
 def shadow_frame(L: np.ndarray, Y: np.ndarray, size: int):
