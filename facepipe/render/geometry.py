@@ -44,10 +44,12 @@ def light_direction(az: float, el: float):
 
 
 class Topology:
-    """Per-mesh constants: triangles (M,3) and the vertex-face incidence (N,M) sparse matrix."""
+    """Per-mesh constants: triangles (M,3), their transpose ``corners`` (3,M) and the
+    vertex-face incidence (N,M) sparse matrix."""
 
     def __init__(self, triangles: np.ndarray, n_vertices: int):
         self.triangles = np.asarray(triangles, dtype=np.int64)
+        self.corners = np.ascontiguousarray(self.triangles.T)           # (3,M) vertex of each corner
         m = self.triangles.shape[0]
         rows = self.triangles.ravel()
         cols = np.repeat(np.arange(m), 3)
@@ -80,9 +82,9 @@ def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = Non
     Face normal m_f = (X1-X0) x (X2-X0) (length = twice the area, orientation from the
     winding); vertex normal n = sum_f m_f / |sum_f m_f|.
     """
-    t = topo.triangles
-    e1, e2 = X[t[:, 1]] - X[t[:, 0]], X[t[:, 2]] - X[t[:, 0]]
-    m = topo.incidence @ _cross(e1, e2)
+    P = np.take(np.ascontiguousarray(X.T), topo.corners, axis=1)    # (3 xyz, 3 corners, M): fast 1-D gathers
+    e1, e2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]                   # (3,M)
+    m = topo.incidence @ _cross(e1.T, e2.T)
     norm = np.linalg.norm(m, axis=1, keepdims=True)
     norm[norm == 0] = 1.0
     n = m / norm
@@ -91,7 +93,7 @@ def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = Non
     d1, d2 = topo.mode_edges(modes)                                 # (3,K,M)
     k = modes.shape[0] if k is None else k
     d1, d2 = d1[:, :k], d2[:, :k]
-    a, b = e1.T[:, None], e2.T[:, None]                               # (3,1,M)
+    a, b = e1[:, None], e2[:, None]                                   # (3,1,M)
     dmf = np.stack([d1[1] * b[2] - d1[2] * b[1] + a[1] * d2[2] - a[2] * d2[1],
                     d1[2] * b[0] - d1[0] * b[2] + a[2] * d2[0] - a[0] * d2[2],
                     d1[0] * b[1] - d1[1] * b[0] + a[0] * d2[1] - a[1] * d2[0]])   # (3,K,M)

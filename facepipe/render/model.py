@@ -32,7 +32,8 @@ class RenderModel:
     def __post_init__(self):
         self.mean = np.asarray(self.mean, dtype=np.float64)
         n = self.mean.shape[0]
-        self.shape_modes = np.asarray(self.shape_modes, dtype=np.float64).reshape(-1, n, 3)
+        # contiguous: the shape blend (tensordot) would copy a strided array on every call
+        self.shape_modes = np.ascontiguousarray(np.asarray(self.shape_modes, dtype=np.float64).reshape(-1, n, 3))
         self.triangles = np.asarray(self.triangles, dtype=np.int32)
         self.uv = np.asarray(self.uv, dtype=np.float64)
         tex = np.asarray(self.texture_mean, dtype=np.float32)
