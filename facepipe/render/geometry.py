@@ -128,8 +128,8 @@ class VertexData:
     """Per-vertex state in the camera frame for one parameter set.
 
     Y (N,3) mm, q (N,2) px, z (N,), normals (N,3) unit, camera (with the pose's focal
-    length). ``deriv`` (N,G,8) when asked: for each geometric parameter (7 pose, then K
-    shape) the derivatives [dY (3), dq (2), dn (3)].
+    length). ``deriv`` (N,G,8) float32 when asked: for each geometric parameter (7 pose,
+    then K shape) the derivatives [dY (3), dq (2), dn (3)] (computed in float64).
     """
 
     Y: np.ndarray
@@ -150,32 +150,36 @@ def vertex_data(model, topo: Topology, params: Params, camera: Camera, derivativ
     Y = X @ RF.T + params.pose[3:6]
     cam = camera.with_focal(params.pose[6])
     q, z = project(Y, cam)
-    n_model, dn_model = vertex_normals(topo, X, model.shape_modes if derivatives else None, k)
+    n_model, dn_model = vertex_normals(topo, X, model.shape_modes if derivatives and k else None, k)
     normals = n_model @ RF.T
     if not derivatives:
         return VertexData(Y, q, z, normals, cam)
-    nv = Y.shape[0]
-    D = np.zeros((nv, 7 + k, 8))
-    dY, dq, dn = D[..., 0:3], D[..., 3:5], D[..., 5:8]
+    # component-major float64 work arrays (3, N, G): contiguous (N, G) planes per component
+    nv, G = Y.shape[0], 7 + k
+    dY, dn = np.zeros((3, nv, G)), np.zeros((3, nv, G))
     dRF = dR @ F_AXES                                                 # (3,3,3)
-    dY[:, :3] = (X @ dRF.transpose(0, 2, 1)).transpose(1, 0, 2)
-    dn[:, :3] = (n_model @ dRF.transpose(0, 2, 1)).transpose(1, 0, 2)
-    dY[:, 3:6] = np.eye(3)
+    dY[:, :, :3] = (X @ dRF.transpose(0, 2, 1)).transpose(2, 1, 0)
+    dn[:, :, :3] = (n_model @ dRF.transpose(0, 2, 1)).transpose(2, 1, 0)
+    for c in range(3):
+        dY[c, :, 3 + c] = 1.0
     if k:
-        dY[:, 7:] = (modes @ RF.T).transpose(1, 0, 2)
-        dn[:, 7:] = (dn_model @ RF.T).transpose(1, 0, 2)
+        dY[:, :, 7:] = (modes @ RF.T).transpose(2, 1, 0)
+        dn[:, :, 7:] = (dn_model @ RF.T).transpose(2, 1, 0)
     if cam.is_weak:
-        dq[..., 0] = cam.fx * dY[..., 0]
-        dq[..., 1] = cam.fy * dY[..., 1]
-        dq[:, 6, 0] = Y[:, 0]
-        dq[:, 6, 1] = Y[:, 1] * cam.fy / cam.fx
+        dqx, dqy = cam.fx * dY[0], cam.fy * dY[1]
+        dqx[:, 6] = Y[:, 0]
+        dqy[:, 6] = Y[:, 1] * cam.fy / cam.fx
     else:
         iz = 1.0 / z[:, None]
-        dz = dY[..., 2] * iz
-        dq[..., 0] = cam.fx * iz * (dY[..., 0] - Y[:, None, 0] * dz)
-        dq[..., 1] = cam.fy * iz * (dY[..., 1] - Y[:, None, 1] * dz)
-        dq[:, 6, 0] = (q[:, 0] - cam.cx) / cam.fx
-        dq[:, 6, 1] = (q[:, 1] - cam.cy) / cam.fx
+        dz = dY[2] * iz
+        dqx = cam.fx * iz * (dY[0] - Y[:, None, 0] * dz)
+        dqy = cam.fy * iz * (dY[1] - Y[:, None, 1] * dz)
+        dqx[:, 6] = (q[:, 0] - cam.cx) / cam.fx
+        dqy[:, 6] = (q[:, 1] - cam.cy) / cam.fx
+    D = np.empty((nv, G, 8), np.float32)                              # the kernel's layout
+    for c in range(3):
+        D[..., c], D[..., 5 + c] = dY[c], dn[c]
+    D[..., 3], D[..., 4] = dqx, dqy
     return VertexData(Y, q, z, normals, cam, D)
 
 

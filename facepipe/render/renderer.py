@@ -300,7 +300,7 @@ class Renderer:
         rows = npix * C
         npanels = max(1, -(-rows // ROWBLOCK))
         self._upload("pix", pix)
-        self._upload("deriv", vd.deriv.astype(np.float32))
+        self._upload("deriv", vd.deriv)
         self._upload("target", target)
         jbuf = self._buf("J", 4 * npanels * ROWBLOCK * nc)
         th, tw, _ = m.texture_mean.shape
