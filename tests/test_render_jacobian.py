@@ -100,6 +100,18 @@ def test_shadowed_pixels_are_excluded_not_wrong(pinhole):
     assert np.abs(J[shadowed][..., 9]).min() > 0.0
 
 
+def test_jacobian_with_fewer_shape_coefficients(pinhole):
+    """Params with K < model.n_shape (here 0 and 3) use the first K modes: the columns they
+    share with the full parameter set at equal values are the same (K = 0 used to fail)."""
+    p = make_params(pinhole, "turned_side_light")
+    for k in (0, 3):
+        p.shape[k:] = 0.0
+        part = pinhole.jacobian(Params(p.pose, p.light, p.shape[:k].copy(), p.texture), full=True)[2]
+        full = pinhole.jacobian(p, full=True)[2]
+        cols = list(range(14 + k)) + [22, 23]                      # pose, light, shape[:k], texture
+        np.testing.assert_array_equal(part, full[..., cols])
+
+
 def test_device_reductions_match_full_jacobian(pinhole):
     p = make_params(pinhole, "turned_side_light")
     target = pinhole.render(make_params(pinhole, "frontal")).image
