@@ -5,6 +5,26 @@ vertices) and the full ICT face region (18,461 triangles, the "20k" variants). C
 pinhole, 20 deg field of view, face at 600 mm (it fills ~60 % of the image). Parameters:
 the paper's 22 (7 pose + 7 light + 8 shape), RGB. Every time is the median of repeats
 measured in this one run, ratios side by side.
+
+What bounds the speed (2-core PoCL CPU device, 256², paper mesh, a quiet machine; this VM's
+timings vary by up to 2x with load from outside it). PoCL's two pinned worker threads take
+both cores while a kernel runs, so host NumPy work and kernels do not overlap and a render
+costs their sum, ~4.1-4.9 ms:
+  kernels ~2.1 ms: camera raster 0.8 (long8/float8 per 8-pixel tile row; ~0.15 fixed, the
+    rest scales with the ~8.7k tile-list entries x 8 rows), shadow raster (depth only,
+    light-facing triangles) 0.37, shade 0.9 (float8; dropping exp2/log2 made no measurable
+    difference, the per-lane gathers of vertex data dominate), edge setup 2 x 0.03;
+  host ~1.3 ms: vertex_data 0.26, tile binning 0.29 + 0.18, light-facing test 0.08, shadow
+    frame 0.1, projections and snapping 0.1;
+  transfers and launches ~0.6 ms (about 12 small blocking uploads, 4 blocking downloads of
+    1.5 MB in all, 5 kernel launches).
+The NumPy reference render takes ~80-95 ms, so render_speedup_vs_numpy_256 is ~17-19x.
+The analytic J^T J, J^T r (~14-15 ms) is bound by the jacobian kernel (~7.8 ms: scalar per
+pixel, float3 code and runtime-length loops over channels and parameters; its loop over the
+geometric parameters is ~2.5 ms of it), the Gram reduction (~1.4 ms), the host derivative
+table (2.1 ms) and the two raster passes; J itself never leaves the device. The central-
+difference Jacobian is 44 renders, so jacobian_speedup_vs_fd falls as rendering gets faster
+(~17-19x here).
 """
 
 from __future__ import annotations

@@ -4,8 +4,14 @@ One ``Renderer`` owns an OpenCL context and queue (``facepipe.device.create_cont
 the compiled programs (built once per context, source and options, cached at module level;
 pyopencl's on-disk binary cache makes later processes start fast) and the
 model's constant buffers (triangles, UVs, textures). Per call the host computes the
-per-vertex state in NumPy (``geometry.vertex_data``, well under 1 ms for 1.6k vertices)
-and everything per pixel runs in the kernels of ``kernels/*.cl``.
+per-vertex state in NumPy (``geometry.vertex_data``: 0.26 ms for 1.6k vertices, 2.1 ms with
+the derivative table) and the tile lists of both raster passes (``geometry.bin_triangles``,
+~0.3 ms each); the triangle edge functions and everything per pixel run in the kernels of
+``kernels/*.cl``. On PoCL's CPU device the host and the kernels do not overlap: a kernel's
+two pinned worker threads take both cores (the main thread is descheduled meanwhile, so
+in a profile an enqueue seems to cost the kernel's time), which is why transfers stay
+blocking (non-blocking ones with one sync per call measured no gain) and why host NumPy
+time adds directly to a render (see facepipe/bench/render.py for the budget).
 """
 
 from __future__ import annotations
@@ -23,8 +29,11 @@ from facepipe.render.model import RenderModel
 
 ROWBLOCK = 128               # rows per panel of the device Jacobian (see kernels/jacobian.cl)
 # programs: (kernel files in dependency order, build options). The per-pixel kernels keep IEEE
-# semantics (the rasterizer relies on INFINITY); the Jacobian and the reduction allow
-# reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize them (gram: ~15x faster).
+# semantics (the rasterizer relies on INFINITY) and are vectorized by hand (raster: a work-item
+# per 8-pixel tile row as long8/float8; shade: 8 pixels per work-item), because PoCL's loop
+# vectorizer gives up on float3 values and on loops of runtime length; the Jacobian and the
+# reduction allow reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize them
+# (gram: ~15x faster).
 PROGRAMS = {
     "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"), ["-cl-mad-enable", f"-DTILE={geo.TILE}"]),
     "shade": (("common.cl", "shade.cl"), ["-cl-mad-enable"]),          # + -DCHANNELS=C (see Renderer)
