@@ -58,17 +58,46 @@ inline void tex_bilinear(__global const float *tex, int tw, int th, int C, float
     }
 }
 
-/* Self-shadow test of camera-frame point P against the orthographic light-view depth map.
- * sm = [M (9, rows), offset (3), scale, cx, cy, texel_mm]; returns 1 when lit. */
-inline int shadow_lit(__global const float *smap, int ssize, __constant float *sm, float3 P, float ndotl)
+/* 8-pixel (float8 lane) helpers of the vectorized kernels (shade.cl, jacobian.cl):
+ * per-lane gathers a[i.s0], ..., a[i.s7] of a float / int buffer. */
+#define G8(a, i) ((float8)(a[(i).s0], a[(i).s1], a[(i).s2], a[(i).s3], a[(i).s4], a[(i).s5], a[(i).s6], a[(i).s7]))
+#define GI8(a, i) ((int8)(a[(i).s0], a[(i).s1], a[(i).s2], a[(i).s3], a[(i).s4], a[(i).s5], a[(i).s6], a[(i).s7]))
+
+/* Bilinear lookup set-up of tex_bilinear for 8 coordinates (su, sv): element offsets i00
+ * (texel x0, y0) and i01 (row y0 + 1) of a (th, tw, C) texture, fractions fx, fy, and
+ * inx, iny = 1 where the lookup is not clamped in x / y (else 0; the gradient is 0 there). */
+typedef struct { int8 i00, i01; float8 fx, fy, inx, iny; } Bilinear8;
+
+inline Bilinear8 bilinear8(float8 su, float8 sv, int tw, int th, int C)
 {
-    float3 pl = (float3)(sm[0] * P.x + sm[1] * P.y + sm[2] * P.z + sm[9],
-                         sm[3] * P.x + sm[4] * P.y + sm[5] * P.z + sm[10],
-                         sm[6] * P.x + sm[7] * P.y + sm[8] * P.z + sm[11]);
-    int jj = (int)floor(sm[12] * pl.x + sm[13]), ii = (int)floor(sm[12] * pl.y + sm[14]);
-    if (jj < 0 || ii < 0 || jj >= ssize || ii >= ssize) return 1;
-    float c = clamp(ndotl, 0.1f, 1.0f);
-    float slope = min(sqrt(1.0f - c * c) / c, 8.0f);
-    float bias = sm[15] * (1.5f + 2.0f * slope);
-    return pl.z <= smap[ii * ssize + jj] + bias;
+    Bilinear8 b;
+    float8 x = su * tw - 0.5f, y = (1.0f - sv) * th - 0.5f;
+    b.inx = select((float8)0.0f, (float8)1.0f, x >= 0.0f & x <= tw - 1.0f);
+    b.iny = select((float8)0.0f, (float8)1.0f, y >= 0.0f & y <= th - 1.0f);
+    x = clamp(x, 0.0f, tw - 1.0f);
+    y = clamp(y, 0.0f, th - 1.0f);
+    int8 x0 = min(convert_int8(floor(x)), tw - 2), y0 = min(convert_int8(floor(y)), th - 2);
+    b.fx = x - convert_float8(x0);
+    b.fy = y - convert_float8(y0);
+    b.i00 = (y0 * tw + x0) * C;
+    b.i01 = b.i00 + tw * C;
+    return b;
+}
+
+/* Self-shadow test of 8 camera-frame points P against the orthographic light-view depth
+ * map. sm = [M (9, rows), offset (3), scale, cx, cy, texel_mm]; ndotl = N.L; returns a lane
+ * mask (-1 where lit, 0 where shadowed); points outside the map are lit. */
+inline int8 shadow_lit8(__global const float *smap, int ssize, __constant float *sm,
+                        float8 Px, float8 Py, float8 Pz, float8 ndotl)
+{
+    float8 plx = sm[0] * Px + sm[1] * Py + sm[2] * Pz + sm[9];
+    float8 ply = sm[3] * Px + sm[4] * Py + sm[5] * Pz + sm[10];
+    float8 plz = sm[6] * Px + sm[7] * Py + sm[8] * Pz + sm[11];
+    int8 jj = convert_int8(floor(sm[12] * plx + sm[13])), ii = convert_int8(floor(sm[12] * ply + sm[14]));
+    int8 off = jj < 0 | ii < 0 | jj >= ssize | ii >= ssize;
+    float8 c = clamp(ndotl, 0.1f, 1.0f);
+    float8 slope = min(sqrt(1.0f - c * c) / c, 8.0f);
+    float8 bias = sm[15] * (1.5f + 2.0f * slope);
+    float8 sd = G8(smap, select(ii * ssize + jj, (int8)0, off));
+    return off | (plz <= sd + bias);
 }

@@ -1,12 +1,16 @@
-/* Analytic Jacobian of the rendered image, one work-item per listed (face) pixel.
+/* Analytic Jacobian of the rendered image, one work-item per 8 listed (face) pixels, as
+ * float8 lanes (built per channel count, -DCHANNELS; the per-pixel float3 version ran scalar
+ * in PoCL and took ~2x as long, see facepipe/bench/render.py).
  *
  * Column layout (ncol = 14 + K + L, then the residual as column ncol):
  *   0..6 pose, 7..13 light, 14..14+K-1 shape, 14+K.. texture.
- * Output J uses a panel layout: row r = slot * C + c (pixel slot in pix[], channel c) of
- * column col is at JIDX(r, col) = ((r / ROWBLOCK) * nc + col) * ROWBLOCK + r % ROWBLOCK,
- * nc = ncol + 1: column-major inside panels of ROWBLOCK rows, so a work-group's stores stay
- * within a few pages (plain column-major stores, 480 kB apart, made this kernel 2x slower on
- * PoCL) and the reduction still reads contiguous column segments. The host never reads J
+ * Rows: the pixel block b = slot / 8 (slot: index in pix[]) has rows JROW(b, c) + lane for
+ * channel c and lane = slot % 8, so one block's channel is 8 consecutive rows (one vstore8);
+ * rows of lanes past npix are 0. Output J uses a panel layout: row r of column col is at
+ * JIDX(r, col) = ((r / ROWBLOCK) * nc + col) * ROWBLOCK + r % ROWBLOCK, nc = ncol + 1:
+ * column-major inside panels of ROWBLOCK rows (a multiple of 8), so a work-group's stores
+ * stay within a few pages (plain column-major stores, 480 kB apart, made the kernel 2x slower
+ * on PoCL) and the reduction still reads contiguous column segments. The host never reads J
  * unless the full Jacobian is asked for.
  *
  * The triangle and self-shadow flag of a pixel are held fixed (the render's visibility
@@ -19,6 +23,9 @@
  * deriv (N, G, 8), G = 7 + K: per vertex and geometric parameter [dY(3), dq(2), dn(3)].
  */
 #define JIDX(r, col) ((((r) / ROWBLOCK) * nc + (col)) * ROWBLOCK + (r) % ROWBLOCK)
+#define JROW(b, c) (((b) * CHANNELS + (c)) * 8)
+/* store the 8 lanes of column col, channel c (0 in lanes past npix) */
+#define STORE(col, c, v) vstore8(select((float8)0.0f, (v), valid), 0, J + JIDX(JROW(blk, c), (col)))
 
 __kernel void jacobian(__global const int *pix, int npix, int width,
                        __global const int *tri_id, __global const float *smap, int ssize,
@@ -27,64 +34,76 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
                        __global const float *nrm, __global const float *uv,
                        __global const float *deriv, int G,
                        __global const float *tex, __global const float *tex_modes, int L_modes,
-                       int tw, int th, int C, __constant float *lp, __constant float *dlp, int weak,
+                       int tw, int th, __constant float *lp, __constant float *dlp, int weak,
                        __global const float *target, __global float *J, int nc)
 {
-    int slot = get_global_id(0);
-    if (slot >= npix) return;
-    int o = pix[slot];
-    float2 p = (float2)(o % width + 0.5f, o / width + 0.5f);
-    int t = tri_id[o];
-    int vi[3] = {tris[3 * t], tris[3 * t + 1], tris[3 * t + 2]};
-    float2 qq[3], bb[3], uvk[3];
-    float3 Yk[3], nk[3];
-    float zk[3];
+    int blk = get_global_id(0), s0 = 8 * blk;
+    if (s0 >= npix) return;
+    int8 slot = s0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
+    int8 valid = slot < npix;
+    int8 o = GI8(pix, min(slot, npix - 1));
+    float8 px = convert_float8(o % width) + 0.5f, py = convert_float8(o / width) + 0.5f;
+    int8 t = GI8(tri_id, o);
+    int8 vk[3] = {GI8(tris, 3 * t), GI8(tris, 3 * t + 1), GI8(tris, 3 * t + 2)};
+    float8 bx[3], by[3], Yx[3], Yy[3], Yz[3], nx[3], ny[3], nz[3], su[3], sv[3];
     for (int k = 0; k < 3; ++k) {
-        qq[k] = load2(q, vi[k]);
-        bb[k] = qq[k] - p;
-        Yk[k] = load3(Y, vi[k]);
-        nk[k] = load3(nrm, vi[k]);
-        uvk[k] = load2(uv, vi[k]);
-        zk[k] = Yk[k].z;
+        bx[k] = G8(q, 2 * vk[k]) - px;
+        by[k] = G8(q, 2 * vk[k] + 1) - py;
+        Yx[k] = G8(Y, 3 * vk[k]); Yy[k] = G8(Y, 3 * vk[k] + 1); Yz[k] = G8(Y, 3 * vk[k] + 2);
+        nx[k] = G8(nrm, 3 * vk[k]); ny[k] = G8(nrm, 3 * vk[k] + 1); nz[k] = G8(nrm, 3 * vk[k] + 2);
+        su[k] = G8(uv, 2 * vk[k]); sv[k] = G8(uv, 2 * vk[k] + 1);
     }
-    float3 lam = screen_bary(p, qq[0], qq[1], qq[2]);
-    float E[3] = {cross2(bb[1], bb[2]), cross2(bb[2], bb[0]), cross2(bb[0], bb[1])};
-    float A = E[0] + E[1] + E[2];
-    float lm[3] = {lam.x, lam.y, lam.z};
-    float depth;
-    float3 beta3 = persp_bary(lam, (float3)(zk[0], zk[1], zk[2]), weak, &depth);
-    float be[3] = {beta3.x, beta3.y, beta3.z};
-    float3 P = be[0] * Yk[0] + be[1] * Yk[1] + be[2] * Yk[2];
-    float3 n = be[0] * nk[0] + be[1] * nk[1] + be[2] * nk[2];
-    float inv_n = 1.0f / len3(n);
-    float3 N = n * inv_n;
-    float2 s = be[0] * uvk[0] + be[1] * uvk[1] + be[2] * uvk[2];
-    float inv_p = 1.0f / len3(P);
-    float3 V = weak ? (float3)(0.0f, 0.0f, -1.0f) : -P * inv_p;
-    float3 L = (float3)(lp[0], lp[1], lp[2]);
-    int lit = use_shadow ? shadow_lit(smap, ssize, sm, P, dot3(N, L)) : 1;
-    float inv_A = 1.0f / A, inv_z[3] = {1.0f / zk[0], 1.0f / zk[1], 1.0f / zk[2]};
-    float w[3], W = 0.0f;
-    for (int k = 0; k < 3; ++k) { w[k] = lm[k] * inv_z[k]; W += w[k]; }
-    float inv_W = 1.0f / W;
-    float kd = lp[4], ks = lp[5], alpha = lp[6];
+    /* screen_bary, persp_bary of common.cl: E_0 = cross2(b1,b2), E_1 = cross2(b2,b0), E_2 = cross2(b0,b1) */
+    float8 E[3];
+    for (int k = 0; k < 3; ++k) {
+        int k1 = (k + 1) % 3, k2 = (k + 2) % 3;
+        E[k] = bx[k1] * by[k2] - by[k1] * bx[k2];
+    }
+    float8 inv_A = 1.0f / (E[0] + E[1] + E[2]);
+    float8 lm[3], inv_z[3], w[3], be[3];
+    for (int k = 0; k < 3; ++k) { lm[k] = E[k] * inv_A; inv_z[k] = 1.0f / Yz[k]; w[k] = lm[k] * inv_z[k]; }
+    float8 inv_W = 1.0f / (w[0] + w[1] + w[2]);
+    for (int k = 0; k < 3; ++k) be[k] = weak ? lm[k] : w[k] * inv_W;
+    float8 Px = 0.0f, Py = 0.0f, Pz = 0.0f, nnx = 0.0f, nny = 0.0f, nnz = 0.0f, s_u = 0.0f, s_v = 0.0f;
+    for (int k = 0; k < 3; ++k) {
+        Px += be[k] * Yx[k]; Py += be[k] * Yy[k]; Pz += be[k] * Yz[k];
+        nnx += be[k] * nx[k]; nny += be[k] * ny[k]; nnz += be[k] * nz[k];
+        s_u += be[k] * su[k]; s_v += be[k] * sv[k];
+    }
+    float8 inv_n = 1.0f / sqrt(nnx * nnx + nny * nny + nnz * nnz);
+    float8 Nx = nnx * inv_n, Ny = nny * inv_n, Nz = nnz * inv_n;
+    float8 inv_p = 1.0f / sqrt(Px * Px + Py * Py + Pz * Pz);
+    float8 Vx = weak ? (float8)0.0f : -Px * inv_p, Vy = weak ? (float8)0.0f : -Py * inv_p;
+    float8 Vz = weak ? (float8)-1.0f : -Pz * inv_p;
+    float Lx = lp[0], Ly = lp[1], Lz = lp[2], kd = lp[4], ks = lp[5], alpha = lp[6];
+    float8 nl = Nx * Lx + Ny * Ly + Nz * Lz;
+    int8 lit = use_shadow ? shadow_lit8(smap, ssize, sm, Px, Py, Pz, nl) : (int8)(-1);
 
-    float nl = dot3(N, L);
-    float3 Rv = 2.0f * nl * N - L;
-    float rv = dot3(Rv, V);
-    int front = nl > 0.0f, shiny = front && rv > 0.0f;
-    float diff = front ? nl : 0.0f;
-    float lnrv = shiny ? log(rv) : 0.0f;
-    float spec = shiny ? exp(alpha * lnrv) : 0.0f;            /* pow() is ~2x slower on PoCL */
-    float dspec_drv = shiny ? alpha * spec / rv : 0.0f;
-    float direct = lit ? kd * diff + ks * spec : 0.0f;
-    float T[MAXC], Tu[MAXC], Tv[MAXC], l[MAXC], col[MAXC];
-    tex_bilinear(tex, tw, th, C, s, T, Tu, Tv);
-    for (int c = 0; c < C; ++c) { col[c] = lp[7 + c]; l[c] = lp[3] + col[c] * direct; }
+    float8 Rx = 2.0f * nl * Nx - Lx, Ry = 2.0f * nl * Ny - Ly, Rz = 2.0f * nl * Nz - Lz;
+    float8 rv = Rx * Vx + Ry * Vy + Rz * Vz;
+    int8 front = nl > 0.0f, shiny = front & (rv > 0.0f);
+    float8 diff = select((float8)0.0f, nl, front);
+    float8 lnrv = select((float8)0.0f, log(rv), shiny);
+    float8 spec = select((float8)0.0f, exp(alpha * lnrv), shiny);          /* pow() is ~2x slower on PoCL */
+    float8 dspec_drv = select((float8)0.0f, alpha * spec / rv, shiny);
+    float8 direct = select((float8)0.0f, kd * diff + ks * spec, lit);
+    Bilinear8 tb = bilinear8(s_u, s_v, tw, th, CHANNELS);
+    float8 T[CHANNELS], Tu[CHANNELS], Tv[CHANNELS], l[CHANNELS];
+    float col[CHANNELS];
+    for (int c = 0; c < CHANNELS; ++c) {              /* tex_bilinear of common.cl */
+        float8 t00 = G8(tex, tb.i00 + c), t10 = G8(tex, tb.i00 + CHANNELS + c);
+        float8 t01 = G8(tex, tb.i01 + c), t11 = G8(tex, tb.i01 + CHANNELS + c);
+        float8 a = t00 + tb.fx * (t10 - t00), b = t01 + tb.fx * (t11 - t01);
+        T[c] = a + tb.fy * (b - a);
+        Tu[c] = tb.inx * ((1.0f - tb.fy) * (t10 - t00) + tb.fy * (t11 - t01)) * tw;
+        Tv[c] = -tb.iny * ((1.0f - tb.fx) * (t01 - t00) + tb.fx * (t11 - t10)) * th;
+        col[c] = lp[7 + c];
+        l[c] = lp[3] + col[c] * direct;
+    }
 
     int K = G - 7, ncol = 14 + K + L_modes;
-    for (int c = 0; c < C; ++c)
-        J[JIDX(slot * C + c, ncol)] = l[c] * T[c] - target[o * C + c];
+    for (int c = 0; c < CHANNELS; ++c)
+        STORE(ncol, c, l[c] * T[c] - G8(target, o * CHANNELS + c));
 
     /* Geometric parameters (pose: columns 0..6, shape: columns 14..). Every geometric
      * derivative of I_c is linear in the triangle's vertex derivatives (dY_k, dq_k, dn_k), so
@@ -96,77 +115,90 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
      *     h_ck = col_c T_c (n_k . a' + Y_k . b') + l_c (dT_c/ds . uv_k);
      * and sum_k dbeta_k h_ck is pulled back (reverse mode) through the perspective correction
      * and the edge functions to weights on dq_k (2) and dz_k. */
-    float3 a = lit ? kd * (front ? 1.0f : 0.0f) * L
-                     + ks * dspec_drv * (2.0f * dot3(N, V) * L + 2.0f * nl * V) : (float3)(0.0f);
-    float3 bvec = lit ? ks * dspec_drv * Rv : (float3)(0.0f);
-    float3 a1 = (a - N * dot3(N, a)) * inv_n;
-    float3 b1 = weak ? (float3)(0.0f) : (V * dot3(V, bvec) - bvec) * inv_p;
-    float3 an[3], bY[3];
-    float2 wq[MAXC][3];
-    float wz[MAXC][3], ct[MAXC];
-    for (int k = 0; k < 3; ++k) { an[k] = be[k] * a1; bY[k] = be[k] * b1; }
-    float2 pp[3];
-    for (int k = 0; k < 3; ++k) pp[k] = (float2)(bb[k].y, -bb[k].x);    /* cross2(d, b_k) = d . pp[k] */
-    for (int c = 0; c < C; ++c) {
-        ct[c] = col[c] * T[c];
-        float h[3], g[3], gl[3], ge[3], hb = 0.0f, gll = 0.0f;
+    float8 sl = select((float8)0.0f, (float8)1.0f, lit), fr = select((float8)0.0f, (float8)1.0f, front);
+    float8 NV = Nx * Vx + Ny * Vy + Nz * Vz, sp = ks * dspec_drv;
+    float8 ax = sl * (kd * fr * Lx + sp * (2.0f * NV * Lx + 2.0f * nl * Vx));
+    float8 ay = sl * (kd * fr * Ly + sp * (2.0f * NV * Ly + 2.0f * nl * Vy));
+    float8 az = sl * (kd * fr * Lz + sp * (2.0f * NV * Lz + 2.0f * nl * Vz));
+    float8 bvx = sl * sp * Rx, bvy = sl * sp * Ry, bvz = sl * sp * Rz;
+    float8 Na = Nx * ax + Ny * ay + Nz * az;
+    float8 a1x = (ax - Nx * Na) * inv_n, a1y = (ay - Ny * Na) * inv_n, a1z = (az - Nz * Na) * inv_n;
+    float8 Vb = Vx * bvx + Vy * bvy + Vz * bvz;
+    float8 b1x = weak ? (float8)0.0f : (Vx * Vb - bvx) * inv_p;
+    float8 b1y = weak ? (float8)0.0f : (Vy * Vb - bvy) * inv_p;
+    float8 b1z = weak ? (float8)0.0f : (Vz * Vb - bvz) * inv_p;
+    float8 na[3];
+    for (int k = 0; k < 3; ++k)
+        na[k] = nx[k] * a1x + ny[k] * a1y + nz[k] * a1z + Yx[k] * b1x + Yy[k] * b1y + Yz[k] * b1z;
+    float8 vm = select((float8)0.0f, (float8)1.0f, valid);
+    /* per lane, channel and corner the 8 weights matching deriv's [dY(3), dq(2), dn(3)]:
+     * dI_c/dp_g = sum_k Wt[lane][c][k] . deriv[v_k, g, :] */
+    float8 Wt[8][CHANNELS][3];
+    for (int c = 0; c < CHANNELS; ++c) {
+        float8 ct = col[c] * T[c] * vm, lc = l[c] * vm;
+        float8 h[3], g[3], gl[3], hb = 0.0f, gll = 0.0f;
         for (int k = 0; k < 3; ++k) {
-            h[k] = ct[c] * (dot3(nk[k], a1) + dot3(Yk[k], b1)) + l[c] * (Tu[c] * uvk[k].x + Tv[c] * uvk[k].y);
+            h[k] = ct * na[k] + lc * (Tu[c] * su[k] + Tv[c] * sv[k]);
             hb += h[k] * be[k];
         }
+        float8 wz[3], ge[3];
         for (int k = 0; k < 3; ++k) {
             g[k] = weak ? h[k] : (h[k] - hb) * inv_W;           /* d/d w_k (pinhole) or d/d lambda_k */
             gl[k] = weak ? g[k] : g[k] * inv_z[k];              /* d/d lambda_k */
-            wz[c][k] = weak ? 0.0f : -g[k] * w[k] * inv_z[k];   /* d/d z_k */
+            wz[k] = weak ? (float8)0.0f : -g[k] * w[k] * inv_z[k];   /* d/d z_k */
             gll += gl[k] * lm[k];
         }
         for (int k = 0; k < 3; ++k) ge[k] = (gl[k] - gll) * inv_A;    /* d/d E_k */
-        /* E_0 = cross2(b1,b2), E_1 = cross2(b2,b0), E_2 = cross2(b0,b1) */
-        wq[c][0] = ge[2] * pp[1] - ge[1] * pp[2];
-        wq[c][1] = ge[0] * pp[2] - ge[2] * pp[0];
-        wq[c][2] = ge[1] * pp[0] - ge[0] * pp[1];
+        for (int k = 0; k < 3; ++k) {
+            /* dE_k = cross2(db_k1, b_k2) + cross2(b_k1, db_k2), cross2(d, b) = d.x b.y - d.y b.x */
+            int k1 = (k + 1) % 3, k2 = (k + 2) % 3;
+            float8 wqx = ge[k2] * by[k1] - ge[k1] * by[k2];
+            float8 wqy = ge[k1] * bx[k2] - ge[k2] * bx[k1];
+            float8 cb = ct * be[k];
+            float8 cols[8] = {cb * b1x, cb * b1y, cb * b1z + wz[k], wqx, wqy, cb * a1x, cb * a1y, cb * a1z};
+            for (int e = 0; e < 8; ++e)
+                for (int ln = 0; ln < 8; ++ln) Wt[ln][c][k][e] = cols[e][ln];
+        }
     }
-    /* all of it as one 8-vector of weights per channel and corner, matching deriv's
-     * [dY(3), dq(2), dn(3)] entries: dI_c/dp_g = sum_k Wt[c][k] . deriv[v_k, g, :] */
-    float8 Wt[MAXC][3];
-    for (int c = 0; c < C; ++c)
-        for (int k = 0; k < 3; ++k)
-            Wt[c][k] = (float8)(ct[c] * bY[k].x, ct[c] * bY[k].y, ct[c] * bY[k].z + wz[c][k],
-                               wq[c][k].x, wq[c][k].y, ct[c] * an[k].x, ct[c] * an[k].y, ct[c] * an[k].z);
-    for (int g = 0; g < G; ++g) {
-        float8 d0 = vload8(0, deriv + ((long)vi[0] * G + g) * 8);
-        float8 d1 = vload8(0, deriv + ((long)vi[1] * G + g) * 8);
-        float8 d2 = vload8(0, deriv + ((long)vi[2] * G + g) * 8);
-        int colm = g < 7 ? g : 14 + (g - 7);
-        for (int c = 0; c < C; ++c) {
-            float8 acc = Wt[c][0] * d0 + Wt[c][1] * d1 + Wt[c][2] * d2;
-            float4 h4 = acc.lo + acc.hi;
-            float2 h2 = h4.lo + h4.hi;
-            J[JIDX(slot * C + c, colm)] = h2.x + h2.y;
+    for (int ln = 0; ln < 8; ++ln) {
+        __global const float *d0 = deriv + (long)vk[0][ln] * G * 8, *d1 = deriv + (long)vk[1][ln] * G * 8;
+        __global const float *d2 = deriv + (long)vk[2][ln] * G * 8;
+        for (int g = 0; g < G; ++g) {
+            float8 e0 = vload8(g, d0), e1 = vload8(g, d1), e2 = vload8(g, d2);
+            int colm = g < 7 ? g : 14 + (g - 7);
+            for (int c = 0; c < CHANNELS; ++c) {
+                float8 acc = Wt[ln][c][0] * e0 + Wt[ln][c][1] * e1 + Wt[ln][c][2] * e2;
+                float4 h4 = acc.lo + acc.hi;
+                float2 h2 = h4.lo + h4.hi;
+                J[JIDX(JROW(blk, c), colm) + ln] = h2.x + h2.y;
+            }
         }
     }
 
     /* light parameters (columns 7..13); dlp = [dL/daz (3), dL/del (3), dcol/dbalance (3)] */
     for (int a = 0; a < 2; ++a) {
-        float3 dL = (float3)(dlp[3 * a], dlp[3 * a + 1], dlp[3 * a + 2]);
-        float dnl = dot3(N, dL);
-        float drv = dot3(2.0f * dnl * N - dL, V);
-        float ddirect = lit ? kd * (front ? dnl : 0.0f) + ks * dspec_drv * drv : 0.0f;
-        for (int c = 0; c < C; ++c) J[JIDX(slot * C + c, 7 + a)] = col[c] * ddirect * T[c];
+        float dLx = dlp[3 * a], dLy = dlp[3 * a + 1], dLz = dlp[3 * a + 2];
+        float8 dnl = Nx * dLx + Ny * dLy + Nz * dLz;
+        float8 drv = (2.0f * dnl * Nx - dLx) * Vx + (2.0f * dnl * Ny - dLy) * Vy + (2.0f * dnl * Nz - dLz) * Vz;
+        float8 ddirect = sl * (kd * fr * dnl + sp * drv);
+        for (int c = 0; c < CHANNELS; ++c) STORE(7 + a, c, col[c] * ddirect * T[c]);
     }
-    for (int c = 0; c < C; ++c) {
-        int r = slot * C + c;
-        J[JIDX(r, 9)] = T[c];
-        J[JIDX(r, 10)] = lit ? col[c] * diff * T[c] : 0.0f;
-        J[JIDX(r, 11)] = lit ? col[c] * spec * T[c] : 0.0f;
-        J[JIDX(r, 12)] = lit ? col[c] * ks * spec * lnrv * T[c] : 0.0f;
-        J[JIDX(r, 13)] = dlp[6 + c] * direct * T[c];
+    for (int c = 0; c < CHANNELS; ++c) {
+        STORE(9, c, T[c]);
+        STORE(10, c, sl * col[c] * diff * T[c]);
+        STORE(11, c, sl * col[c] * spec * T[c]);
+        STORE(12, c, sl * col[c] * ks * spec * lnrv * T[c]);
+        STORE(13, c, dlp[6 + c] * direct * T[c]);
     }
 
     /* texture coefficients (columns 14+K..): linear */
     for (int m = 0; m < L_modes; ++m) {
-        float Tm[MAXC], mu[MAXC], mv[MAXC];
-        tex_bilinear(tex_modes + (long)m * tw * th * C, tw, th, C, s, Tm, mu, mv);
-        for (int c = 0; c < C; ++c) J[JIDX(slot * C + c, 14 + K + m)] = l[c] * Tm[c];
+        __global const float *tm = tex_modes + (long)m * tw * th * CHANNELS;
+        for (int c = 0; c < CHANNELS; ++c) {
+            float8 t00 = G8(tm, tb.i00 + c), t10 = G8(tm, tb.i00 + CHANNELS + c);
+            float8 t01 = G8(tm, tb.i01 + c), t11 = G8(tm, tb.i01 + CHANNELS + c);
+            float8 a = t00 + tb.fx * (t10 - t00), b = t01 + tb.fx * (t11 - t01);
+            STORE(14 + K + m, c, l[c] * (a + tb.fy * (b - a)));
+        }
     }
 }

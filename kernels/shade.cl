@@ -36,9 +36,7 @@ __kernel void texture_lookup(__global const float *s, __global const float *tex,
  * shades 8 consecutive pixels as float8 vectors (per-lane gathers of the vertex data, then
  * SIMD arithmetic incl. sqrt, division, exp2/log2): the per-pixel float3 version ran scalar
  * in PoCL and took 2.0 ms at 256² (this one: see facepipe/bench/render.py). Same operations
- * as the per-pixel helpers of common.cl (tex_bilinear's value, shadow_lit). */
-#define G8(a, i) ((float8)(a[(i).s0], a[(i).s1], a[(i).s2], a[(i).s3], a[(i).s4], a[(i).s5], a[(i).s6], a[(i).s7]))
-#define GI8(a, i) ((int8)(a[(i).s0], a[(i).s1], a[(i).s2], a[(i).s3], a[(i).s4], a[(i).s5], a[(i).s6], a[(i).s7]))
+ * as the per-pixel helper tex_bilinear of common.cl (value only); shadow test shadow_lit8. */
 #define LERP8(a, c) (b0 * G8(a, 3 * v0 + c) + b1 * G8(a, 3 * v1 + c) + b2 * G8(a, 3 * v2 + c))
 
 __kernel void shade(int npx, __global const int *tri_id, __global const float *bary, __global const int *tris,
@@ -72,35 +70,18 @@ __kernel void shade(int npx, __global const int *tri_id, __global const float *b
         float Lx = lp[0], Ly = lp[1], Lz = lp[2];
         float8 nl = Nx * Lx + Ny * Ly + Nz * Lz;
         lit = 1;
-        if (use_shadow) {                                   /* shadow_lit of common.cl */
-            float8 plx = sm[0] * Px + sm[1] * Py + sm[2] * Pz + sm[9];
-            float8 ply = sm[3] * Px + sm[4] * Py + sm[5] * Pz + sm[10];
-            float8 plz = sm[6] * Px + sm[7] * Py + sm[8] * Pz + sm[11];
-            int8 jj = convert_int8(floor(sm[12] * plx + sm[13])), ii = convert_int8(floor(sm[12] * ply + sm[14]));
-            int8 off = jj < 0 | ii < 0 | jj >= ssize | ii >= ssize;
-            float8 c = clamp(nl, 0.1f, 1.0f);
-            float8 slope = min(sqrt(1.0f - c * c) / c, 8.0f);
-            float8 bias = sm[15] * (1.5f + 2.0f * slope);
-            float8 sd = G8(smap, select(ii * ssize + jj, (int8)0, off));
-            lit = select((int8)0, (int8)1, off | (plz <= sd + bias));
-        }
-        /* tex_bilinear of common.cl (value only) */
-        float8 x = su * tw - 0.5f, y = (1.0f - sv) * th - 0.5f;
-        x = clamp(x, 0.0f, tw - 1.0f);
-        y = clamp(y, 0.0f, th - 1.0f);
-        int8 x0 = min(convert_int8(floor(x)), tw - 2), y0 = min(convert_int8(floor(y)), th - 2);
-        float8 fx = x - convert_float8(x0), fy = y - convert_float8(y0);
-        int8 i00 = (y0 * tw + x0) * CHANNELS, i01 = i00 + tw * CHANNELS;
+        if (use_shadow) lit = select((int8)0, (int8)1, shadow_lit8(smap, ssize, sm, Px, Py, Pz, nl));
+        Bilinear8 tb = bilinear8(su, sv, tw, th, CHANNELS);
         /* Phong: diffuse max(N.L, 0), specular (R.V)^shininess with R = 2 (N.L) N - L */
         float8 diff = max(nl, 0.0f);
         float8 rv = (2.0f * nl * Nx - Lx) * Vx + (2.0f * nl * Ny - Ly) * Vy + (2.0f * nl * Nz - Lz) * Vz;
         float8 spec = select((float8)0.0f, exp2(lp[6] * log2(rv)), nl > 0.0f & rv > 0.0f);  /* pow() ~2x slower */
         float8 direct = select((float8)0.0f, lp[4] * diff + lp[5] * spec, lit != 0);
         for (int ch = 0; ch < CHANNELS; ++ch) {
-            float8 t00 = G8(tex, i00 + ch), t10 = G8(tex, i00 + CHANNELS + ch);
-            float8 t01 = G8(tex, i01 + ch), t11 = G8(tex, i01 + CHANNELS + ch);
-            float8 a = t00 + fx * (t10 - t00), b = t01 + fx * (t11 - t01);
-            out[ch] = select((float8)0.0f, (lp[3] + lp[7 + ch] * direct) * (a + fy * (b - a)), t >= 0);
+            float8 t00 = G8(tex, tb.i00 + ch), t10 = G8(tex, tb.i00 + CHANNELS + ch);
+            float8 t01 = G8(tex, tb.i01 + ch), t11 = G8(tex, tb.i01 + CHANNELS + ch);
+            float8 a = t00 + tb.fx * (t10 - t00), b = t01 + tb.fx * (t11 - t01);
+            out[ch] = select((float8)0.0f, (lp[3] + lp[7 + ch] * direct) * (a + tb.fy * (b - a)), t >= 0);
         }
         lit = select((int8)-1, lit, t >= 0);
     } else {

@@ -37,7 +37,7 @@ ROWBLOCK = 128               # rows per panel of the device Jacobian (see kernel
 PROGRAMS = {
     "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"), ["-cl-mad-enable", f"-DTILE={geo.TILE}"]),
     "shade": (("common.cl", "shade.cl"), ["-cl-mad-enable"]),          # + -DCHANNELS=C (see Renderer)
-    "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),
+    "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),  # + -DCHANNELS
     "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),
 }
 LOCAL = 128                  # work-group size of the 1-D per-pixel kernels (PoCL: 1 is ~2x slower)
@@ -131,10 +131,11 @@ class Renderer:
         self.ctx, self.device, self.device_info = create_context(device)
         self.queue = cl.CommandQueue(self.ctx)
         kernels = {"render": ("edge_setup", "rasterize", "interpolate", "texture_lookup", "blur5", "pyr_down", "bands"),
-                   "jacobian": ("jacobian",), "reduce": ("gram",)}
+                   "reduce": ("gram",)}
         self._k = {k: getattr(build_program(self.ctx, prog), k) for prog, ks in kernels.items() for k in ks}
         if model is not None:
-            self._k["shade"] = build_program(self.ctx, "shade", (f"-DCHANNELS={model.channels}",)).shade
+            for prog in ("shade", "jacobian"):
+                self._k[prog] = getattr(build_program(self.ctx, prog, (f"-DCHANNELS={model.channels}",)), prog)
         self._pool: dict = {}
         self.model, self.camera, self.shadow_size = model, camera, shadow_size
         self._texture_key = None
@@ -306,25 +307,26 @@ class Renderer:
         npix, K, Lm = pix.size, params.shape.size, params.texture.size
         ncol = 14 + K + Lm
         nc = ncol + 1                                   # + residual column
-        rows = npix * C
-        npanels = max(1, -(-rows // ROWBLOCK))
+        nblk = -(-npix // 8)                            # 8-pixel blocks (kernels/jacobian.cl)
+        nrows = nblk * 8 * C                            # device rows, those past npix pixels 0
+        npanels = max(1, -(-nrows // ROWBLOCK))
         self._upload("pix", pix)
         self._upload("deriv", vd.deriv)
         self._upload("target", target)
         jbuf = self._buf("J", 4 * npanels * ROWBLOCK * nc)
         th, tw, _ = m.texture_mean.shape
         if npix:
-            self._k["jacobian"](self.queue, (_pad(npix),), (LOCAL,), self._pool["pix"], np.int32(npix), np.int32(w),
+            self._k["jacobian"](self.queue, (_pad(nblk),), (LOCAL,), self._pool["pix"], np.int32(npix), np.int32(w),
                                 self._pool["main_tri"], self._pool["shadow_depth"], np.int32(self.shadow_size),
                                 smbuf, np.int32(self.shadow_size > 0), self._pool["tris"],
                                 self._pool["main_q"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
                                 self._pool["deriv"], np.int32(7 + K), self._pool["tex"], self._pool["tex_modes"],
-                                np.int32(Lm), np.int32(tw), np.int32(th), np.int32(C), self._constant(lp),
+                                np.int32(Lm), np.int32(tw), np.int32(th), self._constant(lp),
                                 self._constant(dlp), np.int32(cam.is_weak), self._pool["target"], jbuf,
                                 np.int32(nc))
         nchunks = -(-npanels // GRAM_PANELS)
         npairs = nc * (nc + 1) // 2
-        self._k["gram"](self.queue, (nchunks,), (1,), jbuf, np.int32(nc), np.int32(rows), np.int32(GRAM_PANELS),
+        self._k["gram"](self.queue, (nchunks,), (1,), jbuf, np.int32(nc), np.int32(nrows), np.int32(GRAM_PANELS),
                         self._buf("partial", 4 * nchunks * npairs))
         partial = self._download("partial", (nchunks, npairs), np.float32)
         gram = np.zeros((nc, nc))
@@ -333,11 +335,11 @@ class Renderer:
         J = None
         if full:
             panels = self._download("J", (npanels, nc, ROWBLOCK), np.float32)
-            block = panels.transpose(0, 2, 1).reshape(npanels * ROWBLOCK, nc)[:rows, :ncol]
+            block = panels.transpose(0, 2, 1).reshape(npanels * ROWBLOCK, nc)[:nrows, :ncol]
             J = np.zeros((h * w, C, ncol), np.float32)
-            J[pix] = block.reshape(npix, C, ncol)
+            J[pix] = block.reshape(nblk, C, 8, ncol).transpose(0, 2, 1, 3).reshape(nblk * 8, C, ncol)[:npix]
             J = J.reshape(h, w, C, ncol)
-        return NormalEquations(gram[:ncol, :ncol], gram[:ncol, ncol], J, float(gram[ncol, ncol]), rows, sel)
+        return NormalEquations(gram[:ncol, :ncol], gram[:ncol, ncol], J, float(gram[ncol, ncol]), npix * C, sel)
 
     def gauss_newton_step(self, params: Params, target: np.ndarray, mask: np.ndarray | None = None,
                           active: np.ndarray | None = None, damping: float = 1e-3):
