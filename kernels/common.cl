@@ -58,6 +58,10 @@ inline void tex_bilinear(__global const float *tex, int tw, int th, int C, float
     }
 }
 
+/* select(a, b, m) for lane masks m (-1 / 0, from comparisons) written as ?:, which compiles
+ * to an inline blend: PoCL calls its vector select() builtin out of line. */
+#define SELECT(a, b, m) ((m) ? (b) : (a))
+
 /* 8-pixel (float8 lane) helpers of the vectorized kernels (shade.cl, jacobian.cl):
  * per-lane gathers a[i.s0], ..., a[i.s7] of a float / int buffer. */
 #define G8(a, i) ((float8)(a[(i).s0], a[(i).s1], a[(i).s2], a[(i).s3], a[(i).s4], a[(i).s5], a[(i).s6], a[(i).s7]))
@@ -72,8 +76,8 @@ inline Bilinear8 bilinear8(float8 su, float8 sv, int tw, int th, int C)
 {
     Bilinear8 b;
     float8 x = su * tw - 0.5f, y = (1.0f - sv) * th - 0.5f;
-    b.inx = select((float8)0.0f, (float8)1.0f, x >= 0.0f & x <= tw - 1.0f);
-    b.iny = select((float8)0.0f, (float8)1.0f, y >= 0.0f & y <= th - 1.0f);
+    b.inx = SELECT((float8)0.0f, (float8)1.0f, x >= 0.0f & x <= tw - 1.0f);
+    b.iny = SELECT((float8)0.0f, (float8)1.0f, y >= 0.0f & y <= th - 1.0f);
     x = clamp(x, 0.0f, tw - 1.0f);
     y = clamp(y, 0.0f, th - 1.0f);
     int8 x0 = min(convert_int8(floor(x)), tw - 2), y0 = min(convert_int8(floor(y)), th - 2);
@@ -98,6 +102,6 @@ inline int8 shadow_lit8(__global const float *smap, int ssize, __constant float 
     float8 c = clamp(ndotl, 0.1f, 1.0f);
     float8 slope = min(sqrt(1.0f - c * c) / c, 8.0f);
     float8 bias = sm[15] * (1.5f + 2.0f * slope);
-    float8 sd = G8(smap, select(ii * ssize + jj, (int8)0, off));
+    float8 sd = G8(smap, SELECT(ii * ssize + jj, (int8)0, off));
     return off | (plz <= sd + bias);
 }

@@ -20,24 +20,26 @@
  * includes the image-space motion term (texture gradient, normal and position change
  * through dbeta). The residual column is this kernel's own rendering (same formulas as
  * shade.cl, built with -cl-fast-relaxed-math: equal to ~1e-6) minus the target.
- * deriv (N, G, 8), G = 7 + K: per vertex and geometric parameter [dY(3), dq(2), dn(3)].
+ * deriv (N, 8, GP), G = 7 + K, GP = G rounded up to 16: per vertex the entries [dY(3), dq(2),
+ * dn(3)] of each geometric parameter (7 pose, then K shape; zero past G).
  */
 #define JIDX(r, col) ((((r) / ROWBLOCK) * nc + (col)) * ROWBLOCK + (r) % ROWBLOCK)
 #define JROW(b, c) (((b) * CHANNELS + (c)) * 8)
 /* store the 8 lanes of column col, channel c (0 in lanes past npix) */
-#define STORE(col, c, v) vstore8(select((float8)0.0f, (v), valid), 0, J + JIDX(JROW(blk, c), (col)))
+#define STORE(col, c, v) (J8[JIDX(JROW(blk, c), (col)) / 8] = SELECT((float8)0.0f, (v), valid))
 
 __kernel void jacobian(__global const int *pix, int npix, int width,
                        __global const int *tri_id, __global const float *smap, int ssize,
                        __constant float *sm, int use_shadow,
                        __global const int *tris, __global const float *q, __global const float *Y,
                        __global const float *nrm, __global const float *uv,
-                       __global const float *deriv, int G,
+                       __global const float16 *deriv, int G,
                        __global const float *tex, __global const float *tex_modes, int L_modes,
                        int tw, int th, __constant float *lp, __constant float *dlp, int weak,
                        __global const float *target, __global float *J, int nc)
 {
     int blk = get_global_id(0), s0 = 8 * blk;
+    __global float8 *J8 = (__global float8 *)J;     /* vload8/vstore8 are out-of-line calls in PoCL */
     if (s0 >= npix) return;
     int8 slot = s0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
     int8 valid = slot < npix;
@@ -82,11 +84,11 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     float8 Rx = 2.0f * nl * Nx - Lx, Ry = 2.0f * nl * Ny - Ly, Rz = 2.0f * nl * Nz - Lz;
     float8 rv = Rx * Vx + Ry * Vy + Rz * Vz;
     int8 front = nl > 0.0f, shiny = front & (rv > 0.0f);
-    float8 diff = select((float8)0.0f, nl, front);
-    float8 lnrv = select((float8)0.0f, log(rv), shiny);
-    float8 spec = select((float8)0.0f, exp(alpha * lnrv), shiny);          /* pow() is ~2x slower on PoCL */
-    float8 dspec_drv = select((float8)0.0f, alpha * spec / rv, shiny);
-    float8 direct = select((float8)0.0f, kd * diff + ks * spec, lit);
+    float8 diff = SELECT((float8)0.0f, nl, front);
+    float8 lnrv = SELECT((float8)0.0f, log(rv), shiny);
+    float8 spec = SELECT((float8)0.0f, exp(alpha * lnrv), shiny);          /* pow() is ~2x slower on PoCL */
+    float8 dspec_drv = SELECT((float8)0.0f, alpha * spec / rv, shiny);
+    float8 direct = SELECT((float8)0.0f, kd * diff + ks * spec, lit);
     Bilinear8 tb = bilinear8(s_u, s_v, tw, th, CHANNELS);
     float8 T[CHANNELS], Tu[CHANNELS], Tv[CHANNELS], l[CHANNELS];
     float col[CHANNELS];
@@ -115,7 +117,7 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
      *     h_ck = col_c T_c (n_k . a' + Y_k . b') + l_c (dT_c/ds . uv_k);
      * and sum_k dbeta_k h_ck is pulled back (reverse mode) through the perspective correction
      * and the edge functions to weights on dq_k (2) and dz_k. */
-    float8 sl = select((float8)0.0f, (float8)1.0f, lit), fr = select((float8)0.0f, (float8)1.0f, front);
+    float8 sl = SELECT((float8)0.0f, (float8)1.0f, lit), fr = SELECT((float8)0.0f, (float8)1.0f, front);
     float8 NV = Nx * Vx + Ny * Vy + Nz * Vz, sp = ks * dspec_drv;
     float8 ax = sl * (kd * fr * Lx + sp * (2.0f * NV * Lx + 2.0f * nl * Vx));
     float8 ay = sl * (kd * fr * Ly + sp * (2.0f * NV * Ly + 2.0f * nl * Vy));
@@ -130,10 +132,10 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     float8 na[3];
     for (int k = 0; k < 3; ++k)
         na[k] = nx[k] * a1x + ny[k] * a1y + nz[k] * a1z + Yx[k] * b1x + Yy[k] * b1y + Yz[k] * b1z;
-    float8 vm = select((float8)0.0f, (float8)1.0f, valid);
-    /* per lane, channel and corner the 8 weights matching deriv's [dY(3), dq(2), dn(3)]:
-     * dI_c/dp_g = sum_k Wt[lane][c][k] . deriv[v_k, g, :] */
-    float8 Wt[8][CHANNELS][3];
+    float8 vm = SELECT((float8)0.0f, (float8)1.0f, valid);
+    /* per channel, corner and entry of deriv's [dY(3), dq(2), dn(3)] the weight (lanes):
+     * dI_c/dp_g = sum_k sum_e Wt[c][k][e] deriv[v_k, e, g] */
+    float8 Wt[CHANNELS][3][8];
     for (int c = 0; c < CHANNELS; ++c) {
         float8 ct = col[c] * T[c] * vm, lc = l[c] * vm;
         float8 h[3], g[3], gl[3], hb = 0.0f, gll = 0.0f;
@@ -152,25 +154,36 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         for (int k = 0; k < 3; ++k) {
             /* dE_k = cross2(db_k1, b_k2) + cross2(b_k1, db_k2), cross2(d, b) = d.x b.y - d.y b.x */
             int k1 = (k + 1) % 3, k2 = (k + 2) % 3;
-            float8 wqx = ge[k2] * by[k1] - ge[k1] * by[k2];
-            float8 wqy = ge[k1] * bx[k2] - ge[k2] * bx[k1];
             float8 cb = ct * be[k];
-            float8 cols[8] = {cb * b1x, cb * b1y, cb * b1z + wz[k], wqx, wqy, cb * a1x, cb * a1y, cb * a1z};
-            for (int e = 0; e < 8; ++e)
-                for (int ln = 0; ln < 8; ++ln) Wt[ln][c][k][e] = cols[e][ln];
+            Wt[c][k][0] = cb * b1x; Wt[c][k][1] = cb * b1y; Wt[c][k][2] = cb * b1z + wz[k];
+            Wt[c][k][3] = ge[k2] * by[k1] - ge[k1] * by[k2];
+            Wt[c][k][4] = ge[k1] * bx[k2] - ge[k2] * bx[k1];
+            Wt[c][k][5] = cb * a1x; Wt[c][k][6] = cb * a1y; Wt[c][k][7] = cb * a1z;
         }
     }
+    /* per lane, 16 parameters at a time: float16 over g, scalar weights (no horizontal sums) */
+    int nchunk = (G + 15) / 16;
     for (int ln = 0; ln < 8; ++ln) {
-        __global const float *d0 = deriv + (long)vk[0][ln] * G * 8, *d1 = deriv + (long)vk[1][ln] * G * 8;
-        __global const float *d2 = deriv + (long)vk[2][ln] * G * 8;
-        for (int g = 0; g < G; ++g) {
-            float8 e0 = vload8(g, d0), e1 = vload8(g, d1), e2 = vload8(g, d2);
-            int colm = g < 7 ? g : 14 + (g - 7);
+        int rl = JROW(blk, 0) + ln;
+        for (int ch = 0; ch < nchunk; ++ch) {
+            float16 acc[CHANNELS];
+            for (int c = 0; c < CHANNELS; ++c) acc[c] = 0.0f;
+            for (int k = 0; k < 3; ++k) {
+                __global const float16 *d = deriv + (vk[k][ln] * 8) * nchunk + ch;
+                for (int e = 0; e < 8; ++e) {
+                    float16 de = d[e * nchunk];
+                    for (int c = 0; c < CHANNELS; ++c) acc[c] += Wt[c][k][e][ln] * de;
+                }
+            }
+            int gn = min(16, G - 16 * ch);
             for (int c = 0; c < CHANNELS; ++c) {
-                float8 acc = Wt[ln][c][0] * e0 + Wt[ln][c][1] * e1 + Wt[ln][c][2] * e2;
-                float4 h4 = acc.lo + acc.hi;
-                float2 h2 = h4.lo + h4.hi;
-                J[JIDX(JROW(blk, c), colm) + ln] = h2.x + h2.y;
+                float16 a16 = acc[c];
+                const float *a = (const float *)&a16;
+                __global float *jr = J + JIDX(rl + 8 * c, 0);
+                for (int i = 0; i < gn; ++i) {
+                    int g = 16 * ch + i;
+                    jr[(g < 7 ? g : 7 + g) * ROWBLOCK] = a[i];
+                }
             }
         }
     }

@@ -128,8 +128,9 @@ class VertexData:
     """Per-vertex state in the camera frame for one parameter set.
 
     Y (N,3) mm, q (N,2) px, z (N,), normals (N,3) unit, camera (with the pose's focal
-    length). ``deriv`` (N,G,8) float32 when asked: for each geometric parameter (7 pose,
-    then K shape) the derivatives [dY (3), dq (2), dn (3)] (computed in float64).
+    length). ``deriv`` (N,8,GP) float32 when asked: the derivatives [dY (3), dq (2), dn (3)]
+    for each geometric parameter (G = 7 pose, then K shape; computed in float64), padded
+    with zeros to GP = G rounded up to 16 (the Jacobian kernel takes 16 parameters per vector).
     """
 
     Y: np.ndarray
@@ -176,10 +177,10 @@ def vertex_data(model, topo: Topology, params: Params, camera: Camera, derivativ
         dqy = cam.fy * iz * (dY[1] - Y[:, None, 1] * dz)
         dqx[:, 6] = (q[:, 0] - cam.cx) / cam.fx
         dqy[:, 6] = (q[:, 1] - cam.cy) / cam.fx
-    D = np.empty((nv, G, 8), np.float32)                              # the kernel's layout
+    D = np.zeros((nv, 8, -(-G // 16) * 16), np.float32)              # the kernel's layout
     for c in range(3):
-        D[..., c], D[..., 5 + c] = dY[c], dn[c]
-    D[..., 3], D[..., 4] = dqx, dqy
+        D[:, c, :G], D[:, 5 + c, :G] = dY[c], dn[c]
+    D[:, 3, :G], D[:, 4, :G] = dqx, dqy
     return VertexData(Y, q, z, normals, cam, D)
 
 
