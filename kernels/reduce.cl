@@ -2,42 +2,40 @@
 
 /* Partial Gram matrices of J in the panel layout of jacobian.cl (nc columns, residual last:
  * gives J^T r and r^T r). Work-item g sums the panels [g*chunk, (g+1)*chunk) of the upper
- * triangle: partial[g * npairs + k], k running over (a, b >= a) row by row. Four columns b
- * share each load of column a. */
+ * triangle: partial[g * npairs + k], k running over (a, b >= a) row by row. Blocks of 4 x 4
+ * columns (a, b) share each load (8 loads per 16 products; 1 x 4 blocks were ~1.5x slower);
+ * columns past nc - 1 are clamped to the last one and dropped. */
 __kernel void gram(__global const float *J, int nc, int nrows, int chunk, __global float *partial)
 {
     int g = get_global_id(0);
     int p0 = g * chunk, p1 = min(p0 + chunk, (nrows + ROWBLOCK - 1) / ROWBLOCK);
     int npairs = nc * (nc + 1) / 2;
     __global float *out = partial + (long)g * npairs;
-    int row_start = 0;                       /* index of pair (a, a) */
-    for (int a = 0; a < nc; ++a) {
+    for (int a = 0; a < nc; a += 4) {
         for (int b = a; b < nc; b += 4) {
-            int nb = min(4, nc - b);
-            float acc0 = 0.0f, acc1 = 0.0f, acc2 = 0.0f, acc3 = 0.0f;
+            float acc[4][4] = {{0.0f}};
             for (int p = p0; p < p1; ++p) {
                 __global const float *base = J + (long)p * nc * ROWBLOCK;
-                __global const float *ja = base + a * ROWBLOCK;
-                __global const float *j0 = base + b * ROWBLOCK;
-                /* columns past nc - 1 are clamped to the last one and dropped below */
-                __global const float *j1 = base + min(b + 1, nc - 1) * ROWBLOCK;
-                __global const float *j2 = base + min(b + 2, nc - 1) * ROWBLOCK;
-                __global const float *j3 = base + min(b + 3, nc - 1) * ROWBLOCK;
+                __global const float *ja[4], *jb[4];
+                for (int u = 0; u < 4; ++u) {
+                    ja[u] = base + min(a + u, nc - 1) * ROWBLOCK;
+                    jb[u] = base + min(b + u, nc - 1) * ROWBLOCK;
+                }
                 int n = min(ROWBLOCK, nrows - p * ROWBLOCK);
                 for (int i = 0; i < n; ++i) {
-                    float x = ja[i];
-                    acc0 += x * j0[i];
-                    acc1 += x * j1[i];
-                    acc2 += x * j2[i];
-                    acc3 += x * j3[i];
+                    float x0 = ja[0][i], x1 = ja[1][i], x2 = ja[2][i], x3 = ja[3][i];
+                    float y0 = jb[0][i], y1 = jb[1][i], y2 = jb[2][i], y3 = jb[3][i];
+                    acc[0][0] += x0 * y0; acc[0][1] += x0 * y1; acc[0][2] += x0 * y2; acc[0][3] += x0 * y3;
+                    acc[1][0] += x1 * y0; acc[1][1] += x1 * y1; acc[1][2] += x1 * y2; acc[1][3] += x1 * y3;
+                    acc[2][0] += x2 * y0; acc[2][1] += x2 * y1; acc[2][2] += x2 * y2; acc[2][3] += x2 * y3;
+                    acc[3][0] += x3 * y0; acc[3][1] += x3 * y1; acc[3][2] += x3 * y2; acc[3][3] += x3 * y3;
                 }
             }
-            int k = row_start + (b - a);
-            out[k] = acc0;
-            if (nb > 1) out[k + 1] = acc1;
-            if (nb > 2) out[k + 2] = acc2;
-            if (nb > 3) out[k + 3] = acc3;
+            for (int u = 0; u < 4 && a + u < nc; ++u)
+                for (int v = 0; v < 4 && b + v < nc; ++v) {
+                    int r = a + u, s = b + v;
+                    if (s >= r) out[r * nc - r * (r - 1) / 2 + (s - r)] = acc[u][v];
+                }
         }
-        row_start += nc - a;
     }
 }
