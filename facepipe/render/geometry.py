@@ -54,18 +54,29 @@ class Topology:
         rows = self.triangles.ravel()
         cols = np.repeat(np.arange(m), 3)
         self.incidence = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, m))
-        self._mode_edges: tuple | None = None
+        self._normal_terms: tuple | None = None
 
-    def mode_edges(self, modes: np.ndarray):
-        """Edge vectors (X1-X0, X2-X0) of the shape modes, component-major (3,K,M) each,
-        cached per modes array (modes are model constants; keyed by identity and size)."""
-        key = (id(modes), modes.shape)
-        if self._mode_edges is None or self._mode_edges[0] != key:
-            t = self.triangles
-            d1, d2 = modes[:, t[:, 1]] - modes[:, t[:, 0]], modes[:, t[:, 2]] - modes[:, t[:, 0]]
-            self._mode_edges = (key, np.ascontiguousarray(d1.transpose(2, 0, 1)),
-                                np.ascontiguousarray(d2.transpose(2, 0, 1)), modes)  # modes: keeps id unique
-        return self._mode_edges[1], self._mode_edges[2]
+    def mode_normal_terms(self, mean: np.ndarray, modes: np.ndarray):
+        """Constants of the area-weighted normal sums' derivatives, cached per (mean, modes)
+        (model constants; keyed by identity and size).
+
+        With X = mean + sum_j c_j modes_j, the face normal m_f = e1 x e2 (e1 = X1-X0, e2 = X2-X0)
+        is quadratic in c, so the vertex sums m = sum_f m_f have dm/dc_i = A_i + sum_j c_j B_ij:
+        A_i = sum_f (d1_i x e2_0 + e1_0 x d2_i), B_ij = sum_f (d1_i x d2_j + d1_j x d2_i), with d1_i,
+        d2_i the modes' edge vectors and e1_0, e2_0 the mean's. Returns A (3,K,N), B (3,K,N,K)."""
+        key = (id(mean), id(modes), mean.shape, modes.shape)
+        if self._normal_terms is None or self._normal_terms[0] != key:
+            t, nv, K = self.triangles, mean.shape[0], modes.shape[0]
+            d1, d2 = modes[:, t[:, 1]] - modes[:, t[:, 0]], modes[:, t[:, 2]] - modes[:, t[:, 0]]  # (K,M,3)
+            e1, e2 = mean[t[:, 1]] - mean[t[:, 0]], mean[t[:, 2]] - mean[t[:, 0]]          # (M,3)
+            a = _cross(d1, e2) + _cross(e1, d2)                                            # (K,M,3)
+            c = _cross(d1[:, None], d2[None])                                              # (K,K,M,3)
+            c = c + c.transpose(1, 0, 2, 3)
+            A = (self.incidence @ a.transpose(1, 0, 2).reshape(-1, K * 3)).reshape(nv, K, 3).transpose(2, 1, 0)
+            B = (self.incidence @ c.transpose(2, 0, 1, 3).reshape(-1, K * K * 3)).reshape(nv, K, K, 3)
+            self._normal_terms = (key, np.ascontiguousarray(A), np.ascontiguousarray(B.transpose(3, 1, 0, 2)),
+                                  mean, modes)                                     # keeps the ids unique
+        return self._normal_terms[1], self._normal_terms[2]
 
 
 def _cross(a, b):
@@ -75,12 +86,14 @@ def _cross(a, b):
     return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
-def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = None, k: int | None = None):
-    """Unit area-weighted vertex normals (N,3) and, if ``modes`` (K,N,3), dn/dc (k,N,3) for
-    the first ``k`` (default all) modes.
+def vertex_normals(topo: Topology, X: np.ndarray, mean: np.ndarray | None = None, modes: np.ndarray | None = None,
+                   coeffs: np.ndarray | None = None):
+    """Unit area-weighted vertex normals (N,3) and, if the shape X = mean + coeffs . modes[:k]
+    is given as ``mean`` (N,3), ``modes`` (K,N,3) and ``coeffs`` (k,), dn/dc (k,N,3).
 
     Face normal m_f = (X1-X0) x (X2-X0) (length = twice the area, orientation from the
-    winding); vertex normal n = sum_f m_f / |sum_f m_f|.
+    winding); vertex normal n = sum_f m_f / |sum_f m_f| (derivatives of the sums:
+    ``Topology.mode_normal_terms``).
     """
     P = np.take(np.ascontiguousarray(X.T), topo.corners, axis=1)    # (3 xyz, 3 corners, M): fast 1-D gathers
     e1, e2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]                   # (3,M)
@@ -90,14 +103,9 @@ def vertex_normals(topo: Topology, X: np.ndarray, modes: np.ndarray | None = Non
     n = m / norm
     if modes is None:
         return n, None
-    d1, d2 = topo.mode_edges(modes)                                 # (3,K,M)
-    k = modes.shape[0] if k is None else k
-    d1, d2 = d1[:, :k], d2[:, :k]
-    a, b = e1[:, None], e2[:, None]                                   # (3,1,M)
-    dmf = np.stack([d1[1] * b[2] - d1[2] * b[1] + a[1] * d2[2] - a[2] * d2[1],
-                    d1[2] * b[0] - d1[0] * b[2] + a[2] * d2[0] - a[0] * d2[2],
-                    d1[0] * b[1] - d1[1] * b[0] + a[0] * d2[1] - a[1] * d2[0]])   # (3,K,M)
-    dm = (topo.incidence @ dmf.reshape(3 * k, -1).T).T.reshape(3, k, -1)       # (3,K,N)
+    A, B = topo.mode_normal_terms(mean, modes)
+    k = coeffs.size
+    dm = A[:, :k] + B[:, :k, :, :k] @ coeffs                          # (3,k,N)
     nT = n.T[:, None]                                                 # (3,1,N)
     along = nT[0] * dm[0] + nT[1] * dm[1] + nT[2] * dm[2]
     dn = (dm - nT * along) / norm.T[None]
@@ -151,7 +159,8 @@ def vertex_data(model, topo: Topology, params: Params, camera: Camera, derivativ
     Y = X @ RF.T + params.pose[3:6]
     cam = camera.with_focal(params.pose[6])
     q, z = project(Y, cam)
-    n_model, dn_model = vertex_normals(topo, X, model.shape_modes if derivatives and k else None, k)
+    n_model, dn_model = vertex_normals(topo, X, *((model.mean, model.shape_modes, params.shape) if derivatives and k
+                                                  else ()))
     normals = n_model @ RF.T
     if not derivatives:
         return VertexData(Y, q, z, normals, cam)
