@@ -164,32 +164,31 @@ def vertex_data(model, topo: Topology, params: Params, camera: Camera, derivativ
     normals = n_model @ RF.T
     if not derivatives:
         return VertexData(Y, q, z, normals, cam)
-    # component-major float64 work arrays (3, N, G): contiguous (N, G) planes per component
+    # parameter-major float64 work arrays (3 xyz, G, N): contiguous rows of N per parameter
     nv, G = Y.shape[0], 7 + k
-    dY, dn = np.zeros((3, nv, G)), np.zeros((3, nv, G))
-    dRF = dR @ F_AXES                                                 # (3,3,3)
-    dY[:, :, :3] = (X @ dRF.transpose(0, 2, 1)).transpose(2, 1, 0)
-    dn[:, :, :3] = (n_model @ dRF.transpose(0, 2, 1)).transpose(2, 1, 0)
+    dY, dn = np.zeros((3, G, nv)), np.zeros((3, G, nv))
+    dRF = (dR @ F_AXES).reshape(9, 3)                                 # rows (j, c) of dRF/dr_j
+    dY[:, :3] = (dRF @ X.T).reshape(3, 3, nv).transpose(1, 0, 2)
+    dn[:, :3] = (dRF @ n_model.T).reshape(3, 3, nv).transpose(1, 0, 2)
     for c in range(3):
-        dY[c, :, 3 + c] = 1.0
+        dY[c, 3 + c] = 1.0
     if k:
-        dY[:, :, 7:] = (modes @ RF.T).transpose(2, 1, 0)
-        dn[:, :, 7:] = (dn_model @ RF.T).transpose(2, 1, 0)
+        dY[:, 7:] = (RF @ modes.transpose(2, 0, 1).reshape(3, -1)).reshape(3, k, nv)
+        dn[:, 7:] = (RF @ dn_model.transpose(2, 0, 1).reshape(3, -1)).reshape(3, k, nv)
     if cam.is_weak:
         dqx, dqy = cam.fx * dY[0], cam.fy * dY[1]
-        dqx[:, 6] = Y[:, 0]
-        dqy[:, 6] = Y[:, 1] * cam.fy / cam.fx
+        dqx[6] = Y[:, 0]
+        dqy[6] = Y[:, 1] * cam.fy / cam.fx
     else:
-        iz = 1.0 / z[:, None]
+        iz = 1.0 / z
         dz = dY[2] * iz
-        dqx = cam.fx * iz * (dY[0] - Y[:, None, 0] * dz)
-        dqy = cam.fy * iz * (dY[1] - Y[:, None, 1] * dz)
-        dqx[:, 6] = (q[:, 0] - cam.cx) / cam.fx
-        dqy[:, 6] = (q[:, 1] - cam.cy) / cam.fx
+        dqx = cam.fx * iz * (dY[0] - Y[:, 0] * dz)
+        dqy = cam.fy * iz * (dY[1] - Y[:, 1] * dz)
+        dqx[6] = (q[:, 0] - cam.cx) / cam.fx
+        dqy[6] = (q[:, 1] - cam.cy) / cam.fx
     D = np.zeros((nv, 8, -(-G // 16) * 16), np.float32)              # the kernel's layout
-    for c in range(3):
-        D[:, c, :G], D[:, 5 + c, :G] = dY[c], dn[c]
-    D[:, 3, :G], D[:, 4, :G] = dqx, dqy
+    for e, plane in enumerate((dY[0], dY[1], dY[2], dqx, dqy, dn[0], dn[1], dn[2])):
+        D[:, e, :G] = plane.T
     return VertexData(Y, q, z, normals, cam, D)
 
 
