@@ -19,12 +19,19 @@ costs their sum, ~4.1-4.9 ms:
   transfers and launches ~0.6 ms (about 12 small blocking uploads, 4 blocking downloads of
     1.5 MB in all, 5 kernel launches).
 The NumPy reference render takes ~80-95 ms, so render_speedup_vs_numpy_256 is ~17-19x.
-The analytic J^T J, J^T r (~14-15 ms) is bound by the jacobian kernel (~7.8 ms: scalar per
-pixel, float3 code and runtime-length loops over channels and parameters; its loop over the
-geometric parameters is ~2.5 ms of it), the Gram reduction (~1.4 ms), the host derivative
-table (2.1 ms) and the two raster passes; J itself never leaves the device. The central-
-difference Jacobian is 44 renders, so jacobian_speedup_vs_fd falls as rendering gets faster
-(~17-19x here).
+The analytic J^T J, J^T r (~9 ms; 3 alternating full runs, medians: 8.9 ms, FD 254 ms, 28x)
+costs, with a queue.finish() after each stage: jacobian kernel ~3.6-3.9 ms (8 pixels per
+work-item; per-pixel set-up, light, texture and residual columns ~1.2 ms, the geometric
+columns ~2.4 ms: 24 float16 multiply-adds over 16 parameters per pixel and channel, then 45
+scalar stores into J's panels), the Gram reduction 0.8-1.0 ms (4x4 column blocks), the raster
+passes with their host binning 2.6-2.8 ms (as in a render), the host derivative table
+(vertex_data, 1.2-1.45 ms: float64 NumPy on 1.6k vertices x 15 parameters) and ~1 ms of
+transfers (target 0.8 MB and derivative table 0.8 MB up, triangle ids 0.26 MB down); J itself
+never leaves the device. The central-difference Jacobian is 44 renders, so
+jacobian_speedup_vs_fd falls as rendering gets faster. On the 18k-triangle face (9.6k
+vertices) the Jacobian is ~31 ms (FD ~485 ms, ~15x): vertex_data 8.5 ms (NumPy on MB-sized
+arrays, incl. fresh-page faults; normal derivatives 2.8 ms), the raster passes 8 ms, the
+kernel 9.5 ms (its 4.9 MB derivative table is no longer cache-resident), Gram 2 ms.
 """
 
 from __future__ import annotations

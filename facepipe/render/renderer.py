@@ -4,7 +4,7 @@ One ``Renderer`` owns an OpenCL context and queue (``facepipe.device.create_cont
 the compiled programs (built once per context, source and options, cached at module level;
 pyopencl's on-disk binary cache makes later processes start fast) and the
 model's constant buffers (triangles, UVs, textures). Per call the host computes the
-per-vertex state in NumPy (``geometry.vertex_data``: 0.26 ms for 1.6k vertices, 2.1 ms with
+per-vertex state in NumPy (``geometry.vertex_data``: 0.26 ms for 1.6k vertices, 1.2 ms with
 the derivative table) and the tile lists of both raster passes (``geometry.bin_triangles``,
 ~0.3 ms each); the triangle edge functions and everything per pixel run in the kernels of
 ``kernels/*.cl``. On PoCL's CPU device the host and the kernels do not overlap: a kernel's
@@ -30,10 +30,12 @@ from facepipe.render.model import RenderModel
 ROWBLOCK = 128               # rows per panel of the device Jacobian (see kernels/jacobian.cl)
 # programs: (kernel files in dependency order, build options). The per-pixel kernels keep IEEE
 # semantics (the rasterizer relies on INFINITY) and are vectorized by hand (raster: a work-item
-# per 8-pixel tile row as long8/float8; shade: 8 pixels per work-item), because PoCL's loop
-# vectorizer gives up on float3 values and on loops of runtime length; the Jacobian and the
-# reduction allow reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize them
-# (gram: ~15x faster).
+# per 8-pixel tile row as long8/float8; shade and jacobian: 8 pixels per work-item, the
+# Jacobian's geometric columns as float16 over parameters), because PoCL's loop vectorizer
+# gives up on float3 values and on loops of runtime length (and PoCL calls vload/vstore/select
+# out of line: the kernels use typed vector pointers and ?:); the Jacobian and the reduction
+# allow reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize the Gram loop
+# (~15x faster).
 PROGRAMS = {
     "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"), ["-cl-mad-enable", f"-DTILE={geo.TILE}"]),
     "shade": (("common.cl", "shade.cl"), ["-cl-mad-enable"]),          # + -DCHANNELS=C (see Renderer)
