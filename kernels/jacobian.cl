@@ -20,8 +20,9 @@
  * includes the image-space motion term (texture gradient, normal and position change
  * through dbeta). The residual column is this kernel's own rendering (same formulas as
  * shade.cl, built with -cl-fast-relaxed-math: equal to ~1e-6) minus the target.
- * deriv (N, 8, GP), G = 7 + K, GP = G rounded up to 16: per vertex the entries [dY(3), dq(2),
- * dn(3)] of each geometric parameter (7 pose, then K shape; zero past G).
+ * deriv (R, 8, GP), G = 7 + K, GP = G rounded up to 16: per vertex (row vrow[v] for vertex v,
+ * only the vertices of the listed pixels' triangles have one) the entries [dY(3), dq(2), dn(3)]
+ * of each geometric parameter (7 pose, then K shape; zero past G).
  */
 #define JIDX(r, col) ((((r) / ROWBLOCK) * nc + (col)) * ROWBLOCK + (r) % ROWBLOCK)
 #define JROW(b, c) (((b) * CHANNELS + (c)) * 8)
@@ -33,7 +34,7 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
                        __constant float *sm, int use_shadow,
                        __global const int *tris, __global const float *q, __global const float *Y,
                        __global const float *nrm, __global const float *uv,
-                       __global const float16 *deriv, int G,
+                       __global const int *vrow, __global const float16 *deriv, int G,
                        __global const float *tex, __global const float *tex_modes, int L_modes,
                        int tw, int th, __constant float *lp, __constant float *dlp, int weak,
                        __global const float *target, __global float *J, int nc)
@@ -163,13 +164,14 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     }
     /* per lane, 16 parameters at a time: float16 over g, scalar weights (no horizontal sums) */
     int nchunk = (G + 15) / 16;
+    int8 dr[3] = {GI8(vrow, vk[0]), GI8(vrow, vk[1]), GI8(vrow, vk[2])};
     for (int ln = 0; ln < 8; ++ln) {
         int rl = JROW(blk, 0) + ln;
         for (int ch = 0; ch < nchunk; ++ch) {
             float16 acc[CHANNELS];
             for (int c = 0; c < CHANNELS; ++c) acc[c] = 0.0f;
             for (int k = 0; k < 3; ++k) {
-                __global const float16 *d = deriv + (vk[k][ln] * 8) * nchunk + ch;
+                __global const float16 *d = deriv + (dr[k][ln] * 8) * nchunk + ch;
                 for (int e = 0; e < 8; ++e) {
                     float16 de = d[e * nchunk];
                     for (int c = 0; c < CHANNELS; ++c) acc[c] += Wt[c][k][e][ln] * de;

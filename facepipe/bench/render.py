@@ -25,13 +25,15 @@ work-item; per-pixel set-up, light, texture and residual columns ~1.2 ms, the ge
 columns ~2.4 ms: 24 float16 multiply-adds over 16 parameters per pixel and channel, then 45
 scalar stores into J's panels), the Gram reduction 0.8-1.0 ms (4x4 column blocks), the raster
 passes with their host binning 2.6-2.8 ms (as in a render), the host derivative table
-(vertex_data, 1.2-1.45 ms: float64 NumPy on 1.6k vertices x 15 parameters) and ~1 ms of
+(vertex_derivatives, ~1 ms: float64 NumPy on the ~1.1k of 1.6k vertices that the face
+pixels' triangles use, x 15 parameters; + 0.2 ms to find them) and ~1 ms of
 transfers (target 0.8 MB and derivative table 0.8 MB up, triangle ids 0.26 MB down); J itself
 never leaves the device. The central-difference Jacobian is 44 renders, so
 jacobian_speedup_vs_fd falls as rendering gets faster. On the 18k-triangle face (9.6k
-vertices) the Jacobian is ~31 ms (FD ~485 ms, ~15x): vertex_data 8.5 ms (NumPy on MB-sized
-arrays, incl. fresh-page faults; normal derivatives 2.8 ms), the raster passes 8 ms, the
-kernel 9.5 ms (its 4.9 MB derivative table is no longer cache-resident), Gram 2 ms.
+vertices) the Jacobian is ~23-25 ms on a quiet machine (FD ~485 ms, ~20x): the raster passes
+7-8 ms, the kernel 5.4 ms, the derivative table of the used vertices ~5.7 ms (NumPy on
+MB-sized arrays; normal derivatives 2 ms), vertex_data 1.4 ms, Gram 1.3 ms. Built for all
+9.6k vertices the table took 9.5 ms and, no longer cache-resident, doubled the kernel's time.
 """
 
 from __future__ import annotations

@@ -86,30 +86,31 @@ def _cross(a, b):
     return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
-def vertex_normals(topo: Topology, X: np.ndarray, mean: np.ndarray | None = None, modes: np.ndarray | None = None,
-                   coeffs: np.ndarray | None = None):
-    """Unit area-weighted vertex normals (N,3) and, if the shape X = mean + coeffs . modes[:k]
-    is given as ``mean`` (N,3), ``modes`` (K,N,3) and ``coeffs`` (k,), dn/dc (k,N,3).
+def vertex_normals(topo: Topology, X: np.ndarray):
+    """Unit area-weighted vertex normals n (N,3) and the lengths |m| (N,) of the sums.
 
     Face normal m_f = (X1-X0) x (X2-X0) (length = twice the area, orientation from the
-    winding); vertex normal n = sum_f m_f / |sum_f m_f| (derivatives of the sums:
-    ``Topology.mode_normal_terms``).
+    winding); vertex normal n = m / |m|, m = sum_f m_f (|m| = 1 where m = 0).
     """
     P = np.take(np.ascontiguousarray(X.T), topo.corners, axis=1)    # (3 xyz, 3 corners, M): fast 1-D gathers
     e1, e2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]                   # (3,M)
     m = topo.incidence @ _cross(e1.T, e2.T)
-    norm = np.linalg.norm(m, axis=1, keepdims=True)
+    norm = np.linalg.norm(m, axis=1)
     norm[norm == 0] = 1.0
-    n = m / norm
-    if modes is None:
-        return n, None
+    return m / norm[:, None], norm
+
+
+def normal_derivatives(topo: Topology, n: np.ndarray, length: np.ndarray, mean: np.ndarray, modes: np.ndarray,
+                       coeffs: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """dn/dc (3,k,R) (component-major) of the unit vertex normals ``n`` (R,3) (sum lengths
+    ``length`` (R,)) of the vertices ``rows`` (R,), for the shape mean + coeffs . modes[:k]
+    (``Topology.mode_normal_terms``): dn = (dm - n (n . dm)) / |m|."""
     A, B = topo.mode_normal_terms(mean, modes)
     k = coeffs.size
-    dm = A[:, :k] + B[:, :k, :, :k] @ coeffs                          # (3,k,N)
-    nT = n.T[:, None]                                                 # (3,1,N)
+    dm = (A[:, :k] + B[:, :k, :, :k] @ coeffs)[:, :, rows]            # (3,k,R); B @ c on all rows is cheaper than B's rows
+    nT = n.T[:, None]                                                 # (3,1,R)
     along = nT[0] * dm[0] + nT[1] * dm[1] + nT[2] * dm[2]
-    dn = (dm - nT * along) / norm.T[None]
-    return n, dn.transpose(1, 2, 0)
+    return (dm - nT * along) / length
 
 
 def project(Y: np.ndarray, camera: Camera):
@@ -136,9 +137,9 @@ class VertexData:
     """Per-vertex state in the camera frame for one parameter set.
 
     Y (N,3) mm, q (N,2) px, z (N,), normals (N,3) unit, camera (with the pose's focal
-    length). ``deriv`` (N,8,GP) float32 when asked: the derivatives [dY (3), dq (2), dn (3)]
-    for each geometric parameter (G = 7 pose, then K shape; computed in float64), padded
-    with zeros to GP = G rounded up to 16 (the Jacobian kernel takes 16 parameters per vector).
+    length); X (N,3) the blended shape (model frame, mm) and normal_len (N,) the lengths of
+    the normal sums (for ``vertex_derivatives``). ``deriv`` (N,8,GP) float32 when asked:
+    ``vertex_derivatives`` of all vertices.
     """
 
     Y: np.ndarray
@@ -146,26 +147,38 @@ class VertexData:
     z: np.ndarray
     normals: np.ndarray
     camera: Camera
+    X: np.ndarray
+    normal_len: np.ndarray
     deriv: np.ndarray | None = None
 
 
 def vertex_data(model, topo: Topology, params: Params, camera: Camera, derivatives: bool = False) -> VertexData:
-    """Shape blend, pose, projection and normals (and their derivatives) of the model."""
+    """Shape blend, pose, projection and normals (and, if asked, the derivative table) of the model."""
     k = params.shape.size
-    modes = model.shape_modes[:k]
-    X = model.mean + np.tensordot(params.shape, modes, axes=1) if k else model.mean
-    R, dR = euler(params.pose[:3])
+    X = model.mean + np.tensordot(params.shape, model.shape_modes[:k], axes=1) if k else model.mean
+    R, _ = euler(params.pose[:3])
     RF = R @ F_AXES
     Y = X @ RF.T + params.pose[3:6]
     cam = camera.with_focal(params.pose[6])
     q, z = project(Y, cam)
-    n_model, dn_model = vertex_normals(topo, X, *((model.mean, model.shape_modes, params.shape) if derivatives and k
-                                                  else ()))
-    normals = n_model @ RF.T
-    if not derivatives:
-        return VertexData(Y, q, z, normals, cam)
-    # parameter-major float64 work arrays (3 xyz, G, N): contiguous rows of N per parameter
-    nv, G = Y.shape[0], 7 + k
+    n_model, length = vertex_normals(topo, X)
+    vd = VertexData(Y, q, z, n_model @ RF.T, cam, X, length)
+    if derivatives:
+        vd.deriv = vertex_derivatives(model, topo, params, vd, np.arange(Y.shape[0]))
+    return vd
+
+
+def vertex_derivatives(model, topo: Topology, params: Params, vd: VertexData, rows: np.ndarray) -> np.ndarray:
+    """Derivative table (R,8,GP) float32 of the vertices ``rows`` (R,) (the Jacobian kernel's
+    layout): for each geometric parameter (G = 7 pose, then K shape) the derivatives
+    [dY (3), dq (2), dn (3)] (computed in float64), zero-padded to GP = G rounded up to 16
+    (the kernel takes 16 parameters per vector)."""
+    k, nv, G = params.shape.size, rows.size, 7 + params.shape.size
+    R, dR = euler(params.pose[:3])
+    RF = R @ F_AXES
+    cam, X, Y, q, z = vd.camera, vd.X[rows], vd.Y[rows], vd.q[rows], vd.z[rows]
+    n_model = vd.normals[rows] @ RF                                   # RF orthogonal
+    # parameter-major float64 work arrays (3 xyz, G, R): contiguous rows of R per parameter
     dY, dn = np.zeros((3, G, nv)), np.zeros((3, G, nv))
     dRF = (dR @ F_AXES).reshape(9, 3)                                 # rows (j, c) of dRF/dr_j
     dY[:, :3] = (dRF @ X.T).reshape(3, 3, nv).transpose(1, 0, 2)
@@ -173,8 +186,11 @@ def vertex_data(model, topo: Topology, params: Params, camera: Camera, derivativ
     for c in range(3):
         dY[c, 3 + c] = 1.0
     if k:
+        modes = model.shape_modes[:k, rows]                           # (k,R,3)
         dY[:, 7:] = (RF @ modes.transpose(2, 0, 1).reshape(3, -1)).reshape(3, k, nv)
-        dn[:, 7:] = (RF @ dn_model.transpose(2, 0, 1).reshape(3, -1)).reshape(3, k, nv)
+        dn_model = normal_derivatives(topo, n_model, vd.normal_len[rows], model.mean, model.shape_modes,
+                                      params.shape, rows)
+        dn[:, 7:] = (RF @ dn_model.reshape(3, -1)).reshape(3, k, nv)
     if cam.is_weak:
         dqx, dqy = cam.fx * dY[0], cam.fy * dY[1]
         dqx[6] = Y[:, 0]
@@ -186,10 +202,10 @@ def vertex_data(model, topo: Topology, params: Params, camera: Camera, derivativ
         dqy = cam.fy * iz * (dY[1] - Y[:, 1] * dz)
         dqx[6] = (q[:, 0] - cam.cx) / cam.fx
         dqy[6] = (q[:, 1] - cam.cy) / cam.fx
-    D = np.zeros((nv, 8, -(-G // 16) * 16), np.float32)              # the kernel's layout
+    D = np.zeros((nv, 8, -(-G // 16) * 16), np.float32)
     for e, plane in enumerate((dY[0], dY[1], dY[2], dqx, dqy, dn[0], dn[1], dn[2])):
         D[:, e, :G] = plane.T
-    return VertexData(Y, q, z, normals, cam, D)
+    return D
 
 
 def snap(q: np.ndarray) -> np.ndarray:

@@ -4,8 +4,8 @@ One ``Renderer`` owns an OpenCL context and queue (``facepipe.device.create_cont
 the compiled programs (built once per context, source and options, cached at module level;
 pyopencl's on-disk binary cache makes later processes start fast) and the
 model's constant buffers (triangles, UVs, textures). Per call the host computes the
-per-vertex state in NumPy (``geometry.vertex_data``: 0.26 ms for 1.6k vertices, 1.2 ms with
-the derivative table) and the tile lists of both raster passes (``geometry.bin_triangles``,
+per-vertex state in NumPy (``geometry.vertex_data``: 0.26 ms for 1.6k vertices; for the
+Jacobian also ``geometry.vertex_derivatives`` of the vertices its pixels use, ~1 ms) and the tile lists of both raster passes (``geometry.bin_triangles``,
 ~0.3 ms each); the triangle edge functions and everything per pixel run in the kernels of
 ``kernels/*.cl``. On PoCL's CPU device the host and the kernels do not overlap: a kernel's
 two pinned worker threads take both cores (the main thread is descheduled meanwhile, so
@@ -291,7 +291,7 @@ class Renderer:
         self._check_params(params)
         m, cam = self.model, self.camera
         h, w, C = cam.height, cam.width, m.channels
-        vd = geo.vertex_data(m, self.topology, params, cam, derivatives=True)
+        vd = geo.vertex_data(m, self.topology, params, cam)
         lp, dlp, smbuf = self._forward(params, vd, shade=False)
         tri = self._download("main_tri", (h, w), np.int32)
         sel = tri >= 0
@@ -313,7 +313,16 @@ class Renderer:
         nrows = nblk * 8 * C                            # device rows, those past npix pixels 0
         npanels = max(1, -(-nrows // ROWBLOCK))
         self._upload("pix", pix)
-        self._upload("deriv", vd.deriv)
+        # derivative table of the vertices of the used pixels' triangles only; vrow: vertex -> table row
+        used_tri = np.zeros(m.triangles.shape[0], bool)
+        used_tri[tri.ravel()[pix]] = True
+        used_vtx = np.zeros(m.mean.shape[0], bool)
+        used_vtx[m.triangles[used_tri].ravel()] = True
+        rows = np.flatnonzero(used_vtx)
+        vrow = np.zeros(m.mean.shape[0], np.int32)
+        vrow[rows] = np.arange(rows.size, dtype=np.int32)
+        self._upload("vrow", vrow)
+        self._upload("deriv", geo.vertex_derivatives(m, self.topology, params, vd, rows))
         self._upload("target", target)
         jbuf = self._buf("J", 4 * npanels * ROWBLOCK * nc)
         th, tw, _ = m.texture_mean.shape
@@ -322,7 +331,7 @@ class Renderer:
                                 self._pool["main_tri"], self._pool["shadow_depth"], np.int32(self.shadow_size),
                                 smbuf, np.int32(self.shadow_size > 0), self._pool["tris"],
                                 self._pool["main_q"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
-                                self._pool["deriv"], np.int32(7 + K), self._pool["tex"], self._pool["tex_modes"],
+                                self._pool["vrow"], self._pool["deriv"], np.int32(7 + K), self._pool["tex"], self._pool["tex_modes"],
                                 np.int32(Lm), np.int32(tw), np.int32(th), self._constant(lp),
                                 self._constant(dlp), np.int32(cam.is_weak), self._pool["target"], jbuf,
                                 np.int32(nc))
