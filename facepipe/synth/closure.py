@@ -96,7 +96,7 @@ class Closure:
 
     def _build_topology(self) -> None:
         n = self.n
-        tris, kinds, uvs = [], [], []
+        tris, kinds = [], []
         nxt = n
         self._eye_ranges = []
         for loop in self.eye_loops:

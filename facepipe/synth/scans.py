@@ -21,7 +21,8 @@ from pathlib import Path
 import igl
 import numpy as np
 
-from facepipe.synth.albedo import person_texture, sample_bilinear
+from facepipe.render.geometry import F_AXES
+from facepipe.synth.albedo import load_albedo, person_texture, sample_bilinear
 from facepipe.synth.closure import KIND_EYE, KIND_MODEL, KIND_MOUTH, Closure
 from facepipe.synth.ict import IctModel
 from facepipe.synth.scanner import RangeScan, ScannerConfig, scan
@@ -190,9 +191,8 @@ def make_scan(model: IctModel, closure: Closure, albedo_mean: np.ndarray, albedo
     verts = np.concatenate([head_scan, torso_scan])
     tris = np.concatenate([closed.triangles, tt + len(head_scan)])
     kind = np.concatenate([closed.tri_kind, np.full(len(tt), KIND_TORSO, np.uint8)])
-    M = len(model.triangles)
     tex = person_texture(albedo_mean, albedo_modes, subject.texture)
-    F_AXES = np.array([1.0, -1.0, -1.0])         # scan frame <-> OpenCV camera frame
+    axes = np.diag(F_AXES)                       # scan frame <-> OpenCV camera frame
     local_uv = closed.local_uv
 
     def albedo(tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -218,8 +218,8 @@ def make_scan(model: IctModel, closure: Closure, albedo_mean: np.ndarray, albedo
     def luminance(tri, bary):
         return albedo(tri, bary) @ np.array([0.3, 0.59, 0.11])
 
-    rs: RangeScan = scan(verts * F_AXES, tris, luminance, cfg, rng)
-    V = rs.vertices * F_AXES
+    rs: RangeScan = scan(verts * axes, tris, luminance, cfg, rng)
+    V = rs.vertices * axes
     # colour camera: albedo x (ambient + diffuse Lambert + a little specular), smooth normals
     vn = igl.per_vertex_normals(verts, tris)
     nrm = np.einsum("pk,pkd->pd", rs.bary, vn[tris[rs.tri_id]])
@@ -263,8 +263,6 @@ def _model_cached(path: str, mtime_ns: int) -> tuple[IctModel, Closure]:
 
 @functools.lru_cache(maxsize=2)
 def _albedo_cached(path: str, mtime_ns: int) -> tuple[np.ndarray, np.ndarray]:
-    from facepipe.synth.albedo import load_albedo
-
     return load_albedo(path)
 
 
