@@ -46,7 +46,7 @@ def slow_write(ctx):
     with open(ctx.outputs["out"], "w") as fh:
         fh.write("BEGIN\\n")
         for i in range(0, len(body), 4096):
-            fh.write(body[i:i + 4096]); fh.flush(); time.sleep(0.002)
+            fh.write(body[i:i + 4096]); fh.flush(); time.sleep(0.005)
         fh.write("END\\n")
 
 def combine(ctx):
