@@ -23,13 +23,20 @@ TILE = 8                     # rasterizer tile edge (pixels)
 F_AXES = np.diag([1.0, -1.0, -1.0])   # model axes (y up, facing +z) -> OpenCV camera axes
 
 
+def axis_rotations(rx: float, ry: float, rz: float):
+    """The elementary rotations (Rx, Ry, Rz), each (3,3), by angles in radians."""
+    cx, cy, cz = np.cos([rx, ry, rz])
+    sx, sy, sz = np.sin([rx, ry, rz])
+    return (np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]]),
+            np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]]),
+            np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]))
+
+
 def euler(r):
     """R = Rz(rz) Ry(ry) Rx(rx) and its derivatives dR (3,3,3): dR[j] = dR/dr_j."""
     cx, cy, cz = np.cos(r)
     sx, sy, sz = np.sin(r)
-    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    rx, ry, rz = axis_rotations(*r)
     drx = np.array([[0, 0, 0], [0, -sx, -cx], [0, cx, -sx]])
     dry = np.array([[-sy, 0, cy], [0, 0, 0], [-cy, 0, -sy]])
     drz = np.array([[-sz, -cz, 0], [cz, -sz, 0], [0, 0, 0]])

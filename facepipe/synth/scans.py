@@ -21,7 +21,7 @@ from pathlib import Path
 import igl
 import numpy as np
 
-from facepipe.render.geometry import F_AXES
+from facepipe.render.geometry import F_AXES, axis_rotations
 from facepipe.synth.albedo import load_albedo, person_texture, sample_bilinear
 from facepipe.synth.closure import KIND_EYE, KIND_MODEL, KIND_MOUTH, Closure
 from facepipe.synth.ict import IctModel
@@ -90,10 +90,7 @@ def rng_for(seed: int, key: str) -> np.random.Generator:
 
 def rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     """R = Ry(yaw) Rx(pitch) Rz(roll), radians, model frame (y up, face towards +z)."""
-    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
-    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    Rx = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
-    Rz = np.array([[cr, -sr, 0], [sr, cr, 0], [0, 0, 1]])
+    Rx, Ry, Rz = axis_rotations(pitch, yaw, roll)
     return Ry @ Rx @ Rz
 
 
