@@ -367,6 +367,15 @@ def test_dry_run_does_nothing(tmp_path):
     assert proc.returncode == 0
     assert "upper: 4 to run" in out and "not built yet" in out
     assert runs(tmp_path) == []
+    run(tmp_path)
+    (tmp_path / "inputs/t1.txt").write_text("changed")
+    proc = _cli(tmp_path, "run", "--dry-run")
+    out, _ = proc.communicate(timeout=60)
+    assert "upper: 1 to run" in out and "t1: inputs changed: text" in out
+    # a stale upstream item is not done, so the reduce already sees its inputs change
+    assert "combine: 1 to run" in out and "_all: inputs changed: parts" in out
+    n = len(runs(tmp_path))
+    assert run(tmp_path) == 0 and runs(tmp_path)[n:] == ["upper/t1", "combine/None"]
 
 
 def test_stage_errors_are_facepipe_errors(tmp_path):
