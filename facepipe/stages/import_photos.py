@@ -13,4 +13,4 @@ def run(ctx):
                         ctx.inputs["landmarks"], numbers["edge_as_0_based"], numbers["edge_as_1_based"])
     write_image(ctx.outputs["image"], img)
     write_landmarks(ctx.outputs["landmarks"], lm)
-    return {"numbers": numbers}
+    return numbers

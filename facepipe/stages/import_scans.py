@@ -12,5 +12,5 @@ def run(ctx):
                                   meta.get("units", ctx.dataset.get("units", "auto")), ctx.item)
     write_mesh(ctx.outputs["mesh"], mesh, binary=True)
     write_landmarks(ctx.outputs["landmarks"], lm, mesh_name=ctx.final_outputs["mesh"].name)
-    return {"numbers": {"vertices": len(mesh.vertices), "faces": len(mesh.faces), "landmarks": len(lm),
-                        "unit_scale": scale, "coloured": mesh.colors is not None}}
+    return {"vertices": len(mesh.vertices), "faces": len(mesh.faces), "landmarks": len(lm),
+            "unit_scale": scale, "coloured": mesh.colors is not None}

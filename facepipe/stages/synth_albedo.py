@@ -15,4 +15,4 @@ def run(ctx):
     save_albedo(ctx.outputs["albedo"], mean, modes, numbers)
     write_image(ctx.outputs["preview"], mean)
     ctx.log.info("albedo: %s", numbers)
-    return {"numbers": numbers}
+    return numbers

@@ -18,4 +18,4 @@ def run(ctx):
             raise InputError(landmarks[item], "lacks the nose tip (landmark '30')", item)
         scans[item] = (m.vertices, m.faces, m.colors, lm["30"])
     raw_scans_figure(ctx.outputs["figure"], scans, columns=ctx.params["columns"])
-    return {"numbers": {"scans_shown": len(scans)}}
+    return {"scans_shown": len(scans)}

@@ -18,4 +18,4 @@ def run(ctx):
     write_image(ctx.outputs["image"], img, quality=p["quality"])
     write_landmarks(ctx.outputs["landmarks"], pts)
     write_json(ctx.outputs["truth"], truth)
-    return {"numbers": {"visible_landmarks": int(sum(truth["landmarks_visible"]))}}
+    return {"visible_landmarks": int(sum(truth["landmarks_visible"]))}

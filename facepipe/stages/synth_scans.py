@@ -20,6 +20,6 @@ def run(ctx):
                             scanner_config(ctx.params))
     scans.write_scan(result, ctx.outputs["mesh"], ctx.outputs["landmarks"], ctx.outputs["truth"])
     t = result.truth
-    return {"numbers": {"vertices": int(len(result.vertices)), "faces": int(len(result.faces)),
-                        "outliers": int(t["outlier"].sum()), "noise_sigma_mm": float(t["noise_sigma"]),
-                        "expression": str(t["expression_label"])}}
+    return {"vertices": int(len(result.vertices)), "faces": int(len(result.faces)),
+            "outliers": int(t["outlier"].sum()), "noise_sigma_mm": float(t["noise_sigma"]),
+            "expression": str(t["expression_label"])}
