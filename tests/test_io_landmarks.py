@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 from facepipe import DATA_DIR
 from facepipe.errors import InputError
 from facepipe.io import CANONICAL_13, IBUG68_NAMES, read_image, read_landmarks, read_mesh, write_landmarks
+from tests.helpers import expect_input_error
 
 JAMES = DATA_DIR / "scans/james"
 DEMO_CSV = DATA_DIR / "scans/meshmonk-demoface/DemoFaceLandmarks.csv"
@@ -126,12 +127,7 @@ def test_pts_round_trip(tmp_path):
 
 
 def _expect(path, *words):
-    with pytest.raises(InputError) as e:
-        read_landmarks(path)
-    msg = str(e.value)
-    assert str(path) in msg, msg
-    for w in words:
-        assert w in msg, msg
+    return expect_input_error(read_landmarks, path, *words)
 
 
 def test_bad_landmark_files(tmp_path):

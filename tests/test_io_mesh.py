@@ -8,8 +8,8 @@ import pymeshlab
 import pytest
 
 from facepipe import DATA_DIR
-from facepipe.errors import InputError
 from facepipe.io import Mesh, read_image, read_mesh, write_mesh
+from tests.helpers import expect_input_error
 
 JAMES = DATA_DIR / "scans/james/james.obj"
 DEMOFACE = DATA_DIR / "scans/meshmonk-demoface/DemoFace_10K.obj"
@@ -153,13 +153,7 @@ def test_ascii_ply_polygons(tmp_path):
 
 
 def _expect(path, *words):
-    with pytest.raises(InputError) as e:
-        read_mesh(path)
-    msg = str(e.value)
-    assert str(path) in msg, msg
-    for w in words:
-        assert w in msg, msg
-    return msg
+    return expect_input_error(read_mesh, path, *words)
 
 
 def test_bad_meshes(tmp_path):
