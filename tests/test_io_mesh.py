@@ -187,3 +187,37 @@ def test_bad_meshes(tmp_path):
     (tmp_path / "notex.obj").write_text("mtllib notex.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     (tmp_path / "notex.mtl").write_text("newmtl a\nmap_Kd missing.png\n")
     _expect(tmp_path / "notex.obj", "missing.png", "does not exist")
+
+
+def test_malformed_ply_headers_are_input_errors(tmp_path):
+    """Negative element counts, negative or huge list lengths and non-integer ASCII indices
+    are clear errors naming the file, not tracebacks or silent truncation."""
+    import struct
+
+    def binary(vertex_count="3", face_count="1", list_type="char", list_len=3):
+        head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {vertex_count}\nproperty float x\n"
+                f"property float y\nproperty float z\nelement face {face_count}\n"
+                f"property list {list_type} int vertex_indices\nend_header\n").encode()
+        verts = np.zeros((3, 3), "<f4").tobytes()
+        fmt = {"char": "<b", "uchar": "<B", "int": "<i", "uint": "<I"}[list_type]
+        return head + verts + struct.pack(fmt, list_len) + np.arange(3, dtype="<i4").tobytes()
+
+    cases = {
+        "neg_vertices.ply": (binary(vertex_count="-3"), ("element 'vertex'", "count -3")),
+        "neg_faces.ply": (binary(face_count="-1"), ("element 'face'", "count -1")),
+        "huge_faces.ply": (binary(face_count="4000000000"), ("element 'face'", "4000000000")),
+        "neg_list.ply": (binary(list_len=-2), ("list length -2", "face")),
+        "huge_list.ply": (binary(list_type="uint", list_len=3_000_000_000), ("list length 3000000000", "face")),
+    }
+    for name, (data, words) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        _expect(tmp_path / name, *words)
+
+    head = ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+            "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
+    (tmp_path / "frac.ply").write_text(head + "3 0 1.7 2\n")
+    _expect(tmp_path / "frac.ply", "not an integer", "1.7", "face")
+    (tmp_path / "frac_len.ply").write_text(head + "3.5 0 1 2\n")
+    _expect(tmp_path / "frac_len.ply", "not an integer", "face")
+    (tmp_path / "neg_ascii.ply").write_text(head.replace("element face 1", "element face -1"))
+    _expect(tmp_path / "neg_ascii.ply", "count -1")

@@ -182,7 +182,10 @@ def _parse_ply_header(path: Path, data: bytes):
             elif tok[0] == "comment":
                 comments.append(raw.strip()[len("comment"):].strip())
             elif tok[0] == "element":
-                elements.append({"name": tok[1], "count": int(tok[2]), "props": []})
+                count = int(tok[2])
+                if count < 0:
+                    raise ValueError(f"element {tok[1]!r} has count {count}")
+                elements.append({"name": tok[1], "count": count, "props": []})
             elif tok[0] == "property":
                 if tok[1] == "list":
                     elements[-1]["props"].append((tok[4], _PLY_TYPES[tok[2]], _PLY_TYPES[tok[3]]))
@@ -261,6 +264,10 @@ def _ply_binary_elements(path, data, offset, elements, endian):
     for el in elements:
         props, n = el["props"], el["count"]
         lists = [p for p in props if p[1] is not None]
+        min_row = sum(np.dtype(v if c is None else c).itemsize for _, c, v in props)
+        if n * min_row > len(data) - offset:
+            raise InputError(path, f"element {el['name']!r} declares {n} rows, at least {n * min_row} bytes, "
+                                   f"but the file has {len(data) - offset} bytes left at byte {offset} (truncated or corrupt)")
         if lists and n:
             counts = []
             pos = offset
@@ -271,8 +278,10 @@ def _ply_binary_elements(path, data, offset, elements, endian):
                     if pos + np.dtype(ctype).itemsize > len(data):
                         raise InputError(path, f"truncated in element {el['name']!r} (file ends at byte {len(data)})")
                     k = int(np.frombuffer(data, endian + ctype, 1, pos)[0])
+                    pos += np.dtype(ctype).itemsize
+                    _check_list_length(path, el["name"], name, k, k * np.dtype(vtype).itemsize, len(data) - pos)
                     counts.append(k)
-                    pos += np.dtype(ctype).itemsize + k * np.dtype(vtype).itemsize
+                    pos += k * np.dtype(vtype).itemsize
             it = iter(counts)
             ks = [next(it) if p[1] is not None else 0 for p in props]
         else:
@@ -300,6 +309,13 @@ def _ply_binary_elements(path, data, offset, elements, endian):
     return out
 
 
+def _check_list_length(path: Path, element: str, prop: str, k: int, nbytes: int, left: int) -> None:
+    """A binary list length must be non-negative and its values must fit in the file."""
+    if k < 0 or nbytes > left:
+        why = "negative" if k < 0 else f"truncated or corrupt: needs {nbytes} bytes, the file has {left} left"
+        raise InputError(path, f"list length {k} of property {prop!r} in element {element!r} ({why})")
+
+
 def _ply_binary_walk(path, data, offset, el, endian):
     """Row-by-row decode of an element with lists of varying length."""
     cols = {p[0]: [] for p in el["props"]}
@@ -313,6 +329,7 @@ def _ply_binary_walk(path, data, offset, el, endian):
                 else:
                     k = int(np.frombuffer(data, endian + ctype, 1, offset)[0])
                     offset += np.dtype(ctype).itemsize
+                    _check_list_length(path, el["name"], name, k, k * np.dtype(vtype).itemsize, len(data) - offset)
                     cols[name].append(np.frombuffer(data, endian + vtype, k, offset))
                     cnts[name].append(k)
                     offset += k * np.dtype(vtype).itemsize
@@ -346,7 +363,7 @@ def _ply_ascii_elements(path, body: bytes, elements):
 def _ply_ascii_table(chunk, props):
     first, ks, i = chunk[0].split(), [], 0
     for _, ctype, _ in props:  # list lengths from the first row
-        k = 0 if ctype is None else int(float(first[i]))
+        k = 0 if ctype is None else _as_int(first[i])
         ks.append(k)
         i += 1 if ctype is None else 1 + k
     has_lists = any(p[1] is not None for p in props)
@@ -377,9 +394,24 @@ def _ply_ascii_table(chunk, props):
     for name, ctype, vtype in props:
         if vtype[0] in "iu":
             v = table[name] if ctype is None else table[name][0]
-            v = v.astype(np.int64)
-            table[name] = v if ctype is None else (v, table[name][1])
+            table[name] = _integral(v, name) if ctype is None else (_integral(v, name), table[name][1])
     return table
+
+
+def _as_int(token: str) -> int:
+    """An ASCII PLY integer (list length or index); '1.7' is an error, not 1."""
+    try:
+        return int(token)
+    except ValueError:
+        raise ValueError(f"value {token!r} is not an integer") from None
+
+
+def _integral(values: np.ndarray, prop: str) -> np.ndarray:
+    """Values of an integer property read as float64, as int64; non-integers are an error."""
+    frac = values != np.round(values)
+    if frac.any():
+        raise ValueError(f"property {prop!r}: value {values[np.flatnonzero(frac)[0]]!r} is not an integer")
+    return values.astype(np.int64)
 
 
 def _ply_ascii_lists(chunk, props):
@@ -392,7 +424,7 @@ def _ply_ascii_lists(chunk, props):
                 cols[name].append(float(tok[i]))
                 i += 1
             else:
-                k = int(tok[i])
+                k = _as_int(tok[i])
                 if i + 1 + k > len(tok):
                     raise ValueError(f"line {line!r} is shorter than its list length {k}")
                 cols[name].extend(float(t) for t in tok[i + 1 : i + 1 + k])
@@ -404,7 +436,7 @@ def _ply_ascii_lists(chunk, props):
     for name, ctype, vtype in props:
         arr = np.array(cols[name], np.float64)
         if vtype[0] in "iu":
-            arr = arr.astype(np.int64)
+            arr = _integral(arr, name)
         table[name] = arr if ctype is None else (arr, np.array(cnts[name], np.int64))
     return table
 
