@@ -138,3 +138,49 @@ def test_bad_images(tmp_path):
         write_image(tmp_path / "a.jpg", np.zeros((2, 2)), bits=16)
     with pytest.raises(InputError, match="x.png.*non-finite"):
         write_image(tmp_path / "x.png", np.full((2, 2), np.nan))
+
+
+def _png_bomb(width, height, depth, ctype=2):
+    """A tiny PNG declaring width x height pixels of zeros (compressed row by row)."""
+    channels = {0: 1, 2: 3, 6: 4}[ctype]
+    z = zlib.compressobj(9)
+    row = bytes(1 + width * channels * depth // 8)
+    body = b"".join(z.compress(row) for _ in range(height)) + z.flush()
+
+    def chunk(k, b):
+        return struct.pack(">I", len(b)) + k + b + struct.pack(">I", zlib.crc32(k + b))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, depth, ctype, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) + chunk(b"IEND", b"")
+
+
+def test_decompression_bombs_refused_before_decoding(tmp_path, monkeypatch):
+    """An 8000x8000 16-bit PNG of a few hundred KB (it took 5.3 GB to decode) and its 8-bit
+    twin are refused from their headers, with the pixel count and the limit in the message."""
+    import tracemalloc
+
+    for depth in (16, 8):
+        p = tmp_path / f"bomb{depth}.png"
+        p.write_bytes(_png_bomb(8000, 8000, depth))
+        assert p.stat().st_size < 1_000_000
+        tracemalloc.start()
+        with pytest.raises(InputError) as e:
+            read_image(p)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        msg = str(e.value)
+        assert str(p) in msg and "64000000 pixels" in msg and "50000000" in msg, msg
+        assert peak < 20e6, f"{peak / 1e6:.0f} MB allocated before refusing"
+
+    small = tmp_path / "small.jpg"
+    write_image(small, np.zeros((100, 120, 3)))
+    with pytest.raises(InputError, match="small.jpg.*12000 pixels is over the limit of 5000"):
+        read_image(small, max_pixels=5000)
+    monkeypatch.setenv("FACEPIPE_MAX_IMAGE_PIXELS", "11999")
+    with pytest.raises(InputError, match="over the limit of 11999"):
+        read_image(small)
+    monkeypatch.setenv("FACEPIPE_MAX_IMAGE_PIXELS", "12000")
+    assert read_image(small).shape == (100, 120, 3)
+    monkeypatch.setenv("FACEPIPE_MAX_IMAGE_PIXELS", "lots")
+    with pytest.raises(InputError, match="FACEPIPE_MAX_IMAGE_PIXELS.*'lots'"):
+        read_image(small)

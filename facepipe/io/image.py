@@ -3,13 +3,18 @@
 C is 1 (grey), 3 (RGB) or 4 (RGBA); grey+alpha becomes RGBA. Row 0 is the top of the
 image, column 0 the left, so pixel (row, col) = (y, x) in 0-based pixel coordinates.
 Pillow decodes everything except 16-bit PNGs, which Pillow cannot hold in colour; those
-are read and written by the small PNG codec here (all five PNG row filters, no interlace).
+are read and written by imagecodecs (libpng).
+
+Every decoder reads the image's size from its header first and refuses an image of more
+than ``max_pixels`` pixels before decoding it (a few hundred KB of PNG can declare
+8000x8000 pixels and take gigabytes to decode): the limit is ``DEFAULT_MAX_PIXELS``, or the
+environment variable ``FACEPIPE_MAX_IMAGE_PIXELS``, or the ``max_pixels`` argument.
 """
 
 from __future__ import annotations
 
+import os
 import struct
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +23,29 @@ from facepipe.atomic import atomic_path
 from facepipe.errors import InputError
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-_PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> samples per pixel
+DEFAULT_MAX_PIXELS = 50_000_000  # 50 megapixels: above any camera photo the fitting needs
+MAX_PIXELS_ENV = "FACEPIPE_MAX_IMAGE_PIXELS"
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Read a PNG/JPEG/PPM (8 or 16 bit) as float32 (H,W,C) in [0,1]; InputError if unreadable."""
+def max_image_pixels() -> int:
+    """The pixel limit in force: ``$FACEPIPE_MAX_IMAGE_PIXELS`` if set, else DEFAULT_MAX_PIXELS."""
+    value = os.environ.get(MAX_PIXELS_ENV)
+    if value is None:
+        return DEFAULT_MAX_PIXELS
+    try:
+        limit = int(value)
+    except ValueError:
+        limit = 0
+    if limit <= 0:
+        raise InputError(MAX_PIXELS_ENV, f"must be a positive whole number of pixels, got {value!r}")
+    return limit
+
+
+def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
+    """Read a PNG/JPEG/PPM (8 or 16 bit) as float32 (H,W,C) in [0,1]; InputError if unreadable
+    or larger than ``max_pixels`` (default: :func:`max_image_pixels`)."""
     path = Path(path)
+    limit = max_image_pixels() if max_pixels is None else int(max_pixels)
     try:
         data = path.read_bytes()
     except OSError as e:
@@ -31,9 +53,9 @@ def read_image(path: str | Path) -> np.ndarray:
     if not data:
         raise InputError(path, "empty file")
     if data.startswith(_PNG_MAGIC) and len(data) > 25 and data[24] == 16:
-        img = _png16_decode(path, data)
+        img = _png16_decode(path, data, limit)
     else:
-        img = _pillow_decode(path, data)
+        img = _pillow_decode(path, data, limit)
     if img.shape[2] == 2:  # grey + alpha -> RGBA
         img = np.concatenate([np.repeat(img[:, :, :1], 3, axis=2), img[:, :, 1:]], axis=2)
     return np.ascontiguousarray(img, dtype=np.float32)
@@ -63,7 +85,10 @@ def write_image(path: str | Path, image: np.ndarray, bits: int = 8, quality: int
     img = np.clip(img, 0.0, 1.0)
     with atomic_path(path) as tmp:
         if bits == 16:
-            tmp.write_bytes(_png16_encode(np.round(img * 65535.0).astype(np.uint16)))
+            import imagecodecs
+
+            u16 = np.round(img * 65535.0).astype(np.uint16)
+            tmp.write_bytes(imagecodecs.png_encode(u16[:, :, 0] if u16.shape[2] == 1 else u16))
         else:
             from PIL import Image
 
@@ -108,13 +133,20 @@ def write_exr(path: str | Path, channels: dict[str, np.ndarray], half: bool = Fa
         OpenEXR.File(header, arrs).write(str(tmp))
 
 
-def _pillow_decode(path: Path, data: bytes) -> np.ndarray:
+def _check_size(path: Path, width: int, height: int, limit: int) -> None:
+    if width * height > limit:
+        raise InputError(path, f"image of {width}x{height} = {width * height} pixels is over the limit of {limit} "
+                               f"pixels (refused before decoding; raise it with {MAX_PIXELS_ENV})")
+
+
+def _pillow_decode(path: Path, data: bytes, limit: int) -> np.ndarray:
     import io
 
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(io.BytesIO(data)) as im:
+            _check_size(path, im.width, im.height, limit)  # the header is read, the pixels are not
             im.load()
             mode = im.mode
             if mode == "P":
@@ -137,84 +169,17 @@ def _pillow_decode(path: Path, data: bytes) -> np.ndarray:
     return arr[:, :, None] if arr.ndim == 2 else arr
 
 
-def _png_chunks(path: Path, data: bytes):
-    pos = len(_PNG_MAGIC)
-    while pos + 8 <= len(data):
-        n, kind = struct.unpack(">I4s", data[pos : pos + 8])
-        body = data[pos + 8 : pos + 8 + n]
-        if len(body) < n:
-            raise InputError(path, f"truncated PNG chunk {kind!r}")
-        yield kind, body
-        if kind == b"IEND":
-            return
-        pos += 12 + n
-    raise InputError(path, "truncated PNG (no IEND chunk)")
+def _png16_decode(path: Path, data: bytes, limit: int) -> np.ndarray:
+    """Decode a 16-bit PNG to float32 (H,W,C) in [0,1] (imagecodecs), after the size check."""
+    import imagecodecs
 
-
-def _png16_decode(path: Path, data: bytes) -> np.ndarray:
-    """Decode a 16-bit non-interlaced PNG to float32 (H,W,C) in [0,1]."""
-    chunks = list(_png_chunks(path, data))
-    if chunks[0][0] != b"IHDR":
+    if data[12:16] != b"IHDR":
         raise InputError(path, "PNG does not start with IHDR")
-    w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", chunks[0][1][:13])
-    if ctype not in _PNG_CHANNELS or interlace:
-        raise InputError(path, f"unsupported 16-bit PNG (colour type {ctype}, interlace {interlace})")
-    c = _PNG_CHANNELS[ctype]
+    width, height = struct.unpack(">II", data[16:24])
+    _check_size(path, width, height, limit)
     try:
-        raw = zlib.decompress(b"".join(b for k, b in chunks if k == b"IDAT"))
-    except zlib.error as e:
-        raise InputError(path, f"corrupt PNG image data ({e})") from e
-    stride = w * c * 2
-    if len(raw) != h * (stride + 1):
-        raise InputError(path, f"PNG image data has {len(raw)} bytes, expected {h * (stride + 1)}")
-    rows = np.frombuffer(raw, np.uint8).reshape(h, stride + 1)
-    out = np.zeros((h, stride), np.uint8)
-    prev = np.zeros(stride, np.uint8)
-    bpp = c * 2
-    for y in range(h):
-        kind, line = rows[y, 0], rows[y, 1:]
-        if kind == 0:
-            cur = line.copy()
-        elif kind == 1:
-            cur = (np.cumsum(line.reshape(w, bpp).astype(np.int64), axis=0) & 255).astype(np.uint8).reshape(-1)
-        elif kind == 2:
-            cur = line + prev
-        elif kind in (3, 4):
-            cur = _unfilter_sequential(kind, line, prev, bpp)
-        else:
-            raise InputError(path, f"bad PNG filter type {kind}", f"row {y}")
-        out[y] = cur
-        prev = cur
-    return (out.view(">u2").reshape(h, w, c).astype(np.float32) / np.float32(65535.0))
-
-
-def _unfilter_sequential(kind: int, line: np.ndarray, prev: np.ndarray, bpp: int) -> np.ndarray:
-    """PNG Average (3) and Paeth (4) filters, which depend on the already decoded left pixel."""
-    f, b = line.tolist(), prev.tolist()
-    x = [0] * len(f)
-    for i in range(len(f)):
-        a = x[i - bpp] if i >= bpp else 0
-        if kind == 3:
-            x[i] = (f[i] + ((a + b[i]) >> 1)) & 255
-        else:
-            cc = b[i - bpp] if i >= bpp else 0
-            p = a + b[i] - cc
-            pa, pb, pc = abs(p - a), abs(p - b[i]), abs(p - cc)
-            pred = a if pa <= pb and pa <= pc else b[i] if pb <= pc else cc
-            x[i] = (f[i] + pred) & 255
-    return np.array(x, np.uint8)
-
-
-def _png16_encode(img: np.ndarray) -> bytes:
-    """Encode uint16 (H,W,C), C in 1,3,4, as a PNG with the Up filter on every row."""
-    h, w, c = img.shape
-    ctype = {1: 0, 3: 2, 4: 6}[c]
-    rows = img.astype(">u2").reshape(h, w * c).view(np.uint8)
-    up = rows - np.concatenate([np.zeros((1, rows.shape[1]), np.uint8), rows[:-1]])
-    raw = np.concatenate([np.full((h, 1), 2, np.uint8), up], axis=1).tobytes()
-
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
-
-    ihdr = struct.pack(">IIBBBBB", w, h, 16, ctype, 0, 0, 0)
-    return _PNG_MAGIC + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+        u16 = imagecodecs.png_decode(data)
+    except Exception as e:  # imagecodecs.PngError and friends carry libpng's message
+        raise InputError(path, f"corrupt or truncated PNG ({e})") from e
+    u16 = u16[:, :, None] if u16.ndim == 2 else u16
+    return u16.astype(np.float32) / np.float32(65535.0)
