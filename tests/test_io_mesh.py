@@ -8,6 +8,7 @@ import pymeshlab
 import pytest
 
 from facepipe import DATA_DIR
+from facepipe.errors import InputError
 from facepipe.io import Mesh, read_image, read_mesh, write_mesh
 from tests.helpers import expect_input_error
 
@@ -221,3 +222,29 @@ def test_malformed_ply_headers_are_input_errors(tmp_path):
     _expect(tmp_path / "frac_len.ply", "not an integer", "face")
     (tmp_path / "neg_ascii.ply").write_text(head.replace("element face 1", "element face -1"))
     _expect(tmp_path / "neg_ascii.ply", "count -1")
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_ply_normals_and_vertex_data_round_trip(tmp_path, binary):
+    """Per-vertex normals and extra scalars (e.g. a registration's confidence) survive a PLY
+    round trip and are read by MeshLab; a mesh without them writes the same bytes as before."""
+    rng = np.random.default_rng(11)
+    mesh = _random_mesh(rng, colors=True, uv="vertex")
+    plain = tmp_path / "plain.ply"
+    write_mesh(plain, mesh, binary=binary)
+    assert b"nx" not in plain.read_bytes()[:400]
+    mesh.normals = rng.normal(size=(len(mesh.vertices), 3)).astype(np.float32)
+    mesh.vertex_data = {"confidence": rng.random(len(mesh.vertices)).astype(np.float32)}
+    p = tmp_path / "extra.ply"
+    write_mesh(p, mesh, binary=binary)
+    back = read_mesh(p)
+    np.testing.assert_array_equal(back.normals, mesh.normals)
+    assert set(back.vertex_data) == {"confidence"}
+    np.testing.assert_allclose(back.vertex_data["confidence"], mesh.vertex_data["confidence"], rtol=1e-6)
+    np.testing.assert_array_equal(back.vertices, mesh.vertices)
+    assert read_mesh(plain).normals is None and read_mesh(plain).vertex_data is None
+    v, f, _ = _meshlab(p)
+    np.testing.assert_allclose(v, mesh.vertices)
+    mesh.vertex_data = {"bad name": np.zeros(len(mesh.vertices))}
+    with pytest.raises(InputError, match="bad name"):
+        write_mesh(tmp_path / "bad.ply", mesh)

@@ -1,8 +1,9 @@
 """Triangle meshes: PLY (ASCII, binary little/big endian) and Wavefront OBJ (+ .mtl texture).
 
 Coordinates are kept in the file's units (see ``facepipe.io.units`` for conversion to mm).
-Polygons are triangulated as fans ``(0, j, j+1)``; PLY properties and OBJ statements
-the mesh does not carry (normals, extra per-vertex data, groups) are ignored.
+Polygons are triangulated as fans ``(0, j, j+1)``. PLY vertex normals (nx, ny, nz) and any
+other scalar vertex property (e.g. a registration's per-vertex confidence) are kept; OBJ
+normals and groups are ignored.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ class Mesh:
     colors: (N,3) float32 in [0,1]. uv: (N,2) per vertex, or (T,2) with face_uv (M,3) int32
     giving each triangle corner's index into uv (OBJ-style, allows seams). uv origin is the
     bottom-left of the texture (OBJ/PLY convention). texture: (H,W,C) float32 in [0,1].
+    normals: (N,3) float32 per-vertex normals. vertex_data: extra per-vertex scalars,
+    name -> (N,) float32 (PLY ``property float NAME``; names are PLY identifiers).
     """
 
     vertices: np.ndarray
@@ -37,6 +40,8 @@ class Mesh:
     face_uv: np.ndarray | None = None
     texture: np.ndarray | None = None
     texture_path: Path | None = None
+    normals: np.ndarray | None = None
+    vertex_data: dict[str, np.ndarray] | None = None
 
     def corner_uv(self) -> np.ndarray | None:
         """Texture coordinates per triangle corner, (M,3,2) float64, or None without uv."""
@@ -131,6 +136,19 @@ def _validate(mesh: Mesh, path: Path) -> None:
         mesh.uv = uv
     elif mesh.face_uv is not None:
         raise InputError(path, "face_uv given without uv")
+    if mesh.normals is not None:
+        nrm = np.asarray(mesh.normals, dtype=np.float32)
+        if nrm.shape != (len(v), 3) or not np.isfinite(nrm).all():
+            raise InputError(path, f"normals must be finite with shape {(len(v), 3)}, got {nrm.shape}")
+        mesh.normals = nrm
+    if mesh.vertex_data:
+        data = {}
+        for name, values in mesh.vertex_data.items():
+            a = np.asarray(values, dtype=np.float32)
+            if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name) or a.shape != (len(v),):
+                raise InputError(path, f"vertex data {name!r}: need an identifier and shape {(len(v),)}, got {a.shape}")
+            data[name] = a
+        mesh.vertex_data = data
 
 
 def _check_index(path: Path, idx: np.ndarray, n: int, row: str, what: str) -> None:
@@ -215,15 +233,23 @@ def _read_ply(path: Path, data: bytes) -> Mesh:
             raise InputError(path, f"vertex element lacks property {k!r}")
     vertices = np.stack([np.asarray(vert[k], np.float64) for k in "xyz"], axis=1)
     colors = uv = face_uv = None
+    used = {"x", "y", "z"}
     for names in _COLOR_NAMES:
         if all(k in vert for k in names):
             c = np.stack([np.asarray(vert[k]) for k in names], axis=1)
             colors = (c / 255.0 if np.issubdtype(c.dtype, np.integer) else c).astype(np.float32)
+            used.update(names)
             break
     for names in _UV_NAMES:
         if all(k in vert for k in names):
             uv = np.stack([np.asarray(vert[k], np.float64) for k in names], axis=1)
+            used.update(names)
             break
+    normals = None
+    if all(k in vert for k in ("nx", "ny", "nz")):
+        normals = np.stack([np.asarray(vert[k], np.float32) for k in ("nx", "ny", "nz")], axis=1)
+        used.update(("nx", "ny", "nz"))
+    extra = {k: np.asarray(a, np.float32) for k, a in vert.items() if k not in used and not isinstance(a, tuple)}
     face = tables.get("face", {})
     key = "vertex_indices" if "vertex_indices" in face else "vertex_index"
     if key not in face:
@@ -243,7 +269,7 @@ def _read_ply(path: Path, data: bytes) -> Mesh:
             texture_path = path.parent / c.split(None, 1)[1]
             texture = _load_texture(path, texture_path)
             break
-    return Mesh(vertices, faces, colors, uv, face_uv, texture, texture_path)
+    return Mesh(vertices, faces, colors, uv, face_uv, texture, texture_path, normals, extra or None)
 
 
 def _row_dtype(props, counts, endian) -> np.dtype:
@@ -449,6 +475,10 @@ def _ply_bytes(mesh: Mesh, binary: bool, texname: str | None) -> bytes:
     per_vertex_uv = mesh.uv is not None and mesh.face_uv is None
     if per_vertex_uv:
         vfields += [("s", "<f4"), ("t", "<f4")]
+    if mesh.normals is not None:
+        vfields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    extra = mesh.vertex_data or {}
+    vfields += [(name, "<f4") for name in extra]
     ffields = [("n", "u1"), ("vertex_indices", "<i4", (3,))]
     if mesh.uv is not None and not per_vertex_uv:
         ffields += [("nt", "u1"), ("texcoord", "<f4", (6,))]
@@ -460,6 +490,10 @@ def _ply_bytes(mesh: Mesh, binary: bool, texname: str | None) -> bytes:
         vert["red"], vert["green"], vert["blue"] = c.T
     if per_vertex_uv:
         vert["s"], vert["t"] = mesh.uv.T
+    if mesh.normals is not None:
+        vert["nx"], vert["ny"], vert["nz"] = mesh.normals.T
+    for name, values in extra.items():
+        vert[name] = values
     face = np.zeros(m, ffields)
     face["n"], face["vertex_indices"] = 3, mesh.faces
     if "texcoord" in face.dtype.names:
@@ -478,7 +512,7 @@ def _ply_bytes(mesh: Mesh, binary: bool, texname: str | None) -> bytes:
     if binary:
         return header + vert.tobytes() + face.tobytes()
     buf = io.StringIO()
-    vfmt = ["%.17g"] * 3 + ["%d"] * (3 if mesh.colors is not None else 0) + ["%.9g"] * (2 if per_vertex_uv else 0)
+    vfmt = [{"<f8": "%.17g", "u1": "%d", "<f4": "%.9g"}[t] for _, t in vfields]
     vcols = [vert[k].astype(np.float64) for k, _ in vfields]
     np.savetxt(buf, np.stack(vcols, axis=1), fmt=vfmt)
     fcols = np.concatenate([np.full((m, 1), 3), mesh.faces], axis=1)
