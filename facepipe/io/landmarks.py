@@ -25,31 +25,7 @@ import numpy as np
 
 from facepipe.atomic import write_text
 from facepipe.errors import InputError
-
-CANONICAL_13 = ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51", "57", "8")
-"""The paper's 13 landmarks: eye corners, nose tip, alar, subnasale, mouth corners, lips, chin."""
-
-_JAW = ["right jaw at ear level", "right jaw", "right jaw", "right jaw", "right jaw", "right jaw", "right jaw",
-        "right jaw near chin", "chin (menton)", "left jaw near chin", "left jaw", "left jaw", "left jaw",
-        "left jaw", "left jaw", "left jaw", "left jaw at ear level"]
-IBUG68_NAMES: tuple[str, ...] = tuple(
-    [f"jaw {i}: {d}" for i, d in enumerate(_JAW)]
-    + [f"right eyebrow {i} (outer to inner)" for i in range(5)]
-    + [f"left eyebrow {i} (inner to outer)" for i in range(5)]
-    + ["nose bridge top (between the eyes)", "nose bridge", "nose bridge lower", "nose tip (pronasale)"]
-    + ["right alar (nostril edge)", "right nostril", "subnasale", "left nostril", "left alar (nostril edge)"]
-    + ["right eye outer corner", "right eye upper lid outer", "right eye upper lid inner", "right eye inner corner",
-       "right eye lower lid inner", "right eye lower lid outer"]
-    + ["left eye inner corner", "left eye upper lid inner", "left eye upper lid outer", "left eye outer corner",
-       "left eye lower lid outer", "left eye lower lid inner"]
-    + ["right mouth corner", "upper lip outer right", "upper lip outer right-centre", "upper lip top (labrale superius)",
-       "upper lip outer left-centre", "upper lip outer left", "left mouth corner", "lower lip outer left",
-       "lower lip outer left-centre", "lower lip bottom (labrale inferius)", "lower lip outer right-centre",
-       "lower lip outer right"]
-    + ["right inner mouth corner", "upper lip inner right", "upper lip inner centre", "upper lip inner left",
-       "left inner mouth corner", "lower lip inner left", "lower lip inner centre", "lower lip inner right"]
-)
-"""Human-readable description of each iBUG-68 point (index = name); right/left = the subject's."""
+from facepipe.landmarks import CANONICAL_13, IBUG68_NAMES  # noqa: F401  (re-exported)
 
 # menpo's iBUG-68 groups (its "left" is the image left, i.e. the subject's right): label ->
 # first iBUG index and size. Both menpo spellings (old LJSON labels, newer labeller names).

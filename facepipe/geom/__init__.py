@@ -1,0 +1,8 @@
+"""Plain-array geometry, one job per function (shapes and units in each docstring).
+
+Modules: ``frames`` (axis conventions and the two named rotation conventions),
+``triangles`` (face normals, areas, vertex normals, orientation), ``topology``
+(components, boundary loops, manifoldness, ``mesh_summary``), ``align`` (similarity /
+Umeyama), ``sampling`` (bilinear image lookup). Arrays in, arrays out: no mesh classes,
+no files; lengths are in whatever unit the caller's points are in (mm in this project).
+"""
