@@ -1,0 +1,183 @@
+"""Initialisation without hands (paper §3.3 fitted "in a handheld fashion" from a hand-set
+pose and light; here it is automatic).
+
+* **From 2D landmarks** (all 68 or any subset of at least 4): the pose that best projects
+  the model's mean landmarks onto them (Levenberg-Marquardt on the landmark term from a
+  frontal start at the distance the points' spread implies, best of yaw -35°, 0°, +35°),
+  plus the identity coefficients (with their prior) when 30 or more points are given.
+* **Without landmarks**: a coarse search at the lowest pyramid level over face position
+  (5 x 5 grid over the image), size (3 distances) and yaw (-20°, 0°, +20°); each candidate is
+  scored by the fraction of the sample's variance over the candidate's silhouette that the
+  model leaves unexplained after the best non-negative light intensities (a flat or cluttered
+  region explains badly, the face explains well), then the best is refined.
+* **Light**: for each direction of a 5 x 3 grid (azimuth -60°..60°, elevation -15°..45°) the
+  ambient, diffuse and specular intensities enter the image linearly, so their best
+  non-negative values come from one evaluation's 3 x 3 normal equations; the best direction
+  wins. With ``optimizer = "nlopt"`` the direction is then refined by a bounded
+  derivative-free search (NLopt BOBYQA) over (azimuth, elevation) with the same inner solve.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from facepipe.errors import InputError
+from facepipe.fit.lm import levenberg_marquardt
+from facepipe.fit.objective import Objective, bounds, typical_scales
+from facepipe.render import Camera, Params
+from facepipe.render.geometry import F_AXES
+
+POSE_COLS = np.arange(6)
+INTENSITY_COLS = np.array([9, 10, 11])
+
+
+def frontal_guess(fm, obs: np.ndarray, idx: np.ndarray, camera: Camera, base: Params) -> Params:
+    """A frontal pose whose mean landmarks ``idx`` have the centroid and spread of ``obs`` (n,2) px."""
+    X = fm.landmarks_mean[idx] @ F_AXES.T
+    c3, c2 = X.mean(axis=0), obs.mean(axis=0)
+    s3 = np.sqrt(((X[:, :2] - c3[:2]) ** 2).sum(axis=1).mean())
+    s2 = np.sqrt(((obs - c2) ** 2).sum(axis=1).mean())
+    if s2 < 1e-6:
+        raise InputError(None, "the landmarks all lie on one point", "landmarks")
+    f = base.pose[6]
+    if camera.is_weak:
+        tz = 600.0
+        f = s2 / s3
+        tx, ty = (c2[0] - camera.cx) / f - c3[0], (c2[1] - camera.cy) / f - c3[1]
+    else:
+        zc = f * s3 / s2
+        tx = (c2[0] - camera.cx) * zc / f - c3[0]
+        ty = (c2[1] - camera.cy) * zc / (f * camera.fy / camera.fx) - c3[1]
+        tz = zc - c3[2]
+    pose = np.array([0.0, 0.0, 0.0, tx, ty, tz, f])
+    return Params(pose, base.light.copy(), np.zeros_like(base.shape), np.zeros_like(base.texture))
+
+
+def from_landmarks(obj: Objective, base: Params, fit_identity: bool | None = None, iterations: int = 30):
+    """Pose (and identity when ``fit_identity``, default: 30 or more points) from ``obj``'s
+    landmark term alone. Returns (Params, landmark-only cost)."""
+    fm, obs, idx = obj.fm, obj.lm_obs, obj.lm_idx
+    if idx is None or idx.size < 4:
+        raise InputError(None, f"pose from landmarks needs at least 4 points, got {0 if idx is None else idx.size}",
+                         "landmarks")
+    use_photo = obj.use_photo
+    obj.use_photo = False
+    try:
+        start = frontal_guess(fm, obs, idx, obj.fine_camera, base)
+        lo, hi = bounds(start, 3)
+        best = None
+        for yaw in (-0.6, 0.0, 0.6):
+            p = Params(start.pose.copy(), start.light, start.shape, start.texture)
+            p.pose[1] = yaw
+            p, ev, _ = levenberg_marquardt(obj.evaluate, p, POSE_COLS, typical_scales(p), lo, hi, iterations,
+                                           rtol=1e-7)
+            if best is None or ev.cost < best[1].cost:
+                best = (p, ev)
+        p, ev = best
+        if fit_identity if fit_identity is not None else idx.size >= 30:
+            cols = np.concatenate([POSE_COLS, 14 + np.arange(fm.n_identity)])
+            p, ev, _ = levenberg_marquardt(obj.evaluate, p, cols, typical_scales(p), lo, hi, iterations, rtol=1e-7)
+    finally:
+        obj.use_photo = use_photo
+    return p, ev.cost
+
+
+def solve_intensities(obj: Objective, params: Params):
+    """The best non-negative (ambient, diffuse, specular) for the rest of ``params`` fixed
+    (the image is linear in them): (Params, cost)."""
+    ev = obj.evaluate(params, INTENSITY_COLS)
+    x = params.to_vector()
+    free = np.ones(3, bool)
+    for _ in range(3):
+        d = np.zeros(3)
+        A, b = ev.A[np.ix_(free, free)], ev.b[free]
+        d[free] = -np.linalg.lstsq(A + 1e-12 * np.eye(free.sum()) * max(np.trace(A), 1e-12), b, rcond=None)[0]
+        new = x[INTENSITY_COLS] + d
+        if (new >= 0).all():
+            break
+        free &= new > 0
+        if not free.any():
+            d = -x[INTENSITY_COLS]
+            break
+    new = np.maximum(x[INTENSITY_COLS] + d, 0.0)
+    d = new - x[INTENSITY_COLS]
+    cost = ev.cost + 2 * ev.b @ d + d @ ev.A @ d               # exact: E is quadratic in them
+    x[INTENSITY_COLS] = new
+    return params.from_vector(x), float(cost)
+
+
+def search_light(obj: Objective, params: Params, use_nlopt: bool = False, max_eval: int = 30):
+    """Light direction by grid (and optionally NLopt BOBYQA) with intensities solved inside:
+    (Params, cost, evaluations)."""
+    best, n = None, 0
+    for az in np.radians([-60, -30, 0, 30, 60]):
+        for el in np.radians([-15, 15, 45]):
+            x = params.to_vector()
+            x[7], x[8] = az, el
+            p, c = solve_intensities(obj, params.from_vector(x))
+            n += 1
+            if best is None or c < best[1]:
+                best = (p, c)
+    if use_nlopt:
+        import nlopt
+
+        p0 = best[0]
+        found = {"p": best[0], "c": best[1]}
+
+        def f(z, grad):
+            x = p0.to_vector()
+            x[7], x[8] = z
+            p, c = solve_intensities(obj, p0.from_vector(x))
+            if c < found["c"]:
+                found["p"], found["c"] = p, c
+            return c if np.isfinite(c) else 1e30
+
+        opt = nlopt.opt(nlopt.LN_BOBYQA, 2)
+        opt.set_lower_bounds([-np.radians(85), -np.radians(60)])
+        opt.set_upper_bounds([np.radians(85), np.radians(75)])
+        opt.set_initial_step([np.radians(10), np.radians(10)])
+        opt.set_min_objective(f)
+        opt.set_maxeval(max_eval)
+        opt.set_xtol_abs(np.radians(0.5))
+        try:
+            opt.optimize(p0.to_vector()[7:9])
+        except (nlopt.RoundoffLimited, RuntimeError, ValueError):
+            pass
+        n += opt.get_numevals()
+        best = (found["p"], found["c"])
+    return best[0], best[1], n
+
+
+def unexplained(obj: Objective, params: Params) -> float:
+    """1 - R^2 of the best non-negative light intensities over the silhouette at ``params``."""
+    obj.choose_support(params)
+    S = obj.support
+    if S.sum() < 20:
+        return np.inf
+    _, c = solve_intensities(obj, params)
+    lev = obj.levels[obj.level]
+    t = lev.target[S] if obj.device_path else lev.target_bands[S]
+    var = float(((t - t.mean(axis=0)) ** 2).sum())
+    return (c / obj._norm) / max(var, 1e-12)
+
+
+def coarse_search(obj: Objective, base: Params, camera: Camera, face_width_mm: float = 140.0):
+    """Face position, size and yaw over the whole (coarsest-level) image: (Params, score)."""
+    side = max(camera.width, camera.height) / obj.levels[obj.level].scale      # working px
+    f = base.pose[6]
+    best = None
+    for frac in (0.3, 0.45, 0.65):
+        tz = f * face_width_mm / (frac * side)
+        for gy in np.linspace(0.25, 0.75, 5):
+            for gx in np.linspace(0.25, 0.75, 5):
+                u, v = gx * camera.width, gy * camera.height
+                tx = (u - camera.cx) * tz / f
+                ty = (v - camera.cy) * tz / (f * camera.fy / camera.fx)
+                for yaw in np.radians([-20, 0, 20]):
+                    x = base.to_vector()
+                    x[:6] = [0, yaw, 0, tx, ty + 15.0, tz]
+                    p = base.from_vector(x)
+                    s = unexplained(obj, p)
+                    if best is None or s < best[1]:
+                        best = (p, s)
+    return best
