@@ -45,3 +45,13 @@ def write_bytes(path: str | Path, data: bytes) -> None:
 def write_text(path: str | Path, text: str) -> None:
     """Atomically write ``text`` (UTF-8) to ``path``."""
     write_bytes(path, text.encode("utf-8"))
+
+
+@contextlib.contextmanager
+def atomic_paths(*paths: str | Path) -> Iterator[list[Path]]:
+    """All-or-nothing writes of several files: yield one temporary path per target (as
+    :func:`atomic_path`); only when the block succeeds are they all renamed into place, so
+    a failure while writing any of them leaves every target untouched."""
+    with contextlib.ExitStack() as stack:
+        temps = [stack.enter_context(atomic_path(p)) for p in paths]
+        yield temps

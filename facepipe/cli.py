@@ -79,17 +79,22 @@ def cmd_bench(args) -> int:
 
 def cmd_import_scan(args) -> int:
     """One file: a real scan + landmarks -> ``--out X.ply`` (mm, per-vertex colour), ``X.pp``, ``X.json``."""
+    from facepipe.atomic import atomic_paths
     from facepipe.io import side_paths, write_json, write_landmarks, write_mesh
-    from facepipe.synth.real import import_scan
+    from facepipe.real import import_scan
 
-    mesh, landmarks, scale = import_scan(args.mesh, args.landmarks, args.names, args.units)
     side = side_paths(args.out)
-    write_mesh(args.out, mesh)
-    write_landmarks(side.landmarks, landmarks, mesh_name=Path(args.out).name)
-    write_json(side.json, {"command": "import-scan", "mesh": str(args.mesh), "landmarks": str(args.landmarks),
-                           "units": args.units, "scale_to_mm": scale, "vertices": len(mesh.vertices),
-                           "triangles": len(mesh.faces), "landmark_names": sorted(landmarks, key=int),
-                           "coloured": mesh.colors is not None})
+    scan = import_scan(args.mesh, args.landmarks, args.names, args.units)   # every check before any write
+    mesh, landmarks = scan.mesh, scan.landmarks
+    with atomic_paths(args.out, side.landmarks, side.json) as (mesh_tmp, lm_tmp, json_tmp):   # all or nothing
+        write_mesh(mesh_tmp, mesh)
+        write_landmarks(lm_tmp, landmarks, mesh_name=Path(args.out).name)
+        write_json(json_tmp, {"command": "import-scan", "mesh": str(args.mesh), "landmarks": str(args.landmarks),
+                              "units": args.units, "scale_to_mm": scan.scale, "vertices": len(mesh.vertices),
+                              "triangles": len(mesh.faces), "landmark_names": sorted(landmarks, key=int),
+                              "coloured": mesh.colors is not None, "warnings": scan.warnings})
+    for w in scan.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     print(f"wrote {args.out}, {side.landmarks}, {side.json}")
     return 0
 

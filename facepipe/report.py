@@ -1,8 +1,8 @@
 """The HTML report: figures (embedded PNGs) and tables of measured numbers, one file.
 
 Build a list of :class:`Section` and call :func:`write_html`. Helpers make the pieces
-the report shows: :func:`mesh_summary` (topology numbers of a mesh) and
-:func:`landmark_overlay` (a photo with its 2D landmarks drawn on it).
+the report shows: :func:`landmark_overlay` (a photo with its 2D landmarks drawn on it);
+the topology numbers of a mesh are ``facepipe.geom.topology.mesh_summary``.
 """
 
 from __future__ import annotations
@@ -14,8 +14,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
 from facepipe.atomic import write_text
 
@@ -64,38 +62,6 @@ def write_html(path: Path, title: str, sections: list[Section]) -> None:
             parts.append("</table>")
     parts.append("</body></html>")
     write_text(path, "\n".join(parts))
-
-
-def mesh_summary(vertices: np.ndarray, faces: np.ndarray) -> dict:
-    """Topology numbers of a triangle mesh.
-
-    vertices: (N,3) mm; faces: (M,3) int. Returns vertices, triangles, connected
-    components (of the faces' vertices), boundary edges, boundary loops (holes and outer
-    rims: components of the boundary-edge graph) and the bounding-box diagonal in mm.
-    """
-    faces = np.asarray(faces, dtype=np.int64)
-    n = len(vertices)
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    keys, counts = np.unique(edges[:, 0] * n + edges[:, 1], return_counts=True)  # 1-D: far faster than axis=0
-    uniq = np.stack([keys // n, keys % n], axis=1)
-    boundary = uniq[counts == 1]
-    used = np.unique(faces)
-
-    def n_components(e: np.ndarray, nodes: np.ndarray) -> int:
-        if len(nodes) == 0:
-            return 0
-        graph = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-        _, labels = connected_components(graph, directed=False)
-        return len(np.unique(labels[nodes]))
-
-    diag = float(np.linalg.norm(np.ptp(vertices[used], axis=0))) if len(used) else 0.0
-    return {
-        "vertices": n, "triangles": len(faces),
-        "components": n_components(uniq, used),
-        "boundary_edges": len(boundary),
-        "boundary_loops": n_components(boundary, np.unique(boundary)),
-        "bbox_diag_mm": diag,
-    }
 
 
 def landmark_overlay(image: np.ndarray, points: dict[str, np.ndarray], width: int = 320) -> bytes:

@@ -32,8 +32,11 @@ def test_detects_unit_from_each_cue(unit, s):
         assert detect_unit_scale({}, vertices=v * s) == expect
 
 
-def test_explicit_units_win():
-    assert detect_unit_scale(_scaled(JAMES, 0.03), units="cm") == 10.0
+def test_explicit_units_win_within_slack():
+    # eyes 95 mm * 0.05 = 4.8 cm: too narrow for "auto" (75-125 mm) but accepted when the unit is given
+    with pytest.raises(InputError, match="implausible"):
+        detect_unit_scale(_scaled(JAMES, 0.05))
+    assert detect_unit_scale(_scaled(JAMES, 0.05), units="cm") == 10.0
     assert detect_unit_scale(None, units="m") == 1000.0
     with pytest.raises(InputError, match="unknown units 'inch'"):
         detect_unit_scale(JAMES, "s.ply", units="inch")
@@ -46,6 +49,29 @@ def test_implausible_scale_is_refused():
     assert "scan7.ply" in msg and "implausible" in msg and "outer eye corners" in msg and "2.8" in msg
     with pytest.raises(InputError, match="scan7.ply.*no landmark pair"):
         detect_unit_scale({"17": np.zeros(3)}, path="scan7.ply")
+
+
+def test_explicit_unit_giving_an_implausible_face_is_refused():
+    # defect 9: `--units m` on a mm scan made a 95 m eye distance (a 250 m face) and was accepted
+    v = read_mesh(DATA_DIR / "scans/james/james.obj").vertices
+    with pytest.raises(InputError) as e:
+        detect_unit_scale(JAMES, "james.obj", vertices=v, units="m")
+    assert "james.obj" in str(e.value) and "outer eye corners" in str(e.value) and "units = 'm'" in str(e.value)
+    with pytest.raises(InputError, match="bounding-box diagonal"):
+        detect_unit_scale({}, "james.obj", vertices=v, units="m")          # the mesh alone says so too
+    assert detect_unit_scale(JAMES, vertices=v, units="mm") == 1.0
+
+
+def test_mesh_and_landmarks_in_different_units_are_refused():
+    # defect 9: a metre mesh with mm landmarks was "detected" as mm from the landmarks and stayed in metres
+    v = read_mesh(DATA_DIR / "scans/james/james.obj").vertices
+    with pytest.raises(InputError) as e:
+        detect_unit_scale(JAMES, "scan.ply", vertices=v * 0.001)
+    msg = str(e.value)
+    assert "scan.ply" in msg and "disagree on units" in msg and "bounding-box" in msg
+    with pytest.raises(InputError, match="disagree on units"):
+        detect_unit_scale(_scaled(JAMES, 0.1), "scan.ply", vertices=v)     # cm landmarks on a mm mesh
+    assert detect_unit_scale(_scaled(JAMES, 0.001), vertices=v * 0.001) == 1000.0   # both in metres
 
 
 def test_side_paths_and_json(tmp_path):

@@ -7,15 +7,17 @@ import pytest
 
 from facepipe import DATA_DIR
 from facepipe.errors import InputError
-from facepipe.io import CANONICAL_13, read_mesh, write_landmarks
-from facepipe.synth.albedo import sample_bilinear
-from facepipe.synth.real import import_photo, import_scan
+from facepipe.geom.sampling import bilinear_uv
+from facepipe.io import read_mesh, write_landmarks
+from facepipe.landmarks import CANONICAL_13
+from facepipe.real import import_photo, import_scan
 
 MESHMONK_NAMES = ["39", "42", "30", "48", "54"]   # eye inner corners, nose tip, mouth corners (checked by plot)
 
 
 def test_james_colours_come_from_its_texture():
-    mesh, lm, scale = import_scan(DATA_DIR / "scans/james/james.obj", DATA_DIR / "scans/james/james.ljson")
+    scan = import_scan(DATA_DIR / "scans/james/james.obj", DATA_DIR / "scans/james/james.ljson")
+    mesh, lm, scale = scan.mesh, scan.landmarks, scan.scale
     src = read_mesh(DATA_DIR / "scans/james/james.obj")
     assert scale == 1.0 and set(CANONICAL_13) <= set(lm)
     # a vertex whose corners all share one uv gets exactly the texel colour there
@@ -27,13 +29,14 @@ def test_james_colours_come_from_its_texture():
     seamless = np.nonzero(spread == 0)[0][::500]
     assert len(seamless) > 5
     first = np.array([np.nonzero(idx == v)[0][0] for v in seamless])
-    assert np.allclose(mesh.colors[seamless], sample_bilinear(src.texture, cuv[first]), atol=1e-5)
+    assert np.allclose(mesh.colors[seamless], bilinear_uv(src.texture, cuv[first]), atol=1e-5)
     assert mesh.colors.std(0).min() > 0.03                     # real texture, not a constant
 
 
 def test_meshmonk_names_sit_where_the_ict_template_puts_them():
-    mesh, lm, _ = import_scan(DATA_DIR / "scans/meshmonk-demoface/DemoFace_10K.obj",
-                              DATA_DIR / "scans/meshmonk-demoface/DemoFaceLandmarks.csv", MESHMONK_NAMES)
+    scan = import_scan(DATA_DIR / "scans/meshmonk-demoface/DemoFace_10K.obj",
+                       DATA_DIR / "scans/meshmonk-demoface/DemoFaceLandmarks.csv", MESHMONK_NAMES)
+    lm = scan.landmarks
     assert list(lm) == MESHMONK_NAMES
     # anatomical order: inner eye corners ~30-45 mm apart, narrower than the mouth (~50-60 mm)
     eyes = np.linalg.norm(lm["39"] - lm["42"])

@@ -1,8 +1,9 @@
-"""Report helpers: mesh topology numbers and the self-contained HTML page."""
+"""Report helpers: mesh topology numbers (geom.topology.mesh_summary) and the self-contained HTML page."""
 
 import numpy as np
 
-from facepipe.report import Section, landmark_overlay, mesh_summary, write_html
+from facepipe.geom.topology import mesh_summary
+from facepipe.report import Section, landmark_overlay, write_html
 
 SQUARE_V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
 SQUARE_F = np.array([[0, 1, 2], [0, 2, 3]])

@@ -10,7 +10,7 @@ from facepipe import DATA_DIR
 from facepipe.io import read_image, read_json, read_landmarks, write_image, write_json, write_landmarks
 from facepipe.render import Camera, Params, Renderer, face_model_from_ict
 from facepipe.synth.albedo import albedo_from_james, load_albedo, save_albedo
-from facepipe.synth.ict import load_ict
+from facepipe.io.ict import load_ict
 from facepipe.synth.images import SENSOR_NOISE, synth_image
 
 ICT = DATA_DIR / "ict-face" / "ict_face_lite.npz"

@@ -7,7 +7,7 @@ import numpy as np
 
 from facepipe import DATA_DIR
 from facepipe.io import CANONICAL_13, read_landmarks, read_mesh
-from facepipe.synth.ict import load_ict
+from facepipe.io.ict import load_ict
 from facepipe.synth.prototype import make_prototype
 
 PROTO = DATA_DIR / "prototype"
@@ -26,7 +26,7 @@ def test_shipped_prototype_matches_the_maker_and_the_model():
     assert np.allclose(mesh.vertices, V) and np.array_equal(mesh.faces, F)
     # each vertex lies on the ICT neutral where recorded
     on = d["ict_tri"] >= 0
-    X = np.einsum("pk,pkd->pd", d["ict_bary"][on], model.neutral[model.triangles[d["ict_tri"][on]]])
+    X = np.einsum("pk,pkd->pd", d["ict_bary"][on], model.neutral[model.faces[d["ict_tri"][on]]])
     assert np.abs(X - V[on]).max() < 1e-9
     assert (d["kind"][~on] == 1).all() and (~on).sum() > 20
     # landmarks are vertices at the ICT landmark vertices

@@ -12,7 +12,7 @@ from facepipe.io import read_landmarks, read_mesh
 from facepipe.synth import scans
 from facepipe.synth.albedo import albedo_from_james, save_albedo
 from facepipe.synth.closure import KIND_MODEL, Closure
-from facepipe.synth.ict import load_ict
+from facepipe.io.ict import load_ict
 from facepipe.synth.scanner import ScannerConfig
 
 ICT = DATA_DIR / "ict-face" / "ict_face_lite.npz"
@@ -40,6 +40,28 @@ def _write(tmp, albedo, item, seed=7):
     return r, paths
 
 
+def test_pp_names_the_final_mesh_not_the_runners_temporary_file(tmp_path, albedo):
+    """Defect 4: the stage wrote DataFileName=".tmp-XXXX-expr00.ply" (the temporary output),
+    so the .pp bytes differed on every rerun; it names the final file now."""
+    from types import SimpleNamespace
+
+    from facepipe.stages import synth_scans
+
+    params = {"seed": 7, "image_scale": 0.5, "n_expressions": 1, "n_identities": 0}
+    pp = []
+    for run in ("a", "b"):
+        d = tmp_path / run
+        d.mkdir()
+        final = {k: d / f"expr00{ext}" for k, ext in (("mesh", ".ply"), ("landmarks", ".pp"), ("truth", ".truth.npz"))}
+        tmp = {k: d / f".tmp-{run}{run}-{p.name}" for k, p in final.items()}
+        ctx = SimpleNamespace(item="expr00", params=params, inputs={"model": ICT, "albedo": albedo},
+                              outputs=tmp, final_outputs=final)
+        synth_scans.run(ctx)
+        pp.append(tmp["landmarks"].read_bytes())
+    assert b'<DataFileName name="expr00.ply" />' in pp[0]
+    assert pp[0] == pp[1]
+
+
 def test_same_seed_same_bytes(tmp_path, albedo):
     (a, b) = tmp_path / "a", tmp_path / "b"
     a.mkdir(), b.mkdir()
@@ -63,7 +85,7 @@ def test_vertices_lie_on_their_model_triangles(tmp_path, albedo, model):
     X = model.shape(t["identity"], t["expression"]) @ t["rotation"].T + t["translation"]
     on = (t["model_tri"] >= 0) & ~t["outlier"]
     assert on.mean() > 0.5
-    P = np.einsum("pk,pkd->pd", t["bary"][on].astype(np.float64), X[model.triangles[t["model_tri"][on]]])
+    P = np.einsum("pk,pkd->pd", t["bary"][on].astype(np.float64), X[model.faces[t["model_tri"][on]]])
     d = np.linalg.norm(mesh.vertices[on] - P, axis=1)
     sigma = float(t["noise_sigma"])
     assert 0.1 <= sigma <= 0.3
@@ -73,7 +95,7 @@ def test_vertices_lie_on_their_model_triangles(tmp_path, albedo, model):
     # outliers are far off their surface
     Q = np.einsum("pk,pkd->pd", t["bary"][t["outlier"]].astype(np.float64),
                   np.concatenate([X, np.zeros((1, 3))])[np.where(t["model_tri"][t["outlier"], None] >= 0,
-                                                                 model.triangles[t["model_tri"][t["outlier"]]], -1)])
+                                                                 model.faces[t["model_tri"][t["outlier"]]], -1)])
     far = np.linalg.norm(mesh.vertices[t["outlier"]] - Q, axis=1)[t["model_tri"][t["outlier"]] >= 0]
     assert t["outlier"].sum() > 0 and (far > 5.0).mean() > 0.9
     # landmarks: true model points with ~1.5 mm annotation noise, snapped onto the scan surface
@@ -112,7 +134,7 @@ def test_closed_lips_are_fused(tmp_path, albedo, model):
     lm = model.neutral[model.landmarks68]
     a, b = lm[51], lm[57]                                     # upper lip top, lower lip bottom
     # the model itself has separate lips: the band through the lip centres is cut (control)
-    assert not _band_connected(model.neutral, model.triangles, a, b, 6.0)
+    assert not _band_connected(model.neutral, model.faces, a, b, 6.0)
     r, paths = _write(tmp_path, albedo, "expr00")             # neutral, mouth closed
     mesh = read_mesh(paths[0])
     t = dict(np.load(paths[2]))
@@ -126,7 +148,7 @@ def test_closure_caps_eyes_and_mouth(model):
     # all three openings are spanned: each added surface's rim lies on its loop
     eye = closed.vertices[c.eye_loops[0]]
     assert closed.vertices.shape[0] == model.n_vertices + c.n_extra
-    d, _, _ = igl.point_mesh_squared_distance(eye, closed.vertices, closed.triangles[len(model.triangles):])
+    d, _, _ = igl.point_mesh_squared_distance(eye, closed.vertices, closed.faces[len(model.faces):])
     assert np.sqrt(d).max() < 1e-6
     open_mouth = c.close(model.shape(expression=np.eye(53)[model.expression_index("jawOpen")]))
     sheet = open_mouth.vertices[-c.n_extra:]

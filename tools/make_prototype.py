@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from facepipe.io import CANONICAL_13, Mesh, write_landmarks, write_mesh  # noqa: E402
-from facepipe.synth.ict import load_ict  # noqa: E402
+from facepipe.io.ict import load_ict  # noqa: E402
 from facepipe.synth.npz import save_npz  # noqa: E402
 from facepipe.synth.prototype import make_prototype  # noqa: E402
 

@@ -6,7 +6,7 @@ The full model (11 MB) does not fit the project's data budget, so the vendored c
 keeps the first ``N_IDENTITY`` identity modes (the largest; each is already scaled by
 the square root of its eigenvalue) and all 53 expression shapes, with the modes stored
 as float16 (quantisation error below 0.001 cm). Everything else is copied unchanged;
-units stay centimetres as in the source (``facepipe.synth.ict`` converts to mm).
+units stay centimetres as in the source (``facepipe.io.ict`` converts to mm).
 """
 
 import sys

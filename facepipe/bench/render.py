@@ -94,14 +94,16 @@ def _suite(model, size: int, suffix: str, repeats: int, full: bool) -> list[dict
 
 def _depth_ids(repeats: int) -> dict:
     """Scanner-style range image: the whole ICT head (22,288 triangles) at 640x480."""
+    from facepipe.geom.frames import model_to_opencv
+    from facepipe.io.ict import load_ict
     from facepipe.render.model import ICT_LITE
 
-    d = np.load(ICT_LITE)
-    V = d["neutral"].astype(np.float64) * 10.0 @ np.diag([1.0, -1.0, -1.0]) + [0.0, 0.0, 500.0]
+    ict = load_ict(ICT_LITE)
+    V = model_to_opencv(ict.neutral) + [0.0, 0.0, 500.0]
     cam = Camera.pinhole_fov(640, 480, 40.0)
     r = Renderer()
-    ms = _median_ms(lambda: r.depth_and_ids(V, d["triangles"], cam), repeats)
-    ctx = {"device": r.device_info.name, "image": "640x480", "triangles": int(d["triangles"].shape[0]),
+    ms = _median_ms(lambda: r.depth_and_ids(V, ict.faces, cam), repeats)
+    ctx = {"device": r.device_info.name, "image": "640x480", "triangles": int(ict.faces.shape[0]),
            "repeats": repeats}
     return {"name": "depth_and_ids_ms_640x480", "value": ms, "unit": "ms", "better": "lower", "context": ctx}
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from facepipe import DATA_DIR
 from facepipe.synth import scans
 from facepipe.synth.albedo import albedo_from_james, save_albedo
-from facepipe.synth.ict import load_ict
+from facepipe.io.ict import load_ict
 from facepipe.synth.scanner import ScannerConfig
 
 ICT = DATA_DIR / "ict-face" / "ict_face_lite.npz"
@@ -35,7 +35,7 @@ def benchmarks(quick: bool = False) -> list[dict]:
         for item in chosen:
             r = scans.generate(ICT, tmp / "albedo.npz", item, 7, cfg)
             scans.write_scan(r, tmp / f"{item}.ply", tmp / f"{item}.pp", tmp / f"{item}.truth.npz")
-            vertices += len(r.vertices)
+            vertices += len(r.mesh.vertices)
         t_scans = time.perf_counter() - t1
     per_scan = t_scans / len(chosen)
     total = t_albedo + per_scan * len(ids)

@@ -1,4 +1,12 @@
-"""ICT-FaceKit "Light" model loader: the one place where centimetres become millimetres."""
+"""ICT-FaceKit "Light" model loader: the one place where centimetres become millimetres.
+
+``data/ict-face/ict_face_lite.npz`` (made by ``tools/vendor_ict.py``) stores the model in
+centimetres with float16 modes; :func:`load_ict` returns it in mm. Everything that needs the
+ICT model — the simulated dataset (``facepipe.synth``), the renderer's test and benchmark
+mesh (``facepipe.render.face_model_from_ict``), the prototype — reads it through here.
+The npz keys ``triangles``/``triangles_uv`` are the file's; in code they are ``faces`` and
+``face_uv``.
+"""
 
 from __future__ import annotations
 
@@ -20,8 +28,8 @@ class IctModel:
 
     neutral (N,3) float64 mm; identity_modes (K,N,3) float32 mm (already scaled by
     sqrt(eigenvalue): coefficients ~ N(0,1)); expression_deltas (53,N,3) float32 mm
-    (weights in [0,1]); expression_names (53,) str; triangles (M,3) int32;
-    uv (T,2) float32 in [0,1] with triangles_uv (M,3) int32 indexing it per corner;
+    (weights in [0,1]); expression_names (53,) str; faces (M,3) int32;
+    uv (T,2) float32 in [0,1] with face_uv (M,3) int32 indexing it per corner;
     landmarks68 (68,) int32 vertex indices (iBUG order); region (N,) uint8 (0 face,
     1 head and neck); narrow_face (N,) bool; rigid_vertices (R,) int32.
     """
@@ -30,9 +38,9 @@ class IctModel:
     identity_modes: np.ndarray
     expression_deltas: np.ndarray
     expression_names: tuple[str, ...]
-    triangles: np.ndarray
+    faces: np.ndarray
     uv: np.ndarray
-    triangles_uv: np.ndarray
+    face_uv: np.ndarray
     landmarks68: np.ndarray
     region: np.ndarray
     narrow_face: np.ndarray
@@ -65,7 +73,11 @@ class IctModel:
 
 
 def load_ict(path: str | Path) -> IctModel:
-    """Load ``ict_face_lite.npz`` (centimetres, float16 modes) as an :class:`IctModel` in mm."""
+    """Load ``ict_face_lite.npz`` (centimetres, float16 modes) as an :class:`IctModel` in mm.
+
+    The float16 modes times 10 are exact in float32 (11-bit mantissa times 10 < 24 bits),
+    so converting them to float64 afterwards gives the same numbers as scaling in float64.
+    """
     path = Path(path)
     try:
         data = np.load(path)
@@ -84,8 +96,8 @@ def load_ict(path: str | Path) -> IctModel:
     return IctModel(
         neutral=neutral, identity_modes=idm, expression_deltas=exd,
         expression_names=tuple(str(s) for s in data["expression_names"]),
-        triangles=tri, uv=data["uv"].astype(np.float32),
-        triangles_uv=data["triangles_uv"].astype(np.int32),
+        faces=tri, uv=data["uv"].astype(np.float32),
+        face_uv=data["triangles_uv"].astype(np.int32),
         landmarks68=data["landmarks68"].astype(np.int32), region=data["region"].astype(np.uint8),
         narrow_face=data["narrow_face"].astype(bool), rigid_vertices=data["rigid_vertices"].astype(np.int32),
     )

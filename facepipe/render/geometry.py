@@ -14,33 +14,16 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from facepipe.geom.frames import FLIP_YZ, render_pose_rotation
+from facepipe.geom.triangles import face_cross
 from facepipe.render.camera import Camera, Params
 
 SUBPIXEL_BITS = 8            # rasterizer fixed point: 1/256 px
 GUARD_PX = 16384.0           # vertices beyond +-GUARD_PX px drop their triangles (int64-safe)
 NEAR_MM = 1e-3               # pinhole vertices with z <= NEAR_MM drop their triangles (no clipping)
 TILE = 8                     # rasterizer tile edge (pixels)
-F_AXES = np.diag([1.0, -1.0, -1.0])   # model axes (y up, facing +z) -> OpenCV camera axes
-
-
-def axis_rotations(rx: float, ry: float, rz: float):
-    """The elementary rotations (Rx, Ry, Rz), each (3,3), by angles in radians."""
-    cx, cy, cz = np.cos([rx, ry, rz])
-    sx, sy, sz = np.sin([rx, ry, rz])
-    return (np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]]),
-            np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]]),
-            np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]))
-
-
-def euler(r):
-    """R = Rz(rz) Ry(ry) Rx(rx) and its derivatives dR (3,3,3): dR[j] = dR/dr_j."""
-    cx, cy, cz = np.cos(r)
-    sx, sy, sz = np.sin(r)
-    rx, ry, rz = axis_rotations(*r)
-    drx = np.array([[0, 0, 0], [0, -sx, -cx], [0, cx, -sx]])
-    dry = np.array([[-sy, 0, cy], [0, 0, 0], [-cy, 0, -sy]])
-    drz = np.array([[-sz, -cz, 0], [cz, -sz, 0], [0, 0, 0]])
-    return rz @ ry @ rx, np.stack([rz @ ry @ drx, rz @ dry @ rx, drz @ ry @ rx])
+F_AXES = FLIP_YZ                      # model axes (y up, facing +z) -> OpenCV camera axes (geom.frames)
+euler = render_pose_rotation          # R = Rz Ry Rx and dR/dr (geom.frames: the render pose convention)
 
 
 def light_direction(az: float, el: float):
@@ -268,10 +251,7 @@ def facing(Y: np.ndarray, triangles: np.ndarray, L: np.ndarray) -> np.ndarray:
     Only these cast self-shadows: along a ray towards the light, the first surface of a
     consistently oriented face mesh is one that faces the light, so the shadow map skips
     the others (about half the triangles)."""
-    t = np.ascontiguousarray(np.asarray(triangles, dtype=np.intp).T)
-    P = np.take(np.ascontiguousarray(Y.T), t, axis=1)               # (3 xyz, 3 corners, M): fast 1-D gathers
-    e1, e2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]
-    return _cross(e1.T, e2.T) @ L > 0
+    return face_cross(Y, triangles) @ L > 0
 
 
 def shadow_frame(L: np.ndarray, Y: np.ndarray, size: int):

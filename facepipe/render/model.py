@@ -9,6 +9,7 @@ import numpy as np
 
 from facepipe import DATA_DIR
 from facepipe.errors import InputError
+from facepipe.io.ict import load_ict
 
 ICT_LITE = DATA_DIR / "ict-face" / "ict_face_lite.npz"
 
@@ -131,32 +132,25 @@ def face_model_from_ict(path: str | Path = ICT_LITE, n_shape: int = 8, max_trian
     ``region="narrow"``: the ``narrow_face`` vertices (0–6705; forehead to chin, no ears or
     neck; 13,120 triangles, no UV seams); ``region="face"``: ``region == 0`` (vertices
     0–9408 with ears and the mouth/eye sockets; 18,461 triangles, 141 seam vertices split).
-    Triangles with all three corners in the region are kept. Units converted from cm to mm. Shape modes =
+    Triangles with all three corners in the region are kept. Read by ``facepipe.io.ict.load_ict`` (mm). Shape modes =
     the first ``n_shape`` identity modes (already scaled by sqrt(eigenvalue), so c ~ N(0,1)).
     ``max_triangles`` (e.g. 3000, the paper's ~1.6k vertices / ~3k triangles) decimates
     deterministically with vertices kept in place, carrying modes and UVs by vertex.
     UV seams are split using ``triangles_uv``. ``texture`` = (mean (Ht,Wt,C), modes
     (L,Ht,Wt,C)); when None a smooth procedural albedo with ``n_texture`` modes is used.
     """
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "file not found", "ict model")
-    d = np.load(path)
-    for key in ("neutral", "identity_modes", "triangles", "uv", "triangles_uv", "narrow_face"):
-        if key not in d.files:
-            raise InputError(path, "missing array", key)
-    if n_shape > d["identity_modes"].shape[0]:
-        raise InputError(path, f"only {d['identity_modes'].shape[0]} identity modes, asked for {n_shape}",
+    ict = load_ict(path)
+    if n_shape > ict.identity_modes.shape[0]:
+        raise InputError(path, f"only {ict.identity_modes.shape[0]} identity modes, asked for {n_shape}",
                          "identity_modes")
     if region not in ("narrow", "face"):
         raise InputError(path, f"unknown region {region!r} (narrow or face)", "region")
-    keep = d["narrow_face"].astype(bool) if region == "narrow" else d["region"] == 0
-    tri_all = d["triangles"]
-    tsel = keep[tri_all].all(axis=1)
-    tri, tri_uv = tri_all[tsel], d["triangles_uv"][tsel]
-    neutral = d["neutral"].astype(np.float64) * 10.0
-    modes = d["identity_modes"][:n_shape].astype(np.float64) * 10.0
-    old, tri, uv = _split_uv_seams(tri, tri_uv, d["uv"].astype(np.float64))
+    keep = ict.narrow_face if region == "narrow" else ict.region == 0
+    tsel = keep[ict.faces].all(axis=1)
+    tri, tri_uv = ict.faces[tsel], ict.face_uv[tsel]
+    neutral = ict.neutral
+    modes = ict.identity_modes[:n_shape].astype(np.float64)
+    old, tri, uv = _split_uv_seams(tri, tri_uv, ict.uv.astype(np.float64))
     if max_triangles is not None and tri.shape[0] > max_triangles:
         sub, tri = _decimate(neutral[old], tri, max_triangles)
         old, uv = old[sub], uv[sub]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from facepipe.io import write_image, write_landmarks
-from facepipe.synth.real import import_photo
+from facepipe.real import import_photo
 
 
 def run(ctx):

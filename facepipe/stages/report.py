@@ -6,11 +6,12 @@ import json
 
 import numpy as np
 
+from facepipe.geom.topology import mesh_summary
 from facepipe.io import read_image, read_json, read_landmarks, read_mesh
-from facepipe.report import Section, landmark_overlay, mesh_summary, write_html
+from facepipe.report import Section, landmark_overlay, write_html
 from facepipe.synth.gallery import render_scan
 
-SUMMARY_COLUMNS = ["vertices", "triangles", "components", "boundary_loops", "bbox_diag_mm"]
+SUMMARY_COLUMNS = ["vertices", "faces", "components", "boundary_loops", "bbox_diag_mm"]
 
 
 def _png(image: np.ndarray) -> bytes:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from facepipe.io import write_image
 from facepipe.synth.albedo import albedo_from_james, save_albedo
-from facepipe.synth.ict import load_ict
+from facepipe.io.ict import load_ict
 
 
 def run(ctx):

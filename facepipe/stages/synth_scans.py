@@ -18,8 +18,9 @@ def scanner_config(params: dict) -> ScannerConfig:
 def run(ctx):
     result = scans.generate(ctx.inputs["model"], ctx.inputs["albedo"], ctx.item, ctx.params["seed"],
                             scanner_config(ctx.params))
-    scans.write_scan(result, ctx.outputs["mesh"], ctx.outputs["landmarks"], ctx.outputs["truth"])
+    scans.write_scan(result, ctx.outputs["mesh"], ctx.outputs["landmarks"], ctx.outputs["truth"],
+                     mesh_name=ctx.final_outputs["mesh"].name)
     t = result.truth
-    return {"vertices": int(len(result.vertices)), "faces": int(len(result.faces)),
+    return {"vertices": int(len(result.mesh.vertices)), "faces": int(len(result.mesh.faces)),
             "outliers": int(t["outlier"].sum()), "noise_sigma_mm": float(t["noise_sigma"]),
             "expression": str(t["expression_label"])}

@@ -2,7 +2,7 @@
 
 Transfer (once, :func:`transfer_texture`): James's 68 landmarks are aligned to the ICT
 neutral's by a similarity, then a thin-plate spline on the same landmarks warps James
-onto the ICT shape; every texel of the ICT UV layout (``uv``/``triangles_uv``) is mapped
+onto the ICT shape; every texel of the ICT UV layout (``uv``/``face_uv``) is mapped
 to its 3D point on the ICT neutral, projected to the closest point of the warped James
 surface, and coloured from James's texture there. Texels James does not cover (back of
 the head, neck, James's holes) are filled with a smooth continuation of the covered
@@ -27,7 +27,10 @@ from scipy import ndimage
 from scipy.interpolate import RBFInterpolator
 
 from facepipe.errors import InputError
-from facepipe.synth.ict import IctModel
+from facepipe.geom.align import apply_similarity, similarity
+from facepipe.geom.sampling import bilinear_uv
+from facepipe.landmarks import stack
+from facepipe.io.ict import IctModel
 from facepipe.render import Camera, depth_and_ids
 
 COVER_MM = 4.0            # a texel is covered by James when its closest James point is nearer
@@ -50,34 +53,12 @@ def uv_layout(model: IctModel, size: int) -> UvLayout:
     """Rasterize the ICT UV layout into a ``size``×``size`` texture grid."""
     uv = model.uv.astype(np.float64)
     corners = np.stack([uv[:, 0] * size, (1.0 - uv[:, 1]) * size, np.ones(len(uv))], 1)
-    hit = depth_and_ids(corners, model.triangles_uv, Camera.weak(size, size, 1.0, 0.0, 0.0))
+    hit = depth_and_ids(corners, model.face_uv, Camera.weak(size, size, 1.0, 0.0, 0.0))
     tri, bary = hit.tri_id, hit.bary.astype(np.float64)
     inside = tri >= 0
-    pts = np.einsum("hwk,hwkd->hwd", bary, model.neutral[model.triangles[np.maximum(tri, 0)]])
+    pts = np.einsum("hwk,hwkd->hwd", bary, model.neutral[model.faces[np.maximum(tri, 0)]])
     _, (ri, ci) = ndimage.distance_transform_edt(~inside, return_indices=True)
     return UvLayout(tri, bary.astype(np.float32), pts[ri, ci])
-
-
-def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of ``img`` (H,W,C) at texture coordinates ``uv`` (P,2) in [0,1] (v up)."""
-    H, W = img.shape[:2]
-    x = np.clip(uv[:, 0] * W - 0.5, 0, W - 1)
-    y = np.clip((1.0 - uv[:, 1]) * H - 0.5, 0, H - 1)
-    x0, y0 = np.minimum(x.astype(np.int64), W - 2), np.minimum(y.astype(np.int64), H - 2)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    return ((img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx) * (1 - fy)
-            + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy)
-
-
-def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity (Umeyama): ``dst ≈ s·R·src + t``; returns (s, R (3,3), t (3,))."""
-    ms, md = src.mean(0), dst.mean(0)
-    a, b = src - ms, dst - md
-    U, S, Vt = np.linalg.svd(b.T @ a)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    s = float((S * np.diag(D)).sum() / (a ** 2).sum())
-    return s, R, md - s * R @ ms
 
 
 def _fill(tex: np.ndarray, known: np.ndarray) -> np.ndarray:
@@ -111,8 +92,8 @@ def transfer_texture(model: IctModel, james_vertices: np.ndarray, james_faces: n
     tex_src = james_texture[..., :3] if james_texture.shape[2] >= 3 else np.repeat(james_texture, 3, 2)
     target = model.neutral[model.landmarks68]
     s, R, t = similarity(james_landmarks68, target)
-    lm_sim = james_landmarks68 @ (s * R).T + t
-    v_sim = james_vertices @ (s * R).T + t
+    lm_sim = apply_similarity(james_landmarks68, s, R, t)
+    v_sim = apply_similarity(james_vertices, s, R, t)
     tps = RBFInterpolator(lm_sim, target - lm_sim, kernel="thin_plate_spline", smoothing=1.0)
     v_warp = v_sim + tps(v_sim)
     lay = uv_layout(model, size)
@@ -123,7 +104,7 @@ def transfer_texture(model: IctModel, james_vertices: np.ndarray, james_faces: n
     bc = igl.barycentric_coordinates(C, v_warp[tri[:, 0]], v_warp[tri[:, 1]], v_warp[tri[:, 2]])
     uv = np.einsum("pk,pkd->pd", bc, james_corner_uv[fi])
     colour = np.zeros((size, size, 3))
-    colour[inside] = sample_bilinear(tex_src, uv)
+    colour[inside] = bilinear_uv(tex_src, uv)
     known = np.zeros((size, size), bool)
     known[inside] = np.sqrt(d2) < COVER_MM
     filled = _fill(colour, known)
@@ -182,11 +163,7 @@ def albedo_from_james(model: IctModel, obj_path, landmarks_path, size: int = 512
     james = read_mesh(obj_path)
     if james.texture is None or james.uv is None:
         raise InputError(obj_path, "needs texture coordinates and a texture image")
-    lm = read_landmarks(landmarks_path)
-    try:
-        L = np.array([lm[str(i)] for i in range(68)])
-    except KeyError as e:
-        raise InputError(landmarks_path, f"needs the 68 iBUG landmarks, lacks {e}") from None
+    L = stack(read_landmarks(landmarks_path), [str(i) for i in range(68)], path=landmarks_path)
     mean, layout, numbers = transfer_texture(model, james.vertices, james.faces, james.corner_uv(), james.texture,
                                              L, size=size, path=str(obj_path))
     return mean, texture_basis(mean, layout, n_modes, seed), numbers

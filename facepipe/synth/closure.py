@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import igl
 import numpy as np
 
-from facepipe.synth.ict import IctModel
+from facepipe.geom.triangles import orient_towards
+from facepipe.io.ict import IctModel
 
 KIND_MODEL, KIND_EYE, KIND_MOUTH = 0, 1, 2
 EYE_RADIUS_MM = 12.0
@@ -30,7 +31,7 @@ MOUTH_MAX_DEPTH_MM = 28.0
 class ClosedMesh:
     """A deformed ICT shape with eye caps and mouth sheet.
 
-    vertices (N+E,3) float64 mm: the first N are the model's; triangles (M+T,3) int32: the
+    vertices (N+E,3) float64 mm: the first N are the model's; faces (M+T,3) int32: the
     first M are the model's; tri_kind (M+T,) uint8: KIND_MODEL / KIND_EYE / KIND_MOUTH;
     local_uv (N+E,2) float32: a cap-local coordinate for colouring the added surfaces (eye
     caps and their rims: offset from the cap centre in units of the opening radius; mouth
@@ -38,7 +39,7 @@ class ClosedMesh:
     """
 
     vertices: np.ndarray
-    triangles: np.ndarray
+    faces: np.ndarray
     tri_kind: np.ndarray
     local_uv: np.ndarray
 
@@ -48,21 +49,12 @@ def _loops(model: IctModel) -> tuple[list[np.ndarray], np.ndarray]:
     v = model.neutral
     lm = v[model.landmarks68]
     targets = {"eye_r": lm[36:42].mean(0), "eye_l": lm[42:48].mean(0), "mouth": lm[60:68].mean(0)}
-    loops = [np.asarray(L) for L in igl.boundary_loop_all(model.triangles)]
+    loops = [np.asarray(L) for L in igl.boundary_loop_all(model.faces)]
     found = {}
     for key, c in targets.items():
         d = [np.linalg.norm(v[L].mean(0) - c) for L in loops]
         found[key] = loops[int(np.argmin(d))]
     return [found["eye_r"], found["eye_l"]], found["mouth"]
-
-
-def _orient(tris: np.ndarray, verts: np.ndarray, forward: np.ndarray) -> np.ndarray:
-    """Flip triangles whose normal points against ``forward`` (3,)."""
-    n = np.cross(verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]])
-    flip = n @ forward < 0
-    tris = tris.copy()
-    tris[flip] = tris[flip][:, ::-1]
-    return tris
 
 
 class Closure:
@@ -126,7 +118,7 @@ class Closure:
         kinds += [KIND_MOUTH] * (2 * R * (C - 1))
         self.n_extra = nxt - n
         self._tris = np.array(tris, np.int32)
-        self._kinds = np.concatenate([np.zeros(len(self.model.triangles), np.uint8), np.array(kinds, np.uint8)])
+        self._kinds = np.concatenate([np.zeros(len(self.model.faces), np.uint8), np.array(kinds, np.uint8)])
         self._oriented = None
 
     def close(self, v: np.ndarray) -> ClosedMesh:
@@ -164,6 +156,6 @@ class Closure:
         local_uv[lo:hi] = np.stack([cc.ravel(), rr.ravel()], 1)
         verts = np.concatenate([v, extra])
         if self._oriented is None:   # orient once, on the first shape (topology is fixed)
-            self._oriented = _orient(self._tris, verts, fwd)
-        tris = np.concatenate([self.model.triangles, self._oriented])
+            self._oriented = orient_towards(verts, self._tris, fwd)
+        tris = np.concatenate([self.model.faces, self._oriented])
         return ClosedMesh(verts, tris, self._kinds, local_uv)

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from facepipe.geom.frames import head_pose_rotation, model_to_opencv
+from facepipe.geom.triangles import face_normals
 from facepipe.render import Camera, depth_and_ids
-from facepipe.synth.scans import rotation
 
 BACKGROUND = np.array([0.12, 0.13, 0.16])
 BACKFACE = np.array([0.55, 0.25, 0.2])
@@ -23,17 +24,16 @@ def render_scan(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
     width of the field of view there.
     """
     c = np.median(vertices, axis=0) if centre is None else np.asarray(centre, np.float64)
-    R = rotation(np.radians(yaw_deg), np.radians(pitch_deg), 0.0)
+    R = head_pose_rotation(np.radians(yaw_deg), np.radians(pitch_deg), 0.0)
     X = (vertices - c) @ R.T
     dist = 1500.0
-    Y = X * np.array([1.0, -1.0, -1.0]) + np.array([0.0, 0.0, dist])
+    Y = model_to_opencv(X) + np.array([0.0, 0.0, dist])
     f = size * dist / span_mm
     hit = depth_and_ids(Y, faces, Camera(size, size, f, f, size / 2, size / 2))
     img = np.tile(BACKGROUND, (size, size, 1))
     m = hit.tri_id >= 0
     t = faces[hit.tri_id[m]]
-    n = np.cross(Y[t[:, 1]] - Y[t[:, 0]], Y[t[:, 2]] - Y[t[:, 0]])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    n = face_normals(Y, t)
     P = np.einsum("pk,pkd->pd", hit.bary[m], Y[t])
     cosv = -(n * P).sum(1) / np.linalg.norm(P, axis=1)
     front = cosv > 0

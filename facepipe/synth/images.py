@@ -17,7 +17,8 @@ import numpy as np
 from scipy import ndimage
 
 from facepipe.render import Camera, Params, Renderer, face_model_from_ict
-from facepipe.render.geometry import F_AXES, euler, project
+from facepipe.geom.frames import FLIP_YZ, render_pose_rotation
+from facepipe.render.geometry import project
 from facepipe.synth.albedo import load_albedo
 from facepipe.synth.scans import rng_for
 
@@ -74,8 +75,8 @@ def synth_image(model_path, albedo_path, item: str, seed: int, size: int = 256,
     from facepipe.synth.scans import _model_cached
     ict, _ = _model_cached(str(mp), mp.stat().st_mtime_ns)
     X = ict.shape(p.shape)[ict.landmarks68]
-    R, _ = euler(p.pose[:3])
-    Y = X @ (R @ F_AXES).T + p.pose[3:6]
+    R, _ = render_pose_rotation(p.pose[:3])
+    Y = X @ (R @ FLIP_YZ).T + p.pose[3:6]
     cam = r.camera.with_focal(p.pose[6])
     q, z = project(Y, cam)
     ij = np.clip(np.floor(q[:, ::-1]).astype(int), 0, size - 1)

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facepipe.synth.closure import KIND_EYE, KIND_MODEL, Closure
-from facepipe.synth.ict import IctModel
+from facepipe.io.ict import IctModel
 
 COLLAPSE_TARGET = 2600   # quadric collapse target; with the kept landmark faces: ~3000 triangles, ~1600 vertices
 
@@ -44,9 +44,9 @@ def make_prototype(model: IctModel, collapse_target: int = COLLAPSE_TARGET) -> P
     closure = Closure(model)
     closed = closure.close(model.neutral)
     keep_tri = (closed.tri_kind == KIND_EYE) | (
-        (closed.tri_kind == KIND_MODEL) & model.narrow_face[np.minimum(closed.triangles, model.n_vertices - 1)].all(1)
-        & (closed.triangles < model.n_vertices).all(1))
-    T = closed.triangles[keep_tri]
+        (closed.tri_kind == KIND_MODEL) & model.narrow_face[np.minimum(closed.faces, model.n_vertices - 1)].all(1)
+        & (closed.faces < model.n_vertices).all(1))
+    T = closed.faces[keep_tri]
     used = np.unique(T)
     remap = np.full(len(closed.vertices), -1, np.int64)
     remap[used] = np.arange(len(used))
@@ -68,13 +68,13 @@ def make_prototype(model: IctModel, collapse_target: int = COLLAPSE_TARGET) -> P
     src = used[j]                                          # index into the closed mesh
     ict_vertex = np.where(src < model.n_vertices, src, -1)
     tri_of = np.full(model.n_vertices, -1, np.int64)
-    tri_of[model.triangles[:, 0]] = np.arange(len(model.triangles))
-    tri_of[model.triangles[:, 1]] = np.arange(len(model.triangles))
-    tri_of[model.triangles[:, 2]] = np.arange(len(model.triangles))
+    tri_of[model.faces[:, 0]] = np.arange(len(model.faces))
+    tri_of[model.faces[:, 1]] = np.arange(len(model.faces))
+    tri_of[model.faces[:, 2]] = np.arange(len(model.faces))
     ict_tri = np.where(ict_vertex >= 0, tri_of[np.maximum(ict_vertex, 0)], -1)
     bary = np.zeros((len(PV), 3))
     on = ict_vertex >= 0
-    corner = (model.triangles[ict_tri[on]] == ict_vertex[on, None]).argmax(1)
+    corner = (model.faces[ict_tri[on]] == ict_vertex[on, None]).argmax(1)
     bary[np.nonzero(on)[0], corner] = 1.0
     where = {int(v): k for k, v in enumerate(src)}
     lm = np.array([where[int(v)] for v in model.landmarks68], np.int32)

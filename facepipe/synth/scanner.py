@@ -18,6 +18,7 @@ from typing import Callable
 import numpy as np
 from scipy import ndimage
 
+from facepipe.geom.triangles import face_normals
 from facepipe.render import Camera, depth_and_ids
 
 PROJECTOR_ZOOM = 0.7     # the projector's focal length relative to the camera's (wider field)
@@ -70,39 +71,34 @@ class RangeScan:
     noise_sigma: float
 
 
-def _face_normals(v: np.ndarray, t: np.ndarray) -> np.ndarray:
-    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 def _blobs(shape: tuple[int, int], fraction: float, rng: np.random.Generator) -> np.ndarray:
     """Boolean mask of smooth random blobs covering about ``fraction`` of the image."""
     noise = ndimage.gaussian_filter(rng.standard_normal(shape), sigma=max(shape) / 80)
     return noise > np.quantile(noise, 1.0 - fraction)
 
 
-def scan(vertices_cam: np.ndarray, triangles: np.ndarray, albedo_luminance: Callable[[np.ndarray, np.ndarray], np.ndarray],
+def scan(vertices_cam: np.ndarray, faces: np.ndarray, albedo_luminance: Callable[[np.ndarray, np.ndarray], np.ndarray],
          cfg: ScannerConfig, rng: np.random.Generator) -> RangeScan:
-    """Scan a mesh (vertices (N,3) mm camera frame, triangles (M,3)).
+    """Scan a mesh (vertices (N,3) mm camera frame, faces (M,3)).
 
     ``albedo_luminance(tri_id (P,), bary (P,3)) -> (P,)`` gives the surface's reflectance in
     [0,1] at the hit points (for dark-surface dropout).
     """
     cam = cfg.camera()
     H, W = cam.height, cam.width
-    hit = depth_and_ids(vertices_cam, triangles, cam)
+    hit = depth_and_ids(vertices_cam, faces, cam)
     valid = (hit.tri_id >= 0) & (hit.depth > cfg.near) & (hit.depth < cfg.far)
     ii, jj = np.nonzero(valid)
     tri = hit.tri_id[ii, jj]
     bary = hit.bary[ii, jj].astype(np.float64)
-    P = np.einsum("pk,pkd->pd", bary, vertices_cam[triangles[tri]])
-    fn = _face_normals(vertices_cam, triangles)[tri]
+    P = np.einsum("pk,pkd->pd", bary, vertices_cam[faces[tri]])
+    fn = face_normals(vertices_cam, faces)[tri]
     view = P / np.linalg.norm(P, axis=1, keepdims=True)
     cos_cam = -(fn * view).sum(1)
     # the projector: a second pinhole at `baseline`; the point must be the first surface it lights
     base = np.asarray(cfg.baseline)
     pcam = Camera(W, H, cam.fx * PROJECTOR_ZOOM, cam.fy * PROJECTOR_ZOOM, cam.cx, cam.cy)   # lights the whole view
-    proj = depth_and_ids(vertices_cam - base, triangles, pcam)
+    proj = depth_and_ids(vertices_cam - base, faces, pcam)
     Q = P - base
     qu = np.floor(pcam.fx * Q[:, 0] / Q[:, 2] + pcam.cx).astype(np.int64)
     qv = np.floor(pcam.fy * Q[:, 1] / Q[:, 2] + pcam.cy).astype(np.int64)

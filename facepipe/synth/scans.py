@@ -21,13 +21,16 @@ from pathlib import Path
 import igl
 import numpy as np
 
-from facepipe.render.geometry import F_AXES, axis_rotations
-from facepipe.synth.albedo import load_albedo, person_texture, sample_bilinear
+from facepipe.geom.frames import head_pose_rotation, model_to_opencv, opencv_to_model
+from facepipe.geom.sampling import bilinear_uv
+from facepipe.geom.triangles import orient_towards
+from facepipe.io import Mesh
+from facepipe.landmarks import CANONICAL_13
+from facepipe.synth.albedo import load_albedo, person_texture
 from facepipe.synth.closure import KIND_EYE, KIND_MODEL, KIND_MOUTH, Closure
-from facepipe.synth.ict import IctModel
+from facepipe.io.ict import IctModel
 from facepipe.synth.scanner import RangeScan, ScannerConfig, scan
 
-CANONICAL_13 = ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51", "57", "8")
 KIND_TORSO = 3
 KIND_NAMES = {KIND_MODEL: "model", KIND_EYE: "eye cap", KIND_MOUTH: "mouth interior", KIND_TORSO: "shoulders"}
 LANDMARK_NOISE_MM = 1.5
@@ -88,12 +91,6 @@ def rng_for(seed: int, key: str) -> np.random.Generator:
     return np.random.default_rng([int(seed), zlib.crc32(key.encode())])
 
 
-def rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
-    """R = Ry(yaw) Rx(pitch) Rz(roll), radians, model frame (y up, face towards +z)."""
-    Rx, Ry, Rz = axis_rotations(pitch, yaw, roll)
-    return Ry @ Rx @ Rz
-
-
 @dataclass
 class Subject:
     """Everything drawn for one item (ground truth)."""
@@ -130,7 +127,7 @@ def draw_subject(model: IctModel, item: str, seed: int, n_texture: int) -> Subje
     for k, w in weights.items():
         expression[model.expression_index(k)] = w * rng.uniform(0.9, 1.0)
     ypr = np.radians([rng.uniform(-25, 25), rng.uniform(-15, 15), rng.uniform(-5, 5)])
-    R = rotation(*ypr)
+    R = head_pose_rotation(*ypr)
     t = PIVOT - R @ PIVOT + np.array([rng.uniform(-15, 15), rng.uniform(10, 40), -RANGE_MM + rng.uniform(-30, 30)])
     az, el = rng.uniform(-0.7, 0.7), rng.uniform(-0.2, 0.6)
     light = np.array([np.sin(az) * np.cos(el), np.sin(el), np.cos(az) * np.cos(el)])
@@ -142,7 +139,7 @@ def torso(model_vertices: np.ndarray, rows: int = 24, cols: int = 48) -> tuple[n
     """Shoulders and chest below the head shell (model frame, not posed with the head).
 
     A front half elliptic tube from just above the shell's lower rim to 160 mm below it,
-    widening from the neck to the shoulders. Returns (vertices (rows*cols,3), triangles).
+    widening from the neck to the shoulders, faces towards +z. Returns (vertices (rows*cols,3) mm, faces (F,3)).
     """
     ymin = model_vertices[:, 1].min()
     h = np.linspace(0.0, 1.0, rows)[:, None]
@@ -158,19 +155,16 @@ def torso(model_vertices: np.ndarray, rows: int = 24, cols: int = 48) -> tuple[n
     g = np.arange(rows * cols).reshape(rows, cols)
     a_, b_, c_, d_ = g[:-1, :-1], g[:-1, 1:], g[1:, :-1], g[1:, 1:]
     T = np.concatenate([np.stack([a_, b_, d_], -1).reshape(-1, 3), np.stack([a_, d_, c_], -1).reshape(-1, 3)])
-    n = np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
-    flip = n[:, 2] < 0
-    T[flip] = T[flip][:, ::-1]
-    return V, T.astype(np.int32)
+    return V, orient_towards(V, T, [0.0, 0.0, 1.0]).astype(np.int32)
 
 
 @dataclass
 class SynthScan:
-    """A finished simulated scan (scan frame, mm) with its landmarks and ground truth arrays."""
+    """A finished simulated scan (scan frame, mm) with its landmarks and ground truth arrays.
 
-    vertices: np.ndarray       # (V,3) float64
-    faces: np.ndarray          # (F,3) int32
-    colors: np.ndarray         # (V,3) float32 [0,1]
+    mesh: vertices (V,3) float64 mm, faces (F,3) int32, colors (V,3) float32 in [0,1]."""
+
+    mesh: Mesh
     landmarks: dict[str, np.ndarray]
     truth: dict[str, np.ndarray]
 
@@ -186,21 +180,20 @@ def make_scan(model: IctModel, closure: Closure, albedo_mean: np.ndarray, albedo
     head_scan = closed.vertices @ R.T + t
     torso_scan = tv + np.array([0.0, t[1], t[2]])          # the body does not turn with the head
     verts = np.concatenate([head_scan, torso_scan])
-    tris = np.concatenate([closed.triangles, tt + len(head_scan)])
+    faces = np.concatenate([closed.faces, tt + len(head_scan)])
     kind = np.concatenate([closed.tri_kind, np.full(len(tt), KIND_TORSO, np.uint8)])
     tex = person_texture(albedo_mean, albedo_modes, subject.texture)
-    axes = np.diag(F_AXES)                       # scan frame <-> OpenCV camera frame
     local_uv = closed.local_uv
 
     def albedo(tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
         out = np.empty((len(tri), 3))
         k = kind[tri]
         m = k == KIND_MODEL
-        uv = np.einsum("pk,pkd->pd", bary[m], model.uv[model.triangles_uv[tri[m]]])
-        out[m] = sample_bilinear(tex, uv)
+        uv = np.einsum("pk,pkd->pd", bary[m], model.uv[model.face_uv[tri[m]]])
+        out[m] = bilinear_uv(tex, uv)
         for kk in (KIND_EYE, KIND_MOUTH):
             s = k == kk
-            local = np.einsum("pk,pkd->pd", bary[s], local_uv[tris[tri[s]]])
+            local = np.einsum("pk,pkd->pd", bary[s], local_uv[faces[tri[s]]])
             if kk == KIND_EYE:
                 r = np.linalg.norm(local, axis=1)[:, None]
                 iris = np.array([0.25, 0.16, 0.1]) * (0.6 + 0.4 * subject.shirt[0])
@@ -215,11 +208,11 @@ def make_scan(model: IctModel, closure: Closure, albedo_mean: np.ndarray, albedo
     def luminance(tri, bary):
         return albedo(tri, bary) @ np.array([0.3, 0.59, 0.11])
 
-    rs: RangeScan = scan(verts * axes, tris, luminance, cfg, rng)
-    V = rs.vertices * axes
+    rs: RangeScan = scan(model_to_opencv(verts), faces, luminance, cfg, rng)
+    V = opencv_to_model(rs.vertices)             # back to the scan frame (y up, z towards the scanner)
     # colour camera: albedo x (ambient + diffuse Lambert + a little specular), smooth normals
-    vn = igl.per_vertex_normals(verts, tris)
-    nrm = np.einsum("pk,pkd->pd", rs.bary, vn[tris[rs.tri_id]])
+    vn = igl.per_vertex_normals(verts, faces)
+    nrm = np.einsum("pk,pkd->pd", rs.bary, vn[faces[rs.tri_id]])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     L = subject.light_dir
     ndl = np.clip(nrm @ L, 0.0, None)
@@ -247,12 +240,12 @@ def make_scan(model: IctModel, closure: Closure, albedo_mean: np.ndarray, albedo
         "landmark_names": np.array(CANONICAL_13), "landmarks_true": true_lm,
         "kind_names": np.array([KIND_NAMES[k] for k in sorted(KIND_NAMES)]),
     }
-    return SynthScan(V, rs.faces, col, landmarks, truth)
+    return SynthScan(Mesh(V, rs.faces, col), landmarks, truth)
 
 
 @functools.lru_cache(maxsize=2)
 def _model_cached(path: str, mtime_ns: int) -> tuple[IctModel, Closure]:
-    from facepipe.synth.ict import load_ict
+    from facepipe.io.ict import load_ict
 
     model = load_ict(path)
     return model, Closure(model)
@@ -271,13 +264,17 @@ def load_inputs(model_path, albedo_path) -> tuple[IctModel, Closure, np.ndarray,
     return model, closure, mean, modes
 
 
-def write_scan(result: SynthScan, mesh_path, landmarks_path, truth_path) -> None:
-    """Write the scan (binary PLY with colour), its 13 landmarks (``.pp``) and ground truth (``.npz``)."""
-    from facepipe.io import Mesh, write_landmarks, write_mesh
+def write_scan(result: SynthScan, mesh_path, landmarks_path, truth_path, mesh_name: str | None = None) -> None:
+    """Write the scan (binary PLY with colour), its 13 landmarks (``.pp``) and ground truth (``.npz``).
+
+    mesh_name: the file name the ``.pp`` names in ``DataFileName`` — the mesh's final name
+    when ``mesh_path`` is a temporary file that is renamed afterwards (default: the name of
+    ``mesh_path``)."""
+    from facepipe.io import write_landmarks, write_mesh
     from facepipe.synth.npz import save_npz
 
-    write_mesh(mesh_path, Mesh(result.vertices, result.faces, result.colors), binary=True)
-    write_landmarks(landmarks_path, result.landmarks, mesh_name=Path(mesh_path).name)
+    write_mesh(mesh_path, result.mesh, binary=True)
+    write_landmarks(landmarks_path, result.landmarks, mesh_name=mesh_name or Path(mesh_path).name)
     save_npz(truth_path, **result.truth)
 
 
