@@ -63,7 +63,9 @@ class FitConfig:
     prior_weight: float = 1.0
     texture_min_ambient_ratio: float = 0.5
     light_search: bool = True
-    lm_rtol: float = 1e-4
+    lm_rtol: float = 1e-3
+    max_reject: int = 3
+    fine_sweeps: int = 1
 
     def __post_init__(self):
         self.schedule = tuple(self.schedule)
@@ -386,7 +388,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     for level in range(cfg.levels - 1, -1, -1):
         obj.set_level(level, p)
         prev_sweep = None
-        for sweep in range(cfg.max_sweeps):
+        for sweep in range(cfg.max_sweeps if level else min(cfg.max_sweeps, cfg.fine_sweeps)):
             for step, iters in zip(cfg.schedule, cfg.iterations):
                 ts = time.perf_counter()
                 obj.choose_support(p)
@@ -418,7 +420,8 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
                     if cfg.optimizer == "nlopt":
                         p, ev, tr = nlopt_refine(obj.evaluate, p, cols, sc, lo, hi, 3 * iters)
                     else:
-                        p, ev, tr = levenberg_marquardt(obj.evaluate, p, cols, sc, lo, hi, iters, cfg.lm_rtol)
+                        p, ev, tr = levenberg_marquardt(obj.evaluate, p, cols, sc, lo, hi, iters, cfg.lm_rtol,
+                                                                max_reject=cfg.max_reject)
                     n_iter += len(tr.costs) - 1 + tr.rejected
                     n_eval += tr.evaluations
                     costs += tr.costs[1:] if cfg.optimizer == "lm" else tr.costs

@@ -1,0 +1,216 @@
+"""Benchmarks of the fit (issue 11): speed at 256², analytic vs numeric Jacobian, recovery on
+the synthetic photographs (their truth JSON), NME on the real photos from 5 landmarks, and
+the band/pyramid study.
+
+Records: fit_s_256, fit_iteration_ms_256, fit_speedup_analytic_vs_numeric,
+fit_synth_pose_err_deg, fit_synth_trans_err_mm, fit_synth_light_err_deg,
+fit_synth_shape_rms_mm, fit_synth_success_pct, fit_real_nme_pct,
+fit_real_nme_landmark_only_pct, fit_nlopt_* and fit_study_* (per band set and pyramid).
+The inputs are a build's synth_images/ and photos/ (``FACEPIPE_BENCH_BUILD``, default
+build/) and the synth_albedo texture there.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from facepipe import PROJECT_ROOT
+
+SUBSET5 = [36, 45, 30, 48, 54]
+ICT = PROJECT_ROOT / "data" / "ict-face" / "ict_face_lite.npz"
+
+
+def build_dir() -> Path:
+    return Path(os.environ.get("FACEPIPE_BENCH_BUILD", PROJECT_ROOT / "build"))
+
+
+def load_model(build: Path, n_identity: int = 8):
+    from facepipe.fit import load_fit_model
+
+    tex = build / "synth" / "albedo.npz"
+    return load_fit_model(ICT, tex if tex.exists() else None, n_identity)
+
+
+def rotation_error_deg(a, b) -> float:
+    from facepipe.render.geometry import euler
+
+    Ra, Rb = euler(np.asarray(a[:3]))[0], euler(np.asarray(b[:3]))[0]
+    c = (np.trace(Ra.T @ Rb) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
+
+
+def light_error_deg(a, b) -> float:
+    from facepipe.render.geometry import light_direction
+
+    la, lb = light_direction(a[0], a[1])[0], light_direction(b[0], b[1])[0]
+    return float(np.degrees(np.arccos(np.clip(la @ lb, -1, 1))))
+
+
+def shape_rms_mm(fm, a, b) -> float:
+    """RMS (mm) over the rendered face's vertices of the shape difference (model frame)."""
+    d = np.tensordot(np.asarray(a) - np.asarray(b), fm.render.shape_modes[:len(a)], axes=1)
+    return float(np.sqrt((d ** 2).sum(axis=1).mean()))
+
+
+def synth_items(build: Path, n: int | None = None):
+    items = sorted(p.stem for p in (build / "synth_images").glob("*.json"))
+    return items[:n] if n else items
+
+
+def synth_errors(fm, res, truth: dict, pts68: np.ndarray) -> dict:
+    p = res.params
+    vis = np.array(truth.get("landmarks_visible", [True] * 68))
+    lm_err = np.linalg.norm(res.landmarks2d - 0.5 - pts68, axis=1)[vis]
+    return {"rot_deg": rotation_error_deg(p.pose, truth["pose"]),
+            "trans_mm": float(np.linalg.norm(p.pose[3:6] - np.array(truth["pose"][3:6]))),
+            "trans_xy_mm": float(np.linalg.norm(p.pose[3:5] - np.array(truth["pose"][3:5]))),
+            "light_deg": light_error_deg(p.light, truth["light"]),
+            "shape_rms_mm": shape_rms_mm(fm, p.shape, truth["shape"]),
+            "texture_rms": float(np.sqrt(np.mean((p.texture - np.array(truth["texture"][:p.texture.size])) ** 2)))
+            if p.texture.size else 0.0,
+            "landmark_px": float(lm_err.mean()), "seconds": res.timings["total"], "cost": res.cost}
+
+
+def run_synth(fm, build: Path, items, cfg, subset=SUBSET5, start_offsets=None):
+    """Fit each item; ``start_offsets`` (yaw rad, tx mm, ty mm) per item: start from the truth
+    moved by it with no landmarks. Returns a list of per-item error dicts."""
+    from facepipe.fit import fit_image
+    from facepipe.io import read_image, read_landmarks
+    from facepipe.render import Params
+
+    out = []
+    for k, item in enumerate(items):
+        d = build / "synth_images"
+        truth = json.loads((d / f"{item}.json").read_text())
+        img = read_image(d / f"{item}.jpg")
+        lm = read_landmarks(d / f"{item}.pts")
+        pts68 = np.array([lm[str(i)] for i in range(68)])
+        if start_offsets is None:
+            res = fit_image(img, fm, cfg, lm, subset)
+        else:
+            yaw, tx, ty = start_offsets[k]
+            pose = np.array(truth["pose"], float)
+            pose[1] += yaw
+            pose[3] += tx
+            pose[4] += ty
+            start = Params(pose, fm_default_light(), np.zeros(fm.render.n_shape), np.zeros(fm.render.n_texture))
+            res = fit_image(img, fm, cfg, None, None, start=start)
+        e = synth_errors(fm, res, truth, pts68)
+        e["item"], e["result"] = item, res
+        out.append(e)
+    return out
+
+
+def fm_default_light():
+    return np.array([0.0, 0.3, 0.4, 0.6, 0.1, 10.0, 0.0])
+
+
+def finest_iteration_ms(res) -> float:
+    st = [s for s in res.stages if s["level"] == 0 and s.get("evaluations")]
+    ev = sum(s["evaluations"] for s in st)
+    return 1e3 * sum(s["seconds"] for s in st) / max(ev, 1)
+
+
+def real_nme(fm, build: Path, cfg, landmark_only: bool):
+    """NME (% of the outer-eye-corner distance) of the 63 points not given, per photo."""
+    from facepipe.fit import fit_image
+    from facepipe.io import read_image, read_landmarks
+
+    out = {}
+    for pts in sorted((build / "photos").glob("*.pts")):
+        img = read_image(pts.with_suffix(".png"))
+        lm = read_landmarks(pts)
+        P = np.array([lm[str(i)] for i in range(68)])
+        c = replace(cfg, levels=1, schedule=("pose",), iterations=(0,)) if landmark_only else cfg
+        if landmark_only:
+            res = fit_image(img, fm, replace(c, light_search=False), lm, SUBSET5)
+            q = res.init_landmark_points if hasattr(res, "init_landmark_points") else res.landmarks2d
+        else:
+            res = fit_image(img, fm, cfg, lm, SUBSET5)
+            q = res.landmarks2d
+        others = [i for i in range(68) if i not in SUBSET5]
+        err = np.linalg.norm(q[others] - 0.5 - P[others], axis=1).mean()
+        out[pts.stem] = float(100 * err / np.linalg.norm(P[36] - P[45]))
+    return out
+
+
+def rec(name, value, unit, better, **context):
+    return {"name": name, "value": float(value), "unit": unit, "better": better, "context": context}
+
+
+def benchmarks(quick: bool = False) -> list[dict]:
+    from facepipe.fit import FitConfig
+
+    build = build_dir()
+    if not (build / "synth_images").is_dir():
+        raise FileNotFoundError(f"{build}/synth_images: run `make synth` (or set FACEPIPE_BENCH_BUILD)")
+    fm = load_model(build)
+    cfg = FitConfig()
+    items = synth_items(build, 3 if quick else None)
+    recs = []
+    run_synth(fm, build, items[:1], cfg)                              # warm-up: kernels, caches
+    synth = run_synth(fm, build, items, cfg)
+    ctx = {"images": len(items), "size": 256, "landmarks": "5 (36,45,30,48,54)", "bands": cfg.bands,
+           "levels": cfg.levels}
+    recs.append(rec("fit_s_256", np.mean([e["seconds"] for e in synth]), "s", "lower", **ctx))
+    it_ms = np.mean([finest_iteration_ms(e["result"]) for e in synth])
+    recs.append(rec("fit_iteration_ms_256", it_ms, "ms", "lower", **ctx))
+    for key, name, unit in (("rot_deg", "fit_synth_pose_err_deg", "deg"), ("trans_mm", "fit_synth_trans_err_mm", "mm"),
+                            ("light_deg", "fit_synth_light_err_deg", "deg"),
+                            ("shape_rms_mm", "fit_synth_shape_rms_mm", "mm"),
+                            ("texture_rms", "fit_synth_texture_rms", "coefficient"),
+                            ("landmark_px", "fit_synth_landmark_err_px", "px")):
+        recs.append(rec(name, np.mean([e[key] for e in synth]), unit, "lower", **ctx,
+                        median=float(np.median([e[key] for e in synth]))))
+    # numeric vs analytic: the same fit (one level, one sweep) side by side
+    one = replace(cfg, levels=1, max_sweeps=1)
+    a = run_synth(fm, build, items[:1], one)[0]
+    n = run_synth(fm, build, items[:1], replace(one, jacobian="numeric"))[0]
+    ra, rn = finest_iteration_ms(a["result"]), finest_iteration_ms(n["result"])
+    recs.append(rec("fit_speedup_analytic_vs_numeric", rn / ra, "x", "higher", analytic_ms=ra, numeric_ms=rn,
+                    analytic_rot_err=a["rot_deg"], numeric_rot_err=n["rot_deg"], item=items[0], levels=1))
+    # success from perturbed starts, no landmarks
+    rng = np.random.default_rng(11)
+    starts = [(np.radians(rng.uniform(-20, 20)), rng.uniform(-30, 30), rng.uniform(-30, 30)) for _ in items]
+    pert = run_synth(fm, build, items, cfg, start_offsets=starts)
+    ok = [e["rot_deg"] < 3 and e["landmark_px"] < 3 for e in pert]
+    recs.append(rec("fit_synth_success_pct", 100 * np.mean(ok), "%", "higher", images=len(items),
+                    starts="truth + yaw U(-20,20) deg, tx, ty U(-30,30) mm, default light, no landmarks",
+                    success="rotation error < 3 deg and mean landmark error < 3 px",
+                    mean_rot_err=float(np.mean([e["rot_deg"] for e in pert]))))
+    # nlopt alternative
+    nl = run_synth(fm, build, items[:3], replace(cfg, optimizer="nlopt"))
+    recs.append(rec("fit_nlopt_s_256", np.mean([e["seconds"] for e in nl]), "s", "lower", images=len(nl)))
+    recs.append(rec("fit_nlopt_pose_err_deg", np.mean([e["rot_deg"] for e in nl]), "deg", "lower", images=len(nl),
+                    lm_pose_err_deg=float(np.mean([e["rot_deg"] for e in synth[:3]]))))
+    recs.append(rec("fit_nlopt_landmark_err_px", np.mean([e["landmark_px"] for e in nl]), "px", "lower",
+                    images=len(nl), lm_landmark_err_px=float(np.mean([e["landmark_px"] for e in synth[:3]]))))
+    # real photos
+    if (build / "photos").is_dir():
+        full = real_nme(fm, build, cfg, False)
+        lmo = real_nme(fm, build, cfg, True)
+        recs.append(rec("fit_real_nme_pct", np.mean(list(full.values())), "%", "lower", per_photo=full,
+                        given="5 landmarks"))
+        recs.append(rec("fit_real_nme_landmark_only_pct", np.mean(list(lmo.values())), "%", "lower", per_photo=lmo,
+                        given="5 landmarks, pose from landmarks only"))
+    # band and pyramid study
+    study_items = items[:2] if quick else items[:4]
+    for bands in ("I", "RGB", "HSV", "ISV", "RGBS"):
+        for levels in (1, 3):
+            c = replace(cfg, bands=bands, levels=levels)
+            t0 = time.perf_counter()
+            es = run_synth(fm, build, study_items, c)
+            dt = (time.perf_counter() - t0) / len(study_items)
+            tag = f"{bands}_L{levels}"
+            recs.append(rec(f"fit_study_{tag}_landmark_err_px", np.mean([e["landmark_px"] for e in es]), "px",
+                            "lower", bands=bands, levels=levels, images=len(es), seconds=dt,
+                            rot_err_deg=float(np.mean([e["rot_deg"] for e in es])),
+                            shape_rms_mm=float(np.mean([e["shape_rms_mm"] for e in es])),
+                            light_err_deg=float(np.mean([e["light_deg"] for e in es]))))
+    return recs
