@@ -144,7 +144,12 @@ def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="X.ply; X.pp and X.json are written beside it")
     p.set_defaults(func=cmd_import_scan)
 
+    from facepipe.stages.fit import add_cli as add_fit_cli   # facepipe fit IMAGE ... --out DIR (engineer F)
+    add_fit_cli(sub)
+
     for name in stage_names:
+        if name.replace("_", "-") in sub.choices:   # a per-file command of that name (cleanup): use `run NAME`
+            continue
         p = sub.add_parser(name.replace("_", "-"), help=f"run stage {name} (and what it needs)")
         runlike(p)
         p.set_defaults(func=cmd_stage, stage_name=name)
