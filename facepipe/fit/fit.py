@@ -295,10 +295,10 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     img, grey = check_image(image, where)
     H, W = img.shape[:2]
     bands = bandlib.parse_bands(cfg.bands)
-    flags = []
+    flags, notes = [], []
     if grey:
         if bands != ("I",):
-            flags.append(f"greyscale image: fitted the I band instead of {''.join(bands)}")
+            notes.append(f"greyscale image: fitted the I band instead of {''.join(bands)}")
         bands = ("I",)
         fm = fm.grey()
     elif fm.render.channels == 1:
@@ -452,6 +452,6 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     timings["total"] = time.perf_counter() - t_all
     res = FitResult(orig, cam0, crop, p, final.cost, costs, stages, lm2d, flags, timings, bands, n_iter, n_eval,
                     amb, tex_solved, init_lm_cost, dict(obj.calls))
-    res.init = init_how
+    res.init, res.notes = init_how, notes
     res.final_parts = final.parts
     return res

@@ -84,3 +84,60 @@ def run(ctx):
     i = ctx.inputs
     return fit_one(i["image"], i.get("landmarks"), i["model"], i.get("texture"), ctx.params, ctx.outputs,
                    getattr(ctx, "log", None))
+
+
+OUTPUT_NAMES = {"params": "params.json", "landmarks": "landmarks.pts", "overlay": "overlay.png",
+                "render": "render.exr", "residual": "residual.exr", "cost_plot": "cost.png"}
+
+
+def add_cli(sub) -> None:
+    """``facepipe fit IMAGE [--model M] [--texture T] [--landmarks L.pts] [--landmark-subset ...]
+    [--jacobian analytic|numeric] [--set fit.PARAM=VALUE] --out DIR``."""
+    p = sub.add_parser("fit", help="fit the face model to one photograph (outputs in DIR); "
+                                   "`facepipe run fit` runs the stage")
+    p.add_argument("image", type=Path)
+    p.add_argument("--model", type=Path, help="model file (default: the one the pipeline's fit stage uses)")
+    p.add_argument("--texture", type=Path, help="texture .npz for an ICT model (default: the pipeline's synth_albedo)")
+    p.add_argument("--landmarks", type=Path, help="iBUG .pts with the 68 points (default: none, coarse search)")
+    p.add_argument("--landmark-subset", help="iBUG indices to use, e.g. 36,45,30,48,54, or 'all' (default: all)")
+    p.add_argument("--jacobian", choices=["analytic", "numeric"], help="default: analytic")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.set_defaults(func=cli_fit)
+
+
+def cli_fit(args) -> int:
+    """The ``facepipe fit`` command: the stage's parameters (pipeline overrides and --set
+    included), the model and texture the pipeline's fit stage reads unless given."""
+    from facepipe.cli import check_outputs, find_pipeline
+    from facepipe.config import load_pipeline, parse_overrides
+    from facepipe.errors import FacepipeError
+
+    pl = load_pipeline(find_pipeline(args.pipeline), args.build_dir, parse_overrides(args.set or []))
+    if "fit" not in pl.stages:
+        raise FacepipeError(f"{pl.path}: the pipeline has no fit stage")
+    spec, params = pl.stages["fit"], dict(pl.params["fit"])
+    model, texture = args.model, args.texture
+    if model is None:
+        ref = spec.inputs["model"]
+        model = (pl.entries[ref.ref].path if ref.kind == "dataset" else
+                 pl.build_dir / pl.stages[ref.ref].outputs[ref.field].format(item="all")[len("build/"):])
+        if texture is None and "texture" in spec.inputs:
+            t = spec.inputs["texture"]
+            texture = pl.build_dir / pl.stages[t.ref].outputs[t.field][len("build/"):]
+            if not Path(texture).is_file():
+                raise FacepipeError(f"{texture}: the model's texture is missing; run `facepipe run synth_albedo` "
+                                    "or give --texture")
+    if args.jacobian:
+        params["jacobian"] = args.jacobian
+    params["landmark_subset"] = args.landmark_subset or "all"
+    if not args.image.is_file():
+        raise FacepipeError(f"{args.image}: no such image file")
+    if args.out.exists() and not args.out.is_dir():
+        raise FacepipeError(f"{args.out}: is not a directory; --out names the output folder")
+    outputs = {k: args.out / v for k, v in OUTPUT_NAMES.items()}
+    check_outputs([args.image, args.landmarks, model, texture], list(outputs.values()))
+    args.out.mkdir(parents=True, exist_ok=True)
+    nums = fit_one(args.image, args.landmarks, model, texture, params, outputs)
+    print(f"fit {args.image}: cost {nums['cost']:.4g}, {nums['iterations']} iterations, {nums['seconds']:.2f} s"
+          f"{' (flagged: see params.json)' if nums['flagged'] else ''}; wrote {args.out}/")
+    return 0
