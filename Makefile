@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 FACEPIPE := $(BIN)/facepipe
 RUN := $(FACEPIPE) run -j $(JOBS)
 
-.PHONY: all pipeline test bench clean synth import report status info
+.PHONY: all pipeline test bench clean synth import fit report status info
 
 all: pipeline
 
@@ -29,6 +29,9 @@ synth: $(INSTALLED)
 
 import: $(INSTALLED)
 	$(RUN) import_scans import_photos
+
+fit: $(INSTALLED)
+	$(RUN) fit fit_photos
 
 report: $(INSTALLED)
 	$(RUN) report
