@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import binary_erosion
 
+from facepipe.fit import gauss_newton_step
 from facepipe.render import Camera, Params, Renderer, face_model_from_ict
 from facepipe.render import reference as ref
 from facepipe.render.fd import default_steps, fd_jacobian, interior_mask
@@ -154,14 +155,14 @@ def test_gauss_newton_recovers_parameters(model):
     p = truth.from_vector(x)
     active = np.r_[0:6, 7:22]
     damping = 1e-3
-    proposal, cost = r.gauss_newton_step(p, target, face, active, damping)
+    proposal, cost = gauss_newton_step(r, p, target, face, active, damping)
     for _ in range(30):
-        following, new_cost = r.gauss_newton_step(proposal, target, face, active, damping)
+        following, new_cost = gauss_newton_step(r, proposal, target, face, active, damping)
         if new_cost < cost:
             p, cost, proposal, damping = proposal, new_cost, following, max(damping / 3, 1e-7)
         else:
             damping *= 10
-            proposal, _ = r.gauss_newton_step(p, target, face, active, damping)
+            proposal, _ = gauss_newton_step(r, p, target, face, active, damping)
         if cost < 1e-9:
             break
     err = p.to_vector() - truth.to_vector()

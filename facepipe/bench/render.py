@@ -42,6 +42,7 @@ import time
 
 import numpy as np
 
+from facepipe.fit import gauss_newton_step
 from facepipe.render import Camera, Params, Renderer, face_model_from_ict
 from facepipe.render import reference as ref
 from facepipe.render.fd import default_steps, fd_jacobian
@@ -83,7 +84,7 @@ def _suite(model, size: int, suffix: str, repeats: int, full: bool) -> list[dict
     steps = default_steps(p, cam, scale=100.0)
     fd = _median_ms(lambda: fd_jacobian(r.render, p, steps), max(1, repeats // 5))
     numpy_ms = _median_ms(lambda: ref.render(model, r.topology, p, cam), max(1, repeats // 5))
-    gn = _median_ms(lambda: r.gauss_newton_step(p, target), repeats)
+    gn = _median_ms(lambda: gauss_newton_step(r, p, target), repeats)
     out += [rec(f"jacobian_ms_{size}", jac), rec(f"fd_jacobian_ms_{size}", fd),
             rec(f"jacobian_speedup_vs_fd_{size}", fd / jac, "x", "higher"),
             rec(f"numpy_render_ms_{size}", numpy_ms),

@@ -352,24 +352,6 @@ class Renderer:
             J = J.reshape(h, w, C, ncol)
         return NormalEquations(gram[:ncol, :ncol], gram[:ncol, ncol], J, float(gram[ncol, ncol]), npix * C, sel)
 
-    def gauss_newton_step(self, params: Params, target: np.ndarray, mask: np.ndarray | None = None,
-                          active: np.ndarray | None = None, damping: float = 1e-3):
-        """One damped Gauss-Newton step dp = -(JtJ + damping diag(JtJ))^-1 Jtr on the ``active``
-        parameter indices (default all). Returns (new Params, cost at ``params``): the squared
-        residual over ``mask`` (default all pixels), background model pixels counting with
-        residual -target (so shrinking the face off the target does not lower the cost)."""
-        JtJ, Jtr, _ = ne = self.jacobian(params, target, mask)
-        outside = ~ne.used if mask is None else np.asarray(mask, bool) & ~ne.used
-        cost = ne.rtr + float(np.sum(np.asarray(target, np.float64)[outside] ** 2))
-        if not (np.isfinite(cost) and np.isfinite(JtJ).all()):   # e.g. a wild step put vertices behind the camera
-            return params, np.inf
-        idx = np.arange(Jtr.size) if active is None else np.asarray(active)
-        A = JtJ[np.ix_(idx, idx)]
-        A = A + damping * np.diag(np.diag(A)) + 1e-12 * np.eye(idx.size) * max(np.trace(A), 1.0)
-        x = params.to_vector()
-        x[idx] -= np.linalg.solve(A, Jtr[idx])
-        return params.from_vector(x), cost
-
     # ---- image kernels ---------------------------------------------------------------------
     def _image_in(self, image):
         im = np.asarray(image, dtype=np.float32)
