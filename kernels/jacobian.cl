@@ -14,12 +14,13 @@
  * unless the full Jacobian is asked for.
  *
  * The triangle and self-shadow flag of a pixel are held fixed (the render's visibility
- * buffer; the shadow test is repeated here on the same shadow map). The surface point moves
- * with the triangle's vertices: its barycentrics depend on the projected vertices (dlambda
- * from the edge functions, then the perspective correction), so every geometric derivative
- * includes the image-space motion term (texture gradient, normal and position change
- * through dbeta). The residual column is this kernel's own rendering (same formulas as
- * shade.cl, built with -cl-fast-relaxed-math: equal to ~1e-6) minus the target.
+ * buffer; the shadow test is repeated here on the same shadow map). The pixel is evaluated
+ * with common.cl's shading (surface8, shadow_lit8, phong8, bilinear8_grad, shaded8) on the
+ * rasterizer's barycentrics (bary), as shade.cl does, so the residual column is the rendered
+ * image minus the target bit for bit. The surface point moves with the triangle's vertices:
+ * its barycentrics depend on the projected vertices (dlambda from the edge functions, then
+ * the perspective correction), so every geometric derivative includes the image-space
+ * motion term (texture gradient, normal and position change through dbeta).
  * deriv (R, 8, GP), G = 7 + K, GP = G rounded up to 16: per vertex (row vrow[v] for vertex v,
  * only the vertices of the listed pixels' triangles have one) the entries [dY(3), dq(2), dn(3)]
  * of each geometric parameter (7 pose, then K shape; zero past G).
@@ -30,8 +31,8 @@
 #define STORE(col, c, v) (J8[JIDX(JROW(blk, c), (col)) / 8] = SELECT((float8)0.0f, (v), valid))
 
 __kernel void jacobian(__global const int *pix, int npix, int width,
-                       __global const int *tri_id, __global const float *smap, int ssize,
-                       __constant float *sm, int use_shadow,
+                       __global const int *tri_id, __global const float *bary,
+                       __global const float *smap, int ssize, __constant float *sm, int use_shadow,
                        __global const int *tris, __global const float *q, __global const float *Y,
                        __global const float *nrm, __global const float *uv,
                        __global const int *vrow, __global const float16 *deriv, int G,
@@ -48,7 +49,22 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     float8 px = convert_float8(o % width) + 0.5f, py = convert_float8(o / width) + 0.5f;
     int8 t = GI8(tri_id, o);
     int8 vk[3] = {GI8(tris, 3 * t), GI8(tris, 3 * t + 1), GI8(tris, 3 * t + 2)};
-    float8 bx[3], by[3], Yx[3], Yy[3], Yz[3], nx[3], ny[3], nz[3], su[3], sv[3];
+    /* the pixel as shade.cl renders it */
+    Surface8 s = surface8(bary, o, vk, Y, nrm, uv, weak, lp);
+    int8 lit = use_shadow ? shadow_lit8(smap, ssize, sm, s.Px, s.Py, s.Pz, s.nl) : (int8)(-1);
+    Phong8 f = phong8(s, lp, lit);
+    Bilinear8 tb = bilinear8(s.su, s.sv, tw, th, CHANNELS);
+    float8 T[CHANNELS], Tu[CHANNELS], Tv[CHANNELS], I[CHANNELS], l[CHANNELS];
+    float col[CHANNELS];
+    for (int c = 0; c < CHANNELS; ++c) {
+        T[c] = bilinear8_grad(tex, tb, tw, th, CHANNELS, c, &Tu[c], &Tv[c]);
+        I[c] = shaded8(lp, c, f.direct, T[c]);
+        col[c] = lp[LP_COLOUR + c];
+        l[c] = lp[LP_AMBIENT] + col[c] * f.direct;
+    }
+
+    /* the corners, for the derivatives */
+    float8 be[3] = {s.b0, s.b1, s.b2}, bx[3], by[3], Yx[3], Yy[3], Yz[3], nx[3], ny[3], nz[3], su[3], sv[3];
     for (int k = 0; k < 3; ++k) {
         bx[k] = G8(q, 2 * vk[k]) - px;
         by[k] = G8(q, 2 * vk[k] + 1) - py;
@@ -56,57 +72,32 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         nx[k] = G8(nrm, 3 * vk[k]); ny[k] = G8(nrm, 3 * vk[k] + 1); nz[k] = G8(nrm, 3 * vk[k] + 2);
         su[k] = G8(uv, 2 * vk[k]); sv[k] = G8(uv, 2 * vk[k] + 1);
     }
-    /* screen_bary, persp_bary of common.cl: E_0 = cross2(b1,b2), E_1 = cross2(b2,b0), E_2 = cross2(b0,b1) */
+    /* barycentrics as functions of the projected corners, for the chain rule (the values
+     * equal the rasterizer's be[] up to rounding): screen-space lambda_k = E_k / A with
+     * E_0 = cross2(b1, b2), E_1 = cross2(b2, b0), E_2 = cross2(b0, b1), A = sum E_k; pinhole:
+     * w_k = lambda_k / z_k, be_k = w_k / W, W = sum w_k */
     float8 E[3];
     for (int k = 0; k < 3; ++k) {
         int k1 = (k + 1) % 3, k2 = (k + 2) % 3;
         E[k] = bx[k1] * by[k2] - by[k1] * bx[k2];
     }
     float8 inv_A = 1.0f / (E[0] + E[1] + E[2]);
-    float8 lm[3], inv_z[3], w[3], be[3];
+    float8 lm[3], inv_z[3], w[3];
     for (int k = 0; k < 3; ++k) { lm[k] = E[k] * inv_A; inv_z[k] = 1.0f / Yz[k]; w[k] = lm[k] * inv_z[k]; }
     float8 inv_W = 1.0f / (w[0] + w[1] + w[2]);
-    for (int k = 0; k < 3; ++k) be[k] = weak ? lm[k] : w[k] * inv_W;
-    float8 Px = 0.0f, Py = 0.0f, Pz = 0.0f, nnx = 0.0f, nny = 0.0f, nnz = 0.0f, s_u = 0.0f, s_v = 0.0f;
-    for (int k = 0; k < 3; ++k) {
-        Px += be[k] * Yx[k]; Py += be[k] * Yy[k]; Pz += be[k] * Yz[k];
-        nnx += be[k] * nx[k]; nny += be[k] * ny[k]; nnz += be[k] * nz[k];
-        s_u += be[k] * su[k]; s_v += be[k] * sv[k];
-    }
-    float8 inv_n = 1.0f / sqrt(nnx * nnx + nny * nny + nnz * nnz);
-    float8 Nx = nnx * inv_n, Ny = nny * inv_n, Nz = nnz * inv_n;
-    float8 inv_p = 1.0f / sqrt(Px * Px + Py * Py + Pz * Pz);
-    float8 Vx = weak ? (float8)0.0f : -Px * inv_p, Vy = weak ? (float8)0.0f : -Py * inv_p;
-    float8 Vz = weak ? (float8)-1.0f : -Pz * inv_p;
-    float Lx = lp[0], Ly = lp[1], Lz = lp[2], kd = lp[4], ks = lp[5], alpha = lp[6];
-    float8 nl = Nx * Lx + Ny * Ly + Nz * Lz;
-    int8 lit = use_shadow ? shadow_lit8(smap, ssize, sm, Px, Py, Pz, nl) : (int8)(-1);
 
+    float Lx = lp[LP_L], Ly = lp[LP_L + 1], Lz = lp[LP_L + 2], kd = lp[LP_DIFFUSE], ks = lp[LP_SPECULAR];
+    float alpha = lp[LP_SHININESS];
+    float8 Nx = s.Nx, Ny = s.Ny, Nz = s.Nz, Vx = s.Vx, Vy = s.Vy, Vz = s.Vz, nl = s.nl;
+    float8 inv_n = s.inv_n, inv_p = s.inv_p;
     float8 Rx = 2.0f * nl * Nx - Lx, Ry = 2.0f * nl * Ny - Ly, Rz = 2.0f * nl * Nz - Lz;
-    float8 rv = Rx * Vx + Ry * Vy + Rz * Vz;
-    int8 front = nl > 0.0f, shiny = front & (rv > 0.0f);
-    float8 diff = SELECT((float8)0.0f, nl, front);
-    float8 lnrv = SELECT((float8)0.0f, log(rv), shiny);
-    float8 spec = SELECT((float8)0.0f, exp(alpha * lnrv), shiny);          /* pow() is ~2x slower on PoCL */
-    float8 dspec_drv = SELECT((float8)0.0f, alpha * spec / rv, shiny);
-    float8 direct = SELECT((float8)0.0f, kd * diff + ks * spec, lit);
-    Bilinear8 tb = bilinear8(s_u, s_v, tw, th, CHANNELS);
-    float8 T[CHANNELS], Tu[CHANNELS], Tv[CHANNELS], l[CHANNELS];
-    float col[CHANNELS];
-    for (int c = 0; c < CHANNELS; ++c) {              /* tex_bilinear of common.cl */
-        float8 t00 = G8(tex, tb.i00 + c), t10 = G8(tex, tb.i00 + CHANNELS + c);
-        float8 t01 = G8(tex, tb.i01 + c), t11 = G8(tex, tb.i01 + CHANNELS + c);
-        float8 a = t00 + tb.fx * (t10 - t00), b = t01 + tb.fx * (t11 - t01);
-        T[c] = a + tb.fy * (b - a);
-        Tu[c] = tb.inx * ((1.0f - tb.fy) * (t10 - t00) + tb.fy * (t11 - t01)) * tw;
-        Tv[c] = -tb.iny * ((1.0f - tb.fx) * (t01 - t00) + tb.fx * (t11 - t10)) * th;
-        col[c] = lp[7 + c];
-        l[c] = lp[3] + col[c] * direct;
-    }
+    float8 spec = f.spec, diff = f.diff, direct = f.direct;
+    float8 lnrv = f.log2rv * M_LN2_F;
+    float8 dspec_drv = SELECT((float8)0.0f, alpha * spec / f.rv, f.shiny);
 
     int K = G - 7, ncol = 14 + K + L_modes;
     for (int c = 0; c < CHANNELS; ++c)
-        STORE(ncol, c, l[c] * T[c] - G8(target, o * CHANNELS + c));
+        STORE(ncol, c, I[c] - G8(target, o * CHANNELS + c));
 
     /* Geometric parameters (pose: columns 0..6, shape: columns 14..). Every geometric
      * derivative of I_c is linear in the triangle's vertex derivatives (dY_k, dq_k, dn_k), so
@@ -118,7 +109,7 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
      *     h_ck = col_c T_c (n_k . a' + Y_k . b') + l_c (dT_c/ds . uv_k);
      * and sum_k dbeta_k h_ck is pulled back (reverse mode) through the perspective correction
      * and the edge functions to weights on dq_k (2) and dz_k. */
-    float8 sl = SELECT((float8)0.0f, (float8)1.0f, lit), fr = SELECT((float8)0.0f, (float8)1.0f, front);
+    float8 sl = SELECT((float8)0.0f, (float8)1.0f, lit), fr = SELECT((float8)0.0f, (float8)1.0f, f.front);
     float8 NV = Nx * Vx + Ny * Vy + Nz * Vz, sp = ks * dspec_drv;
     float8 ax = sl * (kd * fr * Lx + sp * (2.0f * NV * Lx + 2.0f * nl * Vx));
     float8 ay = sl * (kd * fr * Ly + sp * (2.0f * NV * Ly + 2.0f * nl * Vy));
@@ -190,9 +181,10 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         }
     }
 
-    /* light parameters (columns 7..13); dlp = [dL/daz (3), dL/del (3), dcol/dbalance (3)] */
+    /* light parameters (columns 7..13); dlp: dL/daz, dL/del, dcol/dbalance (DLP_*) */
     for (int a = 0; a < 2; ++a) {
-        float dLx = dlp[3 * a], dLy = dlp[3 * a + 1], dLz = dlp[3 * a + 2];
+        __constant float *dL = dlp + (a ? DLP_EL : DLP_AZ);
+        float dLx = dL[0], dLy = dL[1], dLz = dL[2];
         float8 dnl = Nx * dLx + Ny * dLy + Nz * dLz;
         float8 drv = (2.0f * dnl * Nx - dLx) * Vx + (2.0f * dnl * Ny - dLy) * Vy + (2.0f * dnl * Nz - dLz) * Vz;
         float8 ddirect = sl * (kd * fr * dnl + sp * drv);
@@ -203,17 +195,14 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         STORE(10, c, sl * col[c] * diff * T[c]);
         STORE(11, c, sl * col[c] * spec * T[c]);
         STORE(12, c, sl * col[c] * ks * spec * lnrv * T[c]);
-        STORE(13, c, dlp[6 + c] * direct * T[c]);
+        STORE(13, c, dlp[DLP_COLOUR + c] * direct * T[c]);
     }
 
     /* texture coefficients (columns 14+K..): linear */
     for (int m = 0; m < L_modes; ++m) {
         __global const float *tm = tex_modes + (long)m * tw * th * CHANNELS;
         for (int c = 0; c < CHANNELS; ++c) {
-            float8 t00 = G8(tm, tb.i00 + c), t10 = G8(tm, tb.i00 + CHANNELS + c);
-            float8 t01 = G8(tm, tb.i01 + c), t11 = G8(tm, tb.i01 + CHANNELS + c);
-            float8 a = t00 + tb.fx * (t10 - t00), b = t01 + tb.fx * (t11 - t01);
-            STORE(14 + K + m, c, l[c] * (a + tb.fy * (b - a)));
+            STORE(14 + K + m, c, l[c] * bilinear8_value(tm, tb, CHANNELS, c));
         }
     }
 }

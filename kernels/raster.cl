@@ -7,9 +7,9 @@
  * Coverage uses fixed-point (1/256 px) vertex positions and exact 64-bit edge functions set
  * up per triangle by edge_setup (with the tie rule baked in: a pixel centre on an edge
  * belongs to the side given by a symbolic perturbation p + (-eps, eps^2), so shared edges
- * and vertices are covered exactly once). Depth uses the float positions
- * (screen_bary + persp_bary of common.cl written out per component: same operations, same
- * results); ties in depth go to the lower triangle id. The barycentrics of the front-most
+ * and vertices are covered exactly once). Depth uses the float positions (screen-space
+ * barycentrics from the edge functions, then the perspective correction: RASTER_DEPTH);
+ * ties in depth go to the lower triangle id. The barycentrics of the front-most
  * triangle are computed once per pixel after the loop, and only when ``want_bary`` (the
  * shadow map needs depth only; tri_id and bary are then left unwritten). */
 #if TILE != 8

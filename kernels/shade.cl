@@ -1,5 +1,5 @@
 /* Attribute interpolation, texture lookup and Phong shading through the visibility buffer.
- * Light block lp (constant): [L (3), ambient, diffuse, specular, shininess, col (3)]. */
+ * Light block lp (constant): offsets LP_* (facepipe/render/constants.py). */
 
 /* out (H*W, D) = sum_i bary_i attr[v_i] (0 where empty) for attr (N, D). */
 __kernel void interpolate(__global const int *tri_id, __global const float *bary,
@@ -16,17 +16,23 @@ __kernel void interpolate(__global const int *tri_id, __global const float *bary
     }
 }
 
-/* Bilinear texture value (P, C) and gradient (P, C, 2) = (dT/du, dT/dv) at coordinates s (P, 2). */
-__kernel void texture_lookup(__global const float *s, __global const float *tex, int tw, int th, int C,
+/* Bilinear texture value (n, C) and gradient (n, C, 2) = (dT/du, dT/dv) at coordinates
+ * s (n, 2): the lookup the shading and the Jacobian use (bilinear8_grad of common.cl), one
+ * work-item per 8 coordinates. */
+__kernel void texture_lookup(int n, __global const float *s, __global const float *tex, int tw, int th, int C,
                              __global float *val, __global float *grad)
 {
-    int o = get_global_id(0);
-    float v[MAXC], du[MAXC], dv[MAXC];
-    tex_bilinear(tex, tw, th, C, load2(s, o), v, du, dv);
+    int o0 = 8 * get_global_id(0);
+    if (o0 >= n) return;
+    int8 o = min(o0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7), n - 1);
+    Bilinear8 tb = bilinear8(G8(s, 2 * o), G8(s, 2 * o + 1), tw, th, C);
     for (int c = 0; c < C; ++c) {
-        val[o * C + c] = v[c];
-        grad[(o * C + c) * 2] = du[c];
-        grad[(o * C + c) * 2 + 1] = dv[c];
+        float8 du, dv, v = bilinear8_grad(tex, tb, tw, th, C, c, &du, &dv);
+        for (int l = 0; l < min(8, n - o0); ++l) {
+            val[(o0 + l) * C + c] = v[l];
+            grad[((o0 + l) * C + c) * 2] = du[l];
+            grad[((o0 + l) * C + c) * 2 + 1] = dv[l];
+        }
     }
 }
 
@@ -35,10 +41,9 @@ __kernel void texture_lookup(__global const float *s, __global const float *tex,
  * (N,3) camera frame. Built per channel count (-DCHANNELS, program "shade"). One work-item
  * shades 8 consecutive pixels as float8 vectors (per-lane gathers of the vertex data, then
  * SIMD arithmetic incl. sqrt, division, exp2/log2): the per-pixel float3 version ran scalar
- * in PoCL and took 2.0 ms at 256² (this one: see facepipe/bench/render.py). Same operations
- * as the per-pixel helper tex_bilinear of common.cl (value only); shadow test shadow_lit8. */
-#define LERP8(a, c) (b0 * G8(a, 3 * v0 + c) + b1 * G8(a, 3 * v1 + c) + b2 * G8(a, 3 * v2 + c))
-
+ * in PoCL and took 2.0 ms at 256² (this one: see facepipe/bench/render.py). The shading is
+ * common.cl's (surface8, shadow_lit8, phong8, bilinear8_value, shaded8), which the
+ * Jacobian's residual shares. */
 __kernel void shade(int npx, __global const int *tri_id, __global const float *bary, __global const int *tris,
                     __global const float *Y, __global const float *nrm, __global const float *uv,
                     __global const float *tex, int tw, int th, __constant float *lp, int weak,
@@ -54,36 +59,14 @@ __kernel void shade(int npx, __global const int *tri_id, __global const float *b
     int8 lit = -1;
     if (any(t >= 0)) {
         int8 ts = max(t, 0);
-        int8 v0 = GI8(tris, 3 * ts), v1 = GI8(tris, 3 * ts + 1), v2 = GI8(tris, 3 * ts + 2);
-        float8 b0 = G8(bary, 3 * o), b1 = G8(bary, 3 * o + 1), b2 = G8(bary, 3 * o + 2);
-        float8 Px = LERP8(Y, 0), Py = LERP8(Y, 1), Pz = LERP8(Y, 2);
-        float8 nx = LERP8(nrm, 0), ny = LERP8(nrm, 1), nz = LERP8(nrm, 2);
-        float8 inv_n = 1.0f / sqrt(nx * nx + ny * ny + nz * nz);
-        float8 Nx = nx * inv_n, Ny = ny * inv_n, Nz = nz * inv_n;
-        float8 su = b0 * G8(uv, 2 * v0) + b1 * G8(uv, 2 * v1) + b2 * G8(uv, 2 * v2);
-        float8 sv = b0 * G8(uv, 2 * v0 + 1) + b1 * G8(uv, 2 * v1 + 1) + b2 * G8(uv, 2 * v2 + 1);
-        float8 Vx = 0.0f, Vy = 0.0f, Vz = -1.0f;
-        if (!weak) {
-            float8 inv_p = 1.0f / sqrt(Px * Px + Py * Py + Pz * Pz);
-            Vx = -(Px * inv_p); Vy = -(Py * inv_p); Vz = -(Pz * inv_p);
-        }
-        float Lx = lp[0], Ly = lp[1], Lz = lp[2];
-        float8 nl = Nx * Lx + Ny * Ly + Nz * Lz;
-        lit = 1;
-        if (use_shadow) lit = select((int8)0, (int8)1, shadow_lit8(smap, ssize, sm, Px, Py, Pz, nl));
-        Bilinear8 tb = bilinear8(su, sv, tw, th, CHANNELS);
-        /* Phong: diffuse max(N.L, 0), specular (R.V)^shininess with R = 2 (N.L) N - L */
-        float8 diff = max(nl, 0.0f);
-        float8 rv = (2.0f * nl * Nx - Lx) * Vx + (2.0f * nl * Ny - Ly) * Vy + (2.0f * nl * Nz - Lz) * Vz;
-        float8 spec = select((float8)0.0f, exp2(lp[6] * log2(rv)), nl > 0.0f & rv > 0.0f);  /* pow() ~2x slower */
-        float8 direct = select((float8)0.0f, lp[4] * diff + lp[5] * spec, lit != 0);
-        for (int ch = 0; ch < CHANNELS; ++ch) {
-            float8 t00 = G8(tex, tb.i00 + ch), t10 = G8(tex, tb.i00 + CHANNELS + ch);
-            float8 t01 = G8(tex, tb.i01 + ch), t11 = G8(tex, tb.i01 + CHANNELS + ch);
-            float8 a = t00 + tb.fx * (t10 - t00), b = t01 + tb.fx * (t11 - t01);
-            out[ch] = select((float8)0.0f, (lp[3] + lp[7 + ch] * direct) * (a + tb.fy * (b - a)), t >= 0);
-        }
-        lit = select((int8)-1, lit, t >= 0);
+        int8 v[3] = {GI8(tris, 3 * ts), GI8(tris, 3 * ts + 1), GI8(tris, 3 * ts + 2)};
+        Surface8 s = surface8(bary, o, v, Y, nrm, uv, weak, lp);
+        int8 vis = use_shadow ? shadow_lit8(smap, ssize, sm, s.Px, s.Py, s.Pz, s.nl) : (int8)(-1);
+        Phong8 f = phong8(s, lp, vis);
+        Bilinear8 tb = bilinear8(s.su, s.sv, tw, th, CHANNELS);
+        for (int ch = 0; ch < CHANNELS; ++ch)
+            out[ch] = SELECT((float8)0.0f, shaded8(lp, ch, f.direct, bilinear8_value(tex, tb, CHANNELS, ch)), t >= 0);
+        lit = SELECT((int8)-1, SELECT((int8)0, (int8)1, vis), t >= 0);
     } else {
         for (int ch = 0; ch < CHANNELS; ++ch) out[ch] = 0.0f;
     }

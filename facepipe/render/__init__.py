@@ -8,7 +8,8 @@ Conventions (axes, parameters, units) are documented in ``facepipe.render.camera
 from facepipe.render.camera import LIGHT_NAMES, POSE_NAMES, Camera, Params
 from facepipe.render.exr import save_jacobian_exr
 from facepipe.render.model import RenderModel, face_model_from_ict, procedural_texture
-from facepipe.render.renderer import DepthIds, NormalEquations, Renderer, RenderResult, depth_and_ids
+from facepipe.render.renderer import Renderer, depth_and_ids
+from facepipe.render.results import DepthIds, NormalEquations, RenderResult
 
 __all__ = [
     "Camera", "Params", "POSE_NAMES", "LIGHT_NAMES", "RenderModel", "face_model_from_ict",

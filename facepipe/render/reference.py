@@ -14,7 +14,7 @@ import numpy as np
 
 from facepipe.render import geometry as geo
 from facepipe.render.camera import Camera, Params
-from facepipe.render.renderer import DepthIds, RenderResult
+from facepipe.render.results import DepthIds, RenderResult
 
 
 def _cross2(a, b):

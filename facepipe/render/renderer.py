@@ -17,15 +17,18 @@ time adds directly to a render (see facepipe/bench/render.py for the budget).
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
 
 import numpy as np
 
 from facepipe import KERNEL_DIR
 from facepipe.errors import InputError
+from facepipe.render import constants
 from facepipe.render import geometry as geo
 from facepipe.render.camera import Camera, Params
 from facepipe.render.model import RenderModel
+from facepipe.render.results import DepthIds, NormalEquations, RenderResult
+
+__all__ = ["Renderer", "DepthIds", "NormalEquations", "RenderResult", "depth_and_ids", "build_program"]
 
 ROWBLOCK = 128               # rows per panel of the device Jacobian (see kernels/jacobian.cl)
 # programs: (kernel files in dependency order, build options). The per-pixel kernels keep IEEE
@@ -33,13 +36,17 @@ ROWBLOCK = 128               # rows per panel of the device Jacobian (see kernel
 # per 8-pixel tile row as long8/float8; shade and jacobian: 8 pixels per work-item, the
 # Jacobian's geometric columns as float16 over parameters), because PoCL's loop vectorizer
 # gives up on float3 values and on loops of runtime length (and PoCL calls vload/vstore/select
-# out of line: the kernels use typed vector pointers and ?:); the Jacobian and the reduction
-# allow reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize the Gram loop
-# (~15x faster).
+# out of line: the kernels use typed vector pointers and ?:). Shading and the Jacobian share
+# common.cl's shading functions and are built with the same options, so the Jacobian's
+# residual column is the rendered image minus the target bit for bit; the reduction allows
+# reassociation (-cl-fast-relaxed-math), which lets PoCL vectorize the Gram loop (~15x faster).
+# The offsets into the light and shadow constant blocks come from constants.kernel_defines().
 PROGRAMS = {
-    "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"), ["-cl-mad-enable", f"-DTILE={geo.TILE}"]),
-    "shade": (("common.cl", "shade.cl"), ["-cl-mad-enable"]),          # + -DCHANNELS=C (see Renderer)
-    "jacobian": (("common.cl", "jacobian.cl"), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),  # + -DCHANNELS
+    "render": (("common.cl", "raster.cl", "shade.cl", "image.cl"),
+               ["-cl-mad-enable", f"-DTILE={geo.TILE}"] + constants.kernel_defines()),
+    "shade": (("common.cl", "shade.cl"), ["-cl-mad-enable"] + constants.kernel_defines()),   # + -DCHANNELS=C
+    "jacobian": (("common.cl", "jacobian.cl"),
+                 ["-cl-mad-enable", f"-DROWBLOCK={ROWBLOCK}"] + constants.kernel_defines()),  # + -DCHANNELS
     "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),
 }
 LOCAL = 128                  # work-group size of the 1-D per-pixel kernels (PoCL: 1 is ~2x slower)
@@ -66,53 +73,9 @@ def build_program(ctx, name: str, extra: tuple = ()):
     return _PROGRAMS[key]
 
 
-@dataclass
-class DepthIds:
-    """Visibility buffer: depth (H,W) float32 camera z in mm (inf where empty), tri_id (H,W)
-    int32 (-1 where empty), bary (H,W,3) float32 perspective-correct barycentrics."""
-
-    depth: np.ndarray
-    tri_id: np.ndarray
-    bary: np.ndarray
-
-
-@dataclass
-class RenderResult:
-    """image (H,W,C) float32 (0 on background), mask (H,W) bool face pixels, tri_id (H,W)
-    int32, depth (H,W) float32 mm, lit (H,W) int32 (1 lit, 0 self-shadowed, -1 empty)."""
-
-    image: np.ndarray
-    mask: np.ndarray
-    tri_id: np.ndarray
-    depth: np.ndarray
-    lit: np.ndarray
-
-
-class NormalEquations(tuple):
-    """``(JtJ (P,P) float64, Jtr (P,) float64, J (H,W,C,P) float32 or None)``; also ``rtr``
-    (sum of squared residuals over the rows), ``rows`` (pixels x channels used) and
-    ``used`` (H,W) bool, the pixels the rows come from (face pixels inside the mask)."""
-
-    def __new__(cls, JtJ, Jtr, J, rtr, rows, used):
-        obj = super().__new__(cls, (JtJ, Jtr, J))
-        obj.rtr, obj.rows, obj.used = rtr, rows, used
-        return obj
-
-
 def _pad(n: int) -> int:
     """n rounded up to a multiple of LOCAL (kernels bound-check their index)."""
     return -(-n // LOCAL) * LOCAL
-
-
-def light_block(light: np.ndarray, channels: int):
-    """Kernel light constants: lp = [L(3), ambient, diffuse, specular, shininess, col(3)] and
-    dlp = [dL/daz(3), dL/del(3), dcol/dbalance(3)] (float32)."""
-    L, dLa, dLe = geo.light_direction(light[0], light[1])
-    b = light[6]
-    col, dcol = (np.array([1 + b, 1.0, 1 - b]), np.array([1.0, 0.0, -1.0])) if channels == 3 else \
-        (np.array([1.0, 0, 0]), np.zeros(3))
-    lp = np.concatenate([L, light[2:6], col]).astype(np.float32)
-    return lp, np.concatenate([dLa, dLe, dcol]).astype(np.float32)
 
 
 class Renderer:
@@ -171,10 +134,6 @@ class Renderer:
         if out.nbytes:
             self.cl.enqueue_copy(self.queue, out, self._pool[name])
         return out
-
-    def _constant(self, array: np.ndarray):
-        mf = self.cl.mem_flags
-        return self.cl.Buffer(self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(array))
 
     # ---- rasterization ---------------------------------------------------------------------
     def _raster(self, prefix: str, q, z, triangles, tris_buf, camera: Camera, keep=None, want_bary=True):
@@ -239,34 +198,36 @@ class Renderer:
 
     def _forward(self, params: Params, vd: geo.VertexData, shade: bool = True):
         """Raster, shadow map and (if ``shade``) shading into device buffers (main_tri,
-        main_bary, image, lit). Returns (lp, dlp, shadow constants buffer)."""
+        main_bary, image, lit) and the constant blocks (pooled buffers lp, dlp, sm; see
+        ``constants``)."""
         m, cam = self.model, vd.camera
         self._texture(params)
         self._upload("Y", vd.Y.astype(np.float32))
         self._upload("nrm", vd.normals.astype(np.float32))
         self._raster("main", vd.q, vd.z, m.triangles, self._pool["tris"], cam)
-        lp, dlp = light_block(params.light, m.channels)
+        lp, dlp = constants.light_constants(params.light, m.channels)
         S = self.shadow_size
         if S:
-            L = lp[:3].astype(np.float64)
+            L = constants.light_vector(lp)
             M, offset, lcam = geo.shadow_frame(L, vd.Y, S)
             ql, zl = geo.project(vd.Y @ M.T + offset, lcam)
             self._raster("shadow", ql, zl, m.triangles, self._pool["tris"], lcam, geo.facing(vd.Y, m.triangles, L),
                          want_bary=False)
-            sm = np.concatenate([M.ravel(), offset, [lcam.fx, lcam.cx, lcam.cy, 1.0 / lcam.fx]])
+            sm = constants.shadow_constants(M, offset, lcam)
         else:
             self._buf("shadow_depth", 4)
-            sm = np.zeros(16)
-        smbuf = self._constant(sm.astype(np.float32))
+            sm = constants.shadow_constants()
+        self._upload("lp", lp)
+        self._upload("dlp", dlp)
+        self._upload("sm", sm)
         if shade:
             npx = cam.width * cam.height
             th, tw, C = m.texture_mean.shape
             self._k["shade"](self.queue, (_pad(-(-npx // 8)),), (LOCAL,), np.int32(npx), self._pool["main_tri"],
                              self._pool["main_bary"], self._pool["tris"], self._pool["Y"], self._pool["nrm"],
                              self._pool["uv"], self._pool["tex"], np.int32(tw), np.int32(th),
-                             self._constant(lp), np.int32(cam.is_weak), self._pool["shadow_depth"], np.int32(S),
-                             smbuf, np.int32(S > 0), self._buf("image", 4 * npx * C), self._buf("lit", 4 * npx))
-        return lp, dlp, smbuf
+                             self._pool["lp"], np.int32(cam.is_weak), self._pool["shadow_depth"], np.int32(S),
+                             self._pool["sm"], np.int32(S > 0), self._buf("image", 4 * npx * C), self._buf("lit", 4 * npx))
 
     def render(self, params: Params) -> RenderResult:
         """Render the model with ``params`` (see ``facepipe.render.camera`` for conventions)."""
@@ -285,14 +246,15 @@ class Renderer:
 
         ``target`` (H,W,C) (None: zeros), ``mask`` (H,W) bool restricts the pixels (it is
         intersected with the rendered face). Columns follow ``Params.to_vector`` order.
-        J^T J and J^T r are reduced on the device; the full Jacobian (H,W,C,P) is read back
-        only with ``full=True`` (zero outside the used pixels).
+        J^T J and J^T r are reduced on the device; the full Jacobian (H,W,C,P) and the
+        residual r (H,W,C) are read back only with ``full=True`` (zero outside the used pixels;
+        r is ``render(params).image - target`` there, bit for bit).
         """
         self._check_params(params)
         m, cam = self.model, self.camera
         h, w, C = cam.height, cam.width, m.channels
         vd = geo.vertex_data(m, self.topology, params, cam)
-        lp, dlp, smbuf = self._forward(params, vd, shade=False)
+        self._forward(params, vd, shade=False)
         tri = self._download("main_tri", (h, w), np.int32)
         sel = tri >= 0
         if mask is not None:
@@ -328,12 +290,13 @@ class Renderer:
         th, tw, _ = m.texture_mean.shape
         if npix:
             self._k["jacobian"](self.queue, (_pad(nblk),), (LOCAL,), self._pool["pix"], np.int32(npix), np.int32(w),
-                                self._pool["main_tri"], self._pool["shadow_depth"], np.int32(self.shadow_size),
-                                smbuf, np.int32(self.shadow_size > 0), self._pool["tris"],
+                                self._pool["main_tri"], self._pool["main_bary"], self._pool["shadow_depth"],
+                                np.int32(self.shadow_size), self._pool["sm"], np.int32(self.shadow_size > 0),
+                                self._pool["tris"],
                                 self._pool["main_q"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
                                 self._pool["vrow"], self._pool["deriv"], np.int32(7 + K), self._pool["tex"], self._pool["tex_modes"],
-                                np.int32(Lm), np.int32(tw), np.int32(th), self._constant(lp),
-                                self._constant(dlp), np.int32(cam.is_weak), self._pool["target"], jbuf,
+                                np.int32(Lm), np.int32(tw), np.int32(th), self._pool["lp"],
+                                self._pool["dlp"], np.int32(cam.is_weak), self._pool["target"], jbuf,
                                 np.int32(nc))
         nchunks = -(-npanels // GRAM_PANELS)
         npairs = nc * (nc + 1) // 2
@@ -343,14 +306,15 @@ class Renderer:
         gram = np.zeros((nc, nc))
         gram[np.triu_indices(nc)] = partial.astype(np.float64).sum(axis=0)
         gram = gram + np.triu(gram, 1).T
-        J = None
+        J = residual = None
         if full:
             panels = self._download("J", (npanels, nc, ROWBLOCK), np.float32)
-            block = panels.transpose(0, 2, 1).reshape(npanels * ROWBLOCK, nc)[:nrows, :ncol]
-            J = np.zeros((h * w, C, ncol), np.float32)
-            J[pix] = block.reshape(nblk, C, 8, ncol).transpose(0, 2, 1, 3).reshape(nblk * 8, C, ncol)[:npix]
-            J = J.reshape(h, w, C, ncol)
-        return NormalEquations(gram[:ncol, :ncol], gram[:ncol, ncol], J, float(gram[ncol, ncol]), npix * C, sel)
+            block = panels.transpose(0, 2, 1).reshape(npanels * ROWBLOCK, nc)[:nrows]
+            Jr = np.zeros((h * w, C, nc), np.float32)
+            Jr[pix] = block.reshape(nblk, C, 8, nc).transpose(0, 2, 1, 3).reshape(nblk * 8, C, nc)[:npix]
+            J, residual = Jr[..., :ncol].reshape(h, w, C, ncol), Jr[..., ncol].reshape(h, w, C)
+        return NormalEquations(gram[:ncol, :ncol], gram[:ncol, ncol], J, float(gram[ncol, ncol]), npix * C, sel,
+                               residual)
 
     # ---- image kernels ---------------------------------------------------------------------
     def _image_in(self, image):
@@ -416,7 +380,8 @@ class Renderer:
         tex = self._image_in(texture)
         th, tw, C = tex.shape
         n = s.size // 2
-        self._k["texture_lookup"](self.queue, (n,), None, self._upload("tl_s", s.reshape(n, 2)),
+        self._k["texture_lookup"](self.queue, (max(1, -(-n // 8)),), None, np.int32(n),
+                                  self._upload("tl_s", s.reshape(n, 2)),
                                   self._upload("tl_tex", tex), np.int32(tw), np.int32(th), np.int32(C),
                                   self._buf("tl_val", 4 * n * C), self._buf("tl_grad", 8 * n * C))
         lead = s.shape[:-1]
