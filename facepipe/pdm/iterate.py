@@ -1,0 +1,264 @@
+"""The iterated point distribution model (paper §3.1, steps 2–3).
+
+Input: every scan registered onto the prototype (same N vertices, in the scan's frame, mm),
+with a per-vertex mask of the vertices the registration trusts (``observed``: a scan
+surface under them and the candidates agreed) and a per-scan registration quality.
+
+1. **Crude PDM** from the ``subset_fraction`` of scans whose registration is best (lowest
+   quality score): generalised Procrustes (rigid, :mod:`facepipe.pdm.procrustes`), then PCA
+   (:mod:`facepipe.pdm.pca`) keeping ``variance_fraction`` of the variance. Vertices a
+   member does not observe are filled by EM: fit b on the observed ones, take the model's
+   value, refit the PCA (``em_rounds`` times).
+2. **Fit** the model to every scan (``leave_one_out``: a member of the model is fitted by
+   the PCA of the other members, so a scan's fill is predicted, not copied from itself):
+   rigid pose on the observed vertices (Kabsch), then
+   ``b = (ΦᵀΦ)⁻¹Φᵀ(x − x̄)`` over the observed coordinates, optionally with a Tikhonov prior
+   ``prior`` (mm²) on b/√λ; pose and b alternate ``fit_rounds`` times.
+3. **Re-register** each scan by closest surface points starting from the model, with the
+   PDM constraining the result: the new position of an observed vertex is the scan surface
+   point closest to ``(x + μ·m)/(1 + μ)`` — the registered position x pulled towards the
+   fitted model shape m by ``model_weight`` μ (μ = 0: the registration alone; μ → ∞:
+   the model alone) — accepted when within ``max_distance_mm`` of the surface and not on the
+   scan's rim. Vertices without a scan under them (flagged, or rejected here) are **filled
+   from the model**: m plus the harmonic extension (over the prototype mesh) of the
+   residual between the placed vertices and m, so the fill meets the scan without a step.
+4. Repeat 1–3 with the PDM of all accepted scans until the mean vertex change between two
+   iterations is below ``tol_mm``. A scan whose observed vertices stay further than
+   ``poor_rms_mm`` (RMS) from its model fit after the last iteration is flagged as poorly
+   registered and left out of the model (reported, not silently dropped).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import igl
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from facepipe.errors import InputError
+from facepipe.pdm.pca import PCAModel, fit_pca
+from facepipe.pdm.procrustes import check_shapes, fit_similarity, generalized_procrustes
+
+
+@dataclass
+class PDMParams:
+    """See the module docstring. Lengths in mm, ``prior`` in mm²."""
+
+    subset_fraction: float = 0.5
+    variance_fraction: float = 0.98
+    prior: float = 0.0
+    model_weight: float = 1.0
+    max_distance_mm: float = 4.0
+    tol_mm: float = 0.05
+    max_iterations: int = 10
+    poor_rms_mm: float = 3.0
+    em_rounds: int = 3
+    fit_rounds: int = 3
+    leave_one_out: bool = True
+
+
+@dataclass
+class Scan:
+    """A scan surface to re-register onto: vertices (V,3) mm, faces (F,3) int."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    rim: np.ndarray = field(init=False)   # (V,) bool: vertex on a boundary edge
+
+    def __post_init__(self):
+        self.vertices = np.asarray(self.vertices, np.float64)
+        self.faces = np.asarray(self.faces, np.int64)
+        e = np.sort(np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]], self.faces[:, [2, 0]]]), 1)
+        n = len(self.vertices)
+        keys, counts = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
+        b = keys[counts == 1]
+        self.rim = np.zeros(n, bool)
+        self.rim[b // n] = True
+        self.rim[b % n] = True
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(closest surface points (P,3), distance (P,) mm, on_rim (P,) bool: the hit triangle touches the rim)."""
+        d2, tri, c = igl.point_mesh_squared_distance(points, self.vertices, self.faces)
+        return c, np.sqrt(d2), self.rim[self.faces[tri]].any(1)
+
+
+@dataclass
+class PDMResult:
+    """shapes (S,N,3) mm, final, scan frames; observed (S,N) bool: placed on the scan (else
+    filled from the model); filled (S,N) bool = ~observed; aligned (S,N,3): shapes in the
+    model frame; model: the final PCA (of the accepted shapes); accepted (S,) bool;
+    fit_rms_mm (S,): RMS distance of each scan's observed vertices to its model fit;
+    subset: indices of the crude PDM's scans; changes: mean vertex change (mm) per iteration;
+    n_modes: modes per iteration; converged: change < tol."""
+
+    shapes: np.ndarray
+    observed: np.ndarray
+    aligned: np.ndarray
+    model: PCAModel
+    accepted: np.ndarray
+    fit_rms_mm: np.ndarray
+    subset: np.ndarray
+    changes: list[float]
+    n_modes: list[int]
+    converged: bool
+
+    @property
+    def filled(self) -> np.ndarray:
+        return ~self.observed
+
+
+def _em_pca(aligned: np.ndarray, observed: np.ndarray, fraction: float, rounds: int) -> tuple[PCAModel, np.ndarray]:
+    """PCA of (M,N,3) shapes with unobserved vertices filled by EM, starting from the values
+    they hold; returns (model, filled shapes)."""
+    M, N, _ = aligned.shape
+    X = aligned.reshape(M, -1).copy()
+    W = np.repeat(observed, 3, axis=1).astype(np.float64)
+    # start: the unobserved coordinates as given (the previous iteration's fill, or the
+    # registration's warp placement); only non-finite ones from the observed mean
+    bad = ~np.isfinite(X)
+    if bad.any():
+        cnt = (W * ~bad).sum(0)
+        mu = np.where(cnt > 0, np.nansum(np.where(W > 0, X, 0.0), 0) / np.maximum(cnt, 1), 0.0)
+        X = np.where(bad, mu, X)
+    model = fit_pca(X, fraction)
+    for _ in range(rounds if (W == 0).any() else 0):
+        for i in range(M):
+            b = model.fit(X[i], W[i])
+            X[i] = np.where(W[i] > 0, X[i], model.reconstruct(b))
+        model = fit_pca(X, fraction)
+    return model, X.reshape(M, N, 3)
+
+
+def fit_to_shape(model: PCAModel, shape: np.ndarray, observed: np.ndarray, prior: float = 0.0,
+                 rounds: int = 3) -> tuple[np.ndarray, np.ndarray, float]:
+    """Fit pose and b of ``model`` (frame of its mean) to ``shape`` (N,3) in its own frame.
+
+    Returns (model shape m (N,3) in the shape's frame, b (K,), RMS distance (mm) over the
+    observed vertices). The pose is rigid (Kabsch on the observed vertices).
+    """
+    N = shape.shape[0]
+    w = observed.astype(np.float64)
+    W = np.repeat(w, 3)
+    m_model = model.mean.reshape(N, 3)
+    b = np.zeros(model.n_modes)
+    for _ in range(rounds):
+        T = fit_similarity(m_model, shape, w)          # model frame -> shape frame
+        local = T.inverse().apply(shape)
+        b = model.fit(local.reshape(-1), W, prior)
+        m_model = model.reconstruct(b).reshape(N, 3)
+    T = fit_similarity(m_model, shape, w)
+    m = T.apply(m_model)
+    rms = float(np.sqrt((((m - shape) ** 2).sum(1) * w).sum() / max(w.sum(), 1)))
+    return m, b, rms
+
+
+def graph_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """Uniform graph Laplacian L = D − A (N,N) of a triangle mesh's edges."""
+    f = np.asarray(faces, np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+    A.data[:] = 1.0
+    return (sp.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
+
+
+def extend_residual(lap: sp.csr_matrix, residual: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Harmonic extension of a per-vertex field (N,3) from the ``known`` vertices to the rest.
+
+    Solves ``L u = 0`` on the unknown vertices with u = residual on the known ones, so a
+    model-filled region meets the scan-placed region without a step. Unknown vertices in a
+    component with no known vertex get 0. Returns (N,3) (= residual where known).
+    """
+    out = np.where(known[:, None], residual, 0.0)
+    unk = np.nonzero(~known)[0]
+    if len(unk) == 0 or known.sum() == 0:
+        return out
+    kn = np.nonzero(known)[0]
+    Luu = lap[unk][:, unk] + sp.identity(len(unk)) * 1e-9
+    rhs = -lap[unk][:, kn] @ residual[kn]
+    out[unk] = spla.spsolve(Luu.tocsc(), rhs).reshape(len(unk), 3)
+    return out
+
+
+def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, scans: list[Scan],
+                faces: np.ndarray, params: PDMParams = PDMParams(), names: list[str] | None = None,
+                on_iteration: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+                log=None) -> PDMResult:
+    """Run the iterated PDM (module docstring). shapes (S,N,3) mm in scan frames; observed
+    (S,N) bool; quality (S,) lower = better registered; scans: the S surfaces; faces (T,3)
+    the prototype's triangles (for the harmonic fill). names: item
+    ids for messages. ``on_iteration(it, shapes, observed)`` is called with the initial
+    shapes (it = 0) and after each iteration (for measurements outside this module)."""
+    names = names or [f"shape {i}" for i in range(len(scans))]
+    X = check_shapes(shapes, "registered shapes")
+    S, N, _ = X.shape
+    obs = np.asarray(observed, bool)
+    q = np.asarray(quality, np.float64)
+    if obs.shape != (S, N) or q.shape != (S,) or len(scans) != S:
+        raise InputError(None, f"{S} shapes need observed ({S},{N}), quality ({S},) and {S} scans; got "
+                         f"{obs.shape}, {q.shape}, {len(scans)}", "iterate_pdm")
+    if S < 3:
+        raise InputError(None, f"the PDM needs at least 3 registered scans, got {S}", "iterate_pdm")
+    few = obs.sum(1) < 3
+    if few.any():
+        raise InputError(None, f"fewer than 3 observed vertices in {[names[i] for i in np.nonzero(few)[0]]}",
+                         "iterate_pdm")
+    p = params
+    lap = graph_laplacian(faces, N)
+    n_sub = min(S, max(3, int(round(p.subset_fraction * S))))
+    subset = np.argsort(q, kind="stable")[:n_sub]
+    accepted = np.ones(S, bool)
+    members = subset
+    cur, cur_obs = X.copy(), obs.copy()
+    changes, n_modes = [], []
+    if on_iteration:
+        on_iteration(0, cur.copy(), cur_obs.copy())
+    converged = False
+    rms = np.zeros(S)
+    model = None
+    for it in range(1, p.max_iterations + 1):
+        gpa = generalized_procrustes(cur[members], cur_obs[members].astype(float))
+        model, filled = _em_pca(gpa.aligned, cur_obs[members], p.variance_fraction, p.em_rounds)
+        n_modes.append(model.n_modes)
+        new, new_obs = cur.copy(), cur_obs.copy()
+        row = {int(k): j for j, k in enumerate(members)}
+        flat = filled.reshape(len(members), -1)
+        for s in range(S):
+            model_s = model
+            if p.leave_one_out and s in row and len(members) > 3:
+                model_s = fit_pca(np.delete(flat, row[s], 0), p.variance_fraction)
+            m, _, rms[s] = fit_to_shape(model_s, cur[s], obs[s], p.prior, p.fit_rounds)
+            target = (cur[s] + p.model_weight * m) / (1.0 + p.model_weight)
+            c, d, rim = scans[s].closest(target)
+            ok = obs[s] & (d <= p.max_distance_mm) & ~(rim & (d > 0.5))
+            new[s] = np.where(ok[:, None], c, m + extend_residual(lap, c - m, ok))
+            new_obs[s] = ok
+        change = float(np.linalg.norm(new - cur, axis=2).mean())
+        changes.append(change)
+        cur, cur_obs = new, new_obs
+        if on_iteration:
+            on_iteration(it, cur.copy(), cur_obs.copy())
+        if log:
+            log.info("pdm iteration %d: %d modes from %d scans, mean vertex change %.4f mm",
+                     it, model.n_modes, len(members), change)
+        accepted = rms <= p.poor_rms_mm
+        if accepted.sum() < 3:
+            accepted = np.zeros(S, bool)
+            accepted[np.argsort(rms)[:3]] = True
+        members = np.nonzero(accepted)[0]
+        if it > 1 and change < p.tol_mm:
+            converged = True
+            break
+    # the final model of the accepted shapes, and every shape in its frame
+    gpa = generalized_procrustes(cur[members], cur_obs[members].astype(float))
+    model, _ = _em_pca(gpa.aligned, cur_obs[members], p.variance_fraction, p.em_rounds)
+    aligned = np.empty_like(cur)
+    mean = model.mean.reshape(N, 3)
+    for s in range(S):
+        aligned[s] = fit_similarity(cur[s], mean, cur_obs[s].astype(float)).apply(cur[s])
+    if log and (~accepted).any():
+        log.warning("poorly registered (fit RMS > %.1f mm), left out of the model: %s", p.poor_rms_mm,
+                    ", ".join(names[i] for i in np.nonzero(~accepted)[0]))
+    return PDMResult(cur, cur_obs, aligned, model, accepted, rms.copy(), subset, changes, n_modes, converged)

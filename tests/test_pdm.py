@@ -1,0 +1,215 @@
+"""Procrustes, PCA and the iterated PDM on small cases with known answers (issue 10)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facepipe import DATA_DIR
+from facepipe.errors import InputError
+from facepipe.geom.frames import head_pose_rotation
+from facepipe.io.ict import load_ict
+from facepipe.pdm.iterate import PDMParams, Scan, extend_residual, graph_laplacian, iterate_pdm
+from facepipe.pdm.pca import fit_pca, generalisation, n_modes_for_fraction, principal_angles, specificity
+from facepipe.pdm.procrustes import fit_similarity, generalized_procrustes, robust_similarity
+
+PROTO = np.load(DATA_DIR / "prototype" / "prototype.npz")
+
+
+@pytest.fixture(scope="module")
+def ict():
+    return load_ict(DATA_DIR / "ict-face" / "ict_face_lite.npz")
+
+
+def proto_shape(ict, identity=None, expression=None):
+    """Prototype-topology shape (N,3) mm of an ICT face (eye caps: the prototype's, moved rigidly)."""
+    v = ict.shape(identity, expression)
+    tri, bary = PROTO["ict_tri"], PROTO["ict_bary"].astype(float)
+    on = tri >= 0
+    x = PROTO["vertices"].copy()
+    x[on] = np.einsum("nk,nkd->nd", bary[on], v[ict.faces[tri[on]]])
+    return x
+
+
+def random_rotation(rng):
+    return head_pose_rotation(*rng.uniform(-0.4, 0.4, 3))
+
+
+# ---------------------------------------------------------------- Procrustes
+
+
+def test_similarity_recovers_known_transform():
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(50, 3)) * 30
+    R = random_rotation(rng)
+    dst = 1.3 * src @ R.T + [5, -2, 700]
+    T = fit_similarity(src, dst, scale=True)
+    assert T.s == pytest.approx(1.3) and np.allclose(T.R, R) and np.allclose(T.apply(src), dst)
+    rigid = fit_similarity(src, src @ R.T + 3.0)
+    assert rigid.s == 1.0 and np.allclose(rigid.R, R)
+
+
+def test_similarity_weights_ignore_outliers_and_bad_input():
+    rng = np.random.default_rng(2)
+    src = rng.normal(size=(40, 3)) * 20
+    dst = src + [1.0, 2.0, 3.0]
+    dst[:5] += 100.0
+    w = np.ones(40)
+    w[:5] = 0
+    assert np.allclose(fit_similarity(src, dst, w).t, [1, 2, 3])
+    T, wr = robust_similarity(src, dst)
+    assert np.allclose(T.t, [1, 2, 3], atol=1e-6) and (wr[:5] == 0).all()
+    with pytest.raises(InputError, match="at least 3"):
+        fit_similarity(src, dst, np.r_[np.ones(2), np.zeros(38)])
+
+
+def test_gpa_removes_pose_but_keeps_scale(ict):
+    """Rigid GPA of posed copies of 3 shapes gives back the shapes (up to one common motion),
+    and keeps a scaled face's size; with scale=True the size difference is removed."""
+    rng = np.random.default_rng(3)
+    base = [proto_shape(ict, rng.standard_normal(10)) for _ in range(3)]
+    posed = np.array([b @ random_rotation(rng).T + rng.normal(0, 50, 3) for b in base])
+    r = generalized_procrustes(posed)
+    for k in range(3):
+        T = fit_similarity(base[k], r.aligned[k])
+        assert np.abs(T.apply(base[k]) - r.aligned[k]).max() < 1e-6
+    # the pose (up to 50 mm, 23 degrees) is gone: aligned shapes differ at most as the unposed ones
+    d_true = np.sqrt(((base[0] - base[1]) ** 2).sum(1).mean())
+    d_al = np.sqrt(((r.aligned[0] - r.aligned[1]) ** 2).sum(1).mean())
+    d_posed = np.sqrt(((posed[0] - posed[1]) ** 2).sum(1).mean())
+    assert 0.5 * d_true < d_al <= d_true + 1e-9 < d_posed / 3
+    big = np.array([base[0], 1.1 * base[0] @ random_rotation(rng).T])
+    kept = generalized_procrustes(big)
+    size = [np.sqrt(((a - a.mean(0)) ** 2).sum()) for a in kept.aligned]
+    assert size[1] / size[0] == pytest.approx(1.1, rel=1e-6)
+    removed = generalized_procrustes(big, scale=True)
+    assert np.abs(removed.aligned[0] - removed.aligned[1]).max() < 1e-6
+
+
+def test_gpa_bad_input():
+    with pytest.raises(InputError, match="non-finite"):
+        generalized_procrustes(np.full((3, 10, 3), np.nan))
+    with pytest.raises(InputError, match=r"\(S,N,3\)"):
+        generalized_procrustes(np.zeros((3, 10)))
+
+
+# ---------------------------------------------------------------- PCA
+
+
+def test_pca_on_known_subspace():
+    """Data on a known 3-D subspace with known variances: PCA finds them exactly."""
+    rng = np.random.default_rng(4)
+    D, S = 60, 200
+    Q, _ = np.linalg.qr(rng.normal(size=(D, 3)))
+    sd = np.array([5.0, 2.0, 0.5])
+    b = rng.standard_normal((S, 3))
+    b = (b - b.mean(0)) @ np.linalg.inv(np.linalg.cholesky(np.cov(b.T))).T * sd   # exact sample variances
+    X = 7.0 + b @ Q.T
+    m = fit_pca(X)
+    assert m.n_modes == 3
+    assert np.allclose(m.variance, sd ** 2, rtol=1e-8)
+    assert np.allclose(m.basis.T @ m.basis, np.eye(3), atol=1e-10)
+    assert np.degrees(principal_angles(m.basis, Q)).max() < 1e-5
+    assert np.allclose(m.reconstruct(m.project(X)), X)
+    assert m.cumulative_fraction()[-1] == pytest.approx(1.0)
+    assert n_modes_for_fraction(m.variance, m.total_variance, 0.8) == 1     # 25/29.25 = 0.855
+    assert n_modes_for_fraction(m.variance, m.total_variance, 0.95) == 2
+    assert fit_pca(X, 0.95).n_modes == 2
+
+
+def test_pca_weighted_fit_and_prior():
+    rng = np.random.default_rng(5)
+    Q, _ = np.linalg.qr(rng.normal(size=(30, 2)))
+    X = rng.normal(size=(20, 2)) * [4, 1] @ Q.T
+    m = fit_pca(X)
+    b_true = np.array([3.0, -1.0])
+    x = m.reconstruct(b_true)
+    w = np.ones(30)
+    w[::2] = 0
+    x_bad = x.copy()
+    x_bad[::2] = np.nan                     # unobserved coordinates may hold anything
+    assert np.allclose(m.fit(x_bad, w), b_true)
+    shrunk = m.fit(x, prior=1e3)
+    assert np.linalg.norm(shrunk) < np.linalg.norm(b_true)
+
+
+def test_pca_bad_input():
+    with pytest.raises(InputError, match="at least 2"):
+        fit_pca(np.zeros((1, 5)))
+    with pytest.raises(InputError, match="non-finite"):
+        fit_pca(np.array([[0.0, np.nan], [1.0, 2.0]]))
+
+
+def test_generalisation_specificity_on_known_model():
+    """Samples of a 2-mode model: with 2 modes the LOO error is ~0, with 0 modes it is the
+    spread; specificity of the exact model is small relative to the data's spread."""
+    rng = np.random.default_rng(6)
+    Q, _ = np.linalg.qr(rng.normal(size=(30, 2)))
+    X = rng.normal(size=(12, 2)) * [4, 2] @ Q.T
+    g = generalisation(X, ks=[0, 1, 2], n_points=10)
+    assert g[2] < 1e-9 < g[1] < g[0]
+    m = fit_pca(X)
+    s = specificity(m, X, [2], n_samples=50, n_points=10)
+    assert 0 < s[2] < g[0] * 1.5
+
+
+# ---------------------------------------------------------------- iterated PDM
+
+
+def test_harmonic_fill_is_smooth_and_exact_on_known():
+    faces = PROTO["faces"]
+    n = len(PROTO["vertices"])
+    lap = graph_laplacian(faces, n)
+    known = np.ones(n, bool)
+    known[::3] = False
+    const = np.tile([1.0, -2.0, 0.5], (n, 1))
+    assert np.allclose(extend_residual(lap, np.where(known[:, None], const, 99.0), known), const)
+
+
+def test_iterated_pdm_fills_missing_vertices(ict):
+    """Shapes on ICT scans: the registered shapes are exact where observed, a hidden patch
+    (the left cheek) is displaced by 6 mm. The PDM fills the patch from the model far
+    better than the displaced placement, and converges."""
+    rng = np.random.default_rng(7)
+    S = 10
+    P = PROTO["vertices"]
+    hidden = (P[:, 0] > 35) & (P[:, 1] < 0)
+    shapes, obs, scans, truth = [], [], [], []
+    ict_faces = ict.faces[ict.narrow_face[ict.faces].all(1)]
+    for s in range(S):
+        ident = rng.standard_normal(6) * 1.5
+        v = ict.shape(ident)
+        R, t = random_rotation(rng), rng.normal(0, 20, 3)
+        x = proto_shape(ict, ident) @ R.T + t
+        truth.append(x)
+        reg = x.copy()
+        o = np.ones(len(P), bool)
+        if s >= 5:                                  # half the scans see no left cheek
+            reg[hidden] += 6.0
+            o = ~hidden
+        shapes.append(reg)
+        obs.append(o)
+        scans.append(Scan(v @ R.T + t, ict_faces))
+    shapes, obs = np.array(shapes), np.array(obs)
+    r = iterate_pdm(shapes, obs, np.arange(S, dtype=float), scans, PROTO["faces"],
+                    PDMParams(subset_fraction=0.5, variance_fraction=0.999, model_weight=0.0, max_iterations=4,
+                              tol_mm=0.01))
+    err_before = np.linalg.norm(shapes[5:, hidden] - np.array(truth)[5:, hidden], axis=2).mean()
+    err_after = np.linalg.norm(r.shapes[5:, hidden] - np.array(truth)[5:, hidden], axis=2).mean()
+    assert err_before > 10 and err_after < 2.0, (err_before, err_after)
+    assert not r.observed[5:, hidden].any() and r.observed[:5].mean() > 0.95
+    assert r.changes[-1] < r.changes[0]
+    assert r.accepted.all() and list(r.subset) == [0, 1, 2, 3, 4]
+
+
+def test_iterated_pdm_bad_input():
+    faces = PROTO["faces"]
+    n = len(PROTO["vertices"])
+    x = np.repeat(PROTO["vertices"][None], 2, 0)
+    scan = Scan(PROTO["vertices"], faces)
+    with pytest.raises(InputError, match="at least 3"):
+        iterate_pdm(x, np.ones((2, n), bool), np.zeros(2), [scan, scan], faces)
+    x3 = np.repeat(PROTO["vertices"][None], 3, 0)
+    x3[1, 5] = np.nan
+    with pytest.raises(InputError, match="non-finite"):
+        iterate_pdm(x3, np.ones((3, n), bool), np.zeros(3), [scan] * 3, faces)
