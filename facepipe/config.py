@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import glob as globlib
 import importlib.util
+import math
 import re
+import string
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,10 +21,13 @@ from facepipe.errors import ConfigError
 ITEM_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 STAGE_KEYS = {"name", "doc", "per", "entry", "code", "min_items", "items", "inputs", "outputs", "params"}
-PARAM_KEYS = {"type", "default", "doc"}
+PARAM_KEYS = {"type", "default", "doc", "min", "max"}
 PIPELINE_KEYS = {"dataset", "pipeline", "params"}
-PIPELINE_SECTION_KEYS = {"stages", "build_dir", "stages_dir"}
+PIPELINE_SECTION_KEYS = {"stages", "build_dir", "stages_dir", "executor", "scheduler", "worker_retries"}
+EXECUTORS = ("processes", "dask")
 DATASET_ENTRY_KEYS = {"path", "glob", "items"}
+DATASET_KEYS = {"name": "the dataset's name", "units": "the scans' units: auto, m, cm or mm"}
+GLOB_FIELDS = ("dir", "stem", "name")  # the fields of a glob collection's path templates
 PARAM_TYPES: dict[str, tuple[type, ...]] = {
     "int": (int,),
     "float": (float, int),
@@ -40,6 +45,8 @@ class ParamSpec:
     type: str
     default: Any
     doc: str
+    min: float | None = None  # int/float: smallest allowed value
+    max: float | None = None  # int/float: largest allowed value
 
 
 @dataclass(frozen=True)
@@ -78,8 +85,16 @@ class StageSpec:
         """Names of the stages this one reads from."""
         deps = {i.ref for i in self.inputs.values() if i.kind == "stage"}
         if self.items and self.items[0] == "stage":
-            deps.add(self.items[1])
+            deps.update(self.item_stages)
         return deps
+
+    @property
+    def item_stages(self) -> tuple[str, ...]:
+        """``items = { stage = ... }``: the stage(s) whose items this one runs on (a list = their union)."""
+        if not self.items or self.items[0] != "stage":
+            return ()
+        value = self.items[1]
+        return value if isinstance(value, tuple) else (value,)
 
     def entry_file(self) -> Path:
         """Source file of the entry module (found without importing it)."""
@@ -123,6 +138,9 @@ class Pipeline:
     entries: dict[str, DatasetEntry]
     stages: dict[str, StageSpec]  # in dependency order
     params: dict[str, dict[str, Any]] = field(default_factory=dict)  # resolved, per stage
+    executor: str = "processes"  # [pipeline] executor: "processes" or "dask"
+    scheduler: str | None = None  # [pipeline] scheduler: a Dask scheduler address (executor "dask")
+    worker_retries: int = 1  # [pipeline] worker_retries: reruns of an item whose worker died
 
     def closure(self, targets: list[str]) -> list[str]:
         """``targets`` and everything upstream of them, in dependency order."""
@@ -164,12 +182,24 @@ def _check_keys(path: Path, where: str | None, table: dict, allowed: set[str]) -
         raise ConfigError(path, key, f"unknown key; allowed here: {', '.join(sorted(allowed))}")
 
 
-def check_param_value(path: Path, key: str, ptype: str, value: Any) -> Any:
-    """Validate ``value`` against ``ptype``; ints are accepted (and converted) for floats."""
+def check_param_value(path: Path, key: str, ptype: str, value: Any, spec: ParamSpec | None = None) -> Any:
+    """Validate ``value`` against ``ptype`` (and ``spec``'s bounds); ints are accepted (and converted) for floats.
+
+    Floats must be finite: ``nan`` and ``inf`` are TOML floats but no stage parameter's value.
+    """
     ok = isinstance(value, PARAM_TYPES[ptype]) and not (ptype in ("int", "float") and isinstance(value, bool))
     if not ok:
         raise ConfigError(path, key, f"expected {ptype}, got {type(value).__name__} {value!r}")
-    return float(value) if ptype == "float" else value
+    if ptype == "float":
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(path, key, f"expected a finite float, got {value!r}")
+    if spec is not None and ptype in ("int", "float"):
+        if spec.min is not None and value < spec.min:
+            raise ConfigError(path, key, f"must be >= {spec.min:g}, got {value!r}")
+        if spec.max is not None and value > spec.max:
+            raise ConfigError(path, key, f"must be <= {spec.max:g}, got {value!r}")
+    return value
 
 
 def _require(path: Path, table: dict, key: str, types: tuple[type, ...], where: str | None = None) -> Any:
@@ -198,6 +228,10 @@ def load_stage(path: Path) -> StageSpec:
     code = raw.get("code", [])
     if not (isinstance(code, list) and all(isinstance(c, str) for c in code)):
         raise ConfigError(path, "code", "must be a list of glob strings")
+    for pattern in code:
+        if pattern.endswith((".py", ".py*")):
+            raise ConfigError(path, "code", f"{pattern!r}: Python modules are found from the entry module's "
+                              "imports; list only non-Python files (kernels, data) here")
     min_items = raw.get("min_items", 1)
     if not isinstance(min_items, int) or isinstance(min_items, bool) or min_items < 0:
         raise ConfigError(path, "min_items", f"must be a non-negative integer, got {min_items!r}")
@@ -209,7 +243,9 @@ def load_stage(path: Path) -> StageSpec:
         if len(table) != 1:
             raise ConfigError(path, "items", "needs exactly one of: function, dataset, stage")
         (kind, value), = table.items()
-        if not isinstance(value, str):
+        if kind == "stage" and isinstance(value, list) and value and all(isinstance(v, str) for v in value):
+            value = tuple(value)   # the union of several stages' items (e.g. simulated and real scans)
+        elif not isinstance(value, str):
             raise ConfigError(path, f"items.{kind}", f"expected a string, got {value!r}")
         items = (kind, value)
     elif "items" in raw:
@@ -251,8 +287,15 @@ def load_stage(path: Path) -> StageSpec:
             raise ConfigError(path, f"{key}.type", f"unknown type {ptype!r}; one of {', '.join(PARAM_TYPES)}")
         if "default" not in p:
             raise ConfigError(path, f"{key}.default", "missing required key")
-        default = check_param_value(path, f"{key}.default", ptype, p["default"])
-        params[pname] = ParamSpec(pname, ptype, default, _require(path, p, "doc", (str,), key))
+        bounds = {}
+        for b in ("min", "max"):
+            if b in p:
+                if ptype not in ("int", "float"):
+                    raise ConfigError(path, f"{key}.{b}", f"only int and float parameters have bounds, not {ptype}")
+                bounds[b] = check_param_value(path, f"{key}.{b}", "float", p[b])
+        spec = ParamSpec(pname, ptype, None, _require(path, p, "doc", (str,), key), **bounds)
+        default = check_param_value(path, f"{key}.default", ptype, p["default"], spec)
+        params[pname] = ParamSpec(pname, ptype, default, spec.doc, spec.min, spec.max)
 
     return StageSpec(path, name, _require(path, raw, "doc", (str,)), per, entry, tuple(code),
                      min_items, items, inputs, dict(outputs), params)
@@ -290,6 +333,8 @@ def _dataset_entry(path: Path, root: Path, name: str, raw: Any) -> DatasetEntry:
             meta = item.get("meta", {})
             if not isinstance(meta, dict):
                 raise ConfigError(path, f"{where}.meta", "must be a table")
+            if "units" in meta:
+                _check_units(path, f"{where}.meta.units", meta["units"])
             files = {}
             for fld, rel in item.items():
                 if fld in ("id", "meta"):
@@ -303,8 +348,7 @@ def _dataset_entry(path: Path, root: Path, name: str, raw: Any) -> DatasetEntry:
     else:
         templates = {k: v for k, v in raw.items() if k != "glob"}
         for fld, tpl in templates.items():
-            if not isinstance(tpl, str):
-                raise ConfigError(path, f"{key}.{fld}", f"must be a path template using {{dir}}, {{stem}}, {{name}}; got {tpl!r}")
+            _check_template(path, f"{key}.{fld}", tpl)
         for match in sorted(globlib.glob(str(root / raw["glob"]))):
             p = Path(match).resolve()
             files = {"path": p}
@@ -315,6 +359,49 @@ def _dataset_entry(path: Path, root: Path, name: str, raw: Any) -> DatasetEntry:
         if not members:
             raise ConfigError(path, f"{key}.glob", f"matches no file: {raw['glob']}")
     return DatasetEntry(name, items=members)
+
+
+def _check_template(path: Path, key: str, tpl: Any) -> None:
+    """A glob collection's path template may use only ``{dir}``, ``{stem}``, ``{name}`` (no format specs)."""
+    allowed = ", ".join(f"{{{f}}}" for f in GLOB_FIELDS)
+    if not isinstance(tpl, str):
+        raise ConfigError(path, key, f"must be a path template using {allowed}; got {tpl!r}")
+    try:
+        parsed = list(string.Formatter().parse(tpl))
+    except ValueError as exc:
+        raise ConfigError(path, key, f"bad template {tpl!r}: {exc} (write {{{{ and }}}} for literal braces)") from None
+    for _text, fld, spec, conversion in parsed:
+        if fld is None:
+            continue
+        if fld not in GLOB_FIELDS:
+            raise ConfigError(path, key, f"template {tpl!r} uses {{{fld}}}; the fields are {allowed}")
+        if spec or conversion:
+            raise ConfigError(path, key, f"template {tpl!r}: {{{fld}}} takes no format spec or conversion")
+
+
+def _check_units(path: Path, key: str, value: Any) -> None:
+    from facepipe.io.units import UNIT_SCALES
+
+    allowed = ("auto", *UNIT_SCALES)
+    if value not in allowed:
+        raise ConfigError(path, key, f"unknown units {value!r}; one of {', '.join(allowed)}")
+
+
+def _check_dataset_keys(path: Path, dataset: Any) -> None:
+    """``[dataset]``: tables are entries; the plain keys are :data:`DATASET_KEYS` (a typo is an error)."""
+    if not isinstance(dataset, dict):
+        raise ConfigError(path, "dataset", "must be a table")
+    for k, v in dataset.items():
+        if isinstance(v, dict):
+            continue
+        if k not in DATASET_KEYS:
+            known = "; ".join(f"{n} ({d})" for n, d in DATASET_KEYS.items())
+            raise ConfigError(path, f"dataset.{k}", f"unknown key; plain keys here: {known}; "
+                              "tables [dataset.NAME] are files or collections")
+        if k == "units":
+            _check_units(path, "dataset.units", v)
+        elif not isinstance(v, str):
+            raise ConfigError(path, f"dataset.{k}", f"expected a string, got {v!r}")
 
 
 def _add_member(path: Path, where: str, members: dict, item: DatasetItem) -> None:
@@ -379,8 +466,18 @@ def load_pipeline(path: str | Path, build_dir: str | Path | None = None,
     names = _require(path, section, "stages", (list,), "pipeline")
     stages_dir = root / section.get("stages_dir", "stages")
     build_dir = Path(build_dir).resolve() if build_dir else root / section.get("build_dir", "build")
+    executor = section.get("executor", "processes")
+    if executor not in EXECUTORS:
+        raise ConfigError(path, "pipeline.executor", f"unknown executor {executor!r}; one of {', '.join(EXECUTORS)}")
+    scheduler = section.get("scheduler")
+    if scheduler is not None and not (isinstance(scheduler, str) and "://" in scheduler):
+        raise ConfigError(path, "pipeline.scheduler", f"expected an address like \"tcp://HOST:8786\", got {scheduler!r}")
+    retries = section.get("worker_retries", 1)
+    if not isinstance(retries, int) or isinstance(retries, bool) or retries < 0:
+        raise ConfigError(path, "pipeline.worker_retries", f"must be a non-negative integer, got {retries!r}")
 
     dataset = raw.get("dataset", {})
+    _check_dataset_keys(path, dataset)
     entries = {k: _dataset_entry(path, root, k, v) for k, v in dataset.items() if isinstance(v, dict)}
 
     specs: dict[str, StageSpec] = {}
@@ -412,12 +509,12 @@ def load_pipeline(path: str | Path, build_dir: str | Path | None = None,
             if key not in spec.params:
                 raise ConfigError(path, f"params.{sname}.{key}", f"stage {sname} has no such parameter; it has: {', '.join(spec.params) or 'none'}")
         params[sname] = {
-            p.name: check_param_value(path, f"params.{sname}.{p.name}", p.type, over[p.name]) if p.name in over else p.default
+            p.name: check_param_value(path, f"params.{sname}.{p.name}", p.type, over[p.name], p) if p.name in over else p.default
             for p in spec.params.values()
         }
 
     ordered = {name: specs[name] for name in _order(path, specs)}
-    return Pipeline(path, root, build_dir, dataset, entries, ordered, params)
+    return Pipeline(path, root, build_dir, dataset, entries, ordered, params, executor, scheduler, retries)
 
 
 def _check_references(spec: StageSpec, specs: dict[str, StageSpec], entries: dict[str, DatasetEntry]) -> None:
@@ -433,8 +530,9 @@ def _check_references(spec: StageSpec, specs: dict[str, StageSpec], entries: dic
             if value not in entries or not entries[value].is_collection:
                 raise ConfigError(spec.path, key, f"no dataset collection {value!r} in pipeline.toml")
         elif kind == "stage":
-            if stage_ref(key, value).per != "item":
-                raise ConfigError(spec.path, key, f"stage {value!r} is per = \"all\" and has no items")
+            for name in spec.item_stages:
+                if stage_ref(key, name).per != "item":
+                    raise ConfigError(spec.path, key, f"stage {name!r} is per = \"all\" and has no items")
         elif not re.fullmatch(r"[\w.]+:\w+", value):
             raise ConfigError(spec.path, key, f"must look like 'package.module:function', got {value!r}")
     for inp in spec.inputs.values():
