@@ -35,3 +35,14 @@ class ConfigError(FacepipeError):
 
 class NoOpenCLError(FacepipeError):
     """No usable OpenCL platform or device."""
+
+
+class RunStopped(FacepipeError):
+    """The run cannot go on (disk full, build directory not writable, scheduler gone).
+
+    Completed items are kept; the message says what to fix before rerunning.
+    """
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that it unwinds like Ctrl-C (exit status 143)."""

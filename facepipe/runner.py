@@ -9,15 +9,33 @@ a run killed at any moment leaves complete files only, and the next run redoes j
 the items without a current manifest. A failing item is quarantined (error, traceback
 and digest recorded under ``build/.facepipe/failed/``) and the others go on.
 
-State lives under ``build/.facepipe/``: ``manifest/STAGE/ITEM.json``,
-``failed/STAGE/ITEM.json``, ``hashes.json`` (content-hash cache keyed by size and
-mtime) and ``lock``. Per-item logs go to ``build/logs/STAGE/ITEM.log``.
+A stage's code is its stage file, every project module its entry module reaches by
+imports (found with :mod:`facepipe.codehash`, so the list cannot go stale), the data
+files those modules read (``kernels/*.cl``) and the non-Python files its ``code``
+globs name.
+
+Items run in this process (``-j 1``), in a pool of worker processes, or on Dask
+(:mod:`facepipe.dask_executor`); whatever runs them, the client decides every digest
+and every temporary path, so workers need no state. A worker that dies mid-item
+(OOM killer, ``kill -9``, a crash in native code) costs that item a retry, then a
+quarantine record ("worker died", with the signal); the other items go on. SIGTERM
+stops a run like Ctrl-C: in-flight items are abandoned, their temporary files
+removed, and the exit status is 143. Disk full, a read-only build directory or a
+failure record that cannot be written stop the run with one line naming the path.
+
+State lives under ``build/.facepipe/``: ``manifest/STAGE/ITEM.json`` (output paths
+relative to the build directory, so a moved or copied build directory stays
+current), ``failed/STAGE/ITEM.json``, ``running/STAGE/ITEM.json`` (which worker
+process holds an item, while it runs), ``hashes.json`` (content-hash cache keyed by
+size, mtime, inode and ctime) and ``lock``. Per-item logs go to
+``build/logs/STAGE/ITEM.log``.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import errno
 import fcntl
 import glob as globlib
 import hashlib
@@ -38,11 +56,18 @@ from typing import Any, Callable, Iterable
 
 from facepipe import PROJECT_ROOT
 from facepipe.atomic import TMP_PREFIX, write_text
+from facepipe.codehash import data_files, entry_roots, module_closure
 from facepipe.config import ITEM_ID, Pipeline, StageSpec
-from facepipe.errors import ConfigError, FacepipeError
+from facepipe.errors import ConfigError, FacepipeError, RunStopped, Terminated
 
 ALL = "_all"  # the item name of a per = "all" stage's single job
 EXIT_FAILED_ITEMS = 3
+EXIT_TERMINATED = 143  # 128 + SIGTERM
+
+# errno values that say the build directory cannot take writes: the run stops (no item is to blame).
+FATAL_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
+# ... and these, when the path is inside the build directory.
+FATAL_IN_BUILD_ERRNOS = {errno.EACCES, errno.EPERM}
 
 
 # ---------------------------------------------------------------- build-dir layout
@@ -64,15 +89,39 @@ class BuildDir:
     def failed(self, stage: str, item: str) -> Path:
         return self.state / "failed" / stage / f"{item}.json"
 
+    def running(self, stage: str, item: str) -> Path:
+        return self.state / "running" / stage / f"{item}.json"
+
     def log(self, stage: str, item: str) -> Path:
         return self.root / "logs" / stage / f"{item}.log"
+
+    def output(self, manifest: dict, name: str) -> Path:
+        """Absolute path of output ``name`` recorded (relative to the build directory) in ``manifest``."""
+        return self.root / manifest["outputs"][name]
+
+    def check_writable(self) -> None:
+        """Create the state folder and probe a write; a clear :class:`RunStopped` when impossible."""
+        self.check_is_dir()
+        try:
+            self.state.mkdir(parents=True, exist_ok=True)
+            probe = self.state / f"{TMP_PREFIX}probe-{os.getpid()}"
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as exc:
+            where = exc.filename or self.state
+            raise RunStopped(f"cannot write to the build directory {self.root}: {where}: "
+                             f"{exc.strerror or exc}") from None
+
+    def check_is_dir(self) -> None:
+        if self.root.exists() and not self.root.is_dir():
+            raise RunStopped(f"the build directory {self.root} is not a directory (does --build-dir name a file?)")
 
 
 def read_record(path: Path) -> dict | None:
     """A manifest or failure record, or None when absent or unreadable (then: not done)."""
     try:
         return json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+    except (FileNotFoundError, NotADirectoryError, json.JSONDecodeError, UnicodeDecodeError):
         return None
 
 
@@ -80,7 +129,14 @@ def read_record(path: Path) -> dict | None:
 
 
 class HashCache:
-    """sha256 of files, cached by (size, mtime_ns) in ``build/.facepipe/hashes.json``."""
+    """sha256 of files, cached in ``build/.facepipe/hashes.json``.
+
+    A cached digest is trusted while the file's size, mtime (ns), inode and ctime (ns)
+    are all unchanged. ctime cannot be set from user space, so a file rewritten in place
+    with its old size and mtime restored (``cp -p``, ``touch -r``) is hashed again; a
+    file whose contents change with none of those four changing (a raw block device
+    write, a clock set back across a write on some file systems) is not noticed.
+    """
 
     def __init__(self, path: Path):
         self.path = path
@@ -88,25 +144,38 @@ class HashCache:
         self.dirty = False
 
     def file(self, path: Path) -> str:
-        st = path.stat()
-        key = str(path)
-        hit = self.entries.get(key)
-        if hit and hit[0] == st.st_size and hit[1] == st.st_mtime_ns:
-            return hit[2]
-        h = hashlib.sha256()
-        with open(path, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                h.update(chunk)
+        try:
+            st = path.stat()
+            stamp = [st.st_size, st.st_mtime_ns, st.st_ino, st.st_ctime_ns]
+            key = str(path)
+            hit = self.entries.get(key)
+            if hit and hit[:4] == stamp:
+                return hit[4]
+            h = hashlib.sha256()
+            with open(path, "rb") as fh:
+                for chunk in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(chunk)
+        except OSError as exc:
+            raise FacepipeError(f"{path}: cannot read: {exc.strerror or exc}") from None
         digest = h.hexdigest()
-        self.entries[key] = [st.st_size, st.st_mtime_ns, digest]
+        self.entries[key] = [*stamp, digest]
         self.dirty = True
         return digest
 
-    def save(self) -> None:
-        """Write the cache (when it changed), dropping entries of files that are gone."""
+    def save(self, strict: bool = True) -> None:
+        """Write the cache (when it changed), dropping entries of files that are gone.
+
+        ``strict=False``: a cache that cannot be written (read-only or full build
+        directory) is skipped silently; it only saves hashing time.
+        """
         if self.dirty:
             self.entries = {k: v for k, v in self.entries.items() if os.path.exists(k)}
-            write_text(self.path, json.dumps(self.entries))
+            try:
+                write_text(self.path, json.dumps(self.entries))
+            except OSError:
+                if strict:
+                    raise
+                return
             self.dirty = False
 
 
@@ -114,21 +183,48 @@ def digest_of(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
 
 
-def code_hash(spec: StageSpec, hashes: HashCache) -> str:
-    """Hash of the stage file, its entry module and the files its ``code`` globs match."""
-    files = {spec.path, spec.entry_file()}
+def _rel(path: Path, roots: Iterable[Path]) -> str:
+    for root in roots:
+        with contextlib.suppress(ValueError):
+            return str(path.relative_to(root))
+    return str(path)
+
+
+def code_files(spec: StageSpec, root: Path) -> list[Path]:
+    """The files a stage's code hash covers: stage file, reached modules, their data files, ``code`` globs.
+
+    ``root`` is the pipeline's directory (searched for modules before the project).
+    """
+    module = spec.entry.split(":", 1)[0]
+    roots = entry_roots(module, (root,))
+    try:
+        modules = module_closure(module, roots)
+    except ModuleNotFoundError:
+        raise ConfigError(spec.path, "entry", f"module {module!r} not found") from None
+    files = {spec.path, *modules.values(), *data_files(modules)}
     for pattern in spec.code:
-        matched = globlib.glob(str(PROJECT_ROOT / pattern), recursive=True)
+        matched = [Path(m) for m in globlib.glob(str(PROJECT_ROOT / pattern), recursive=True)]
         if not matched:
             raise ConfigError(spec.path, "code", f"glob {pattern!r} matches no file under {PROJECT_ROOT}")
-        files.update(Path(m) for m in matched)
-    return digest_of(sorted((str(f.name), hashes.file(f)) for f in files))
+        python = [m for m in matched if m.suffix == ".py"]
+        if python:
+            raise ConfigError(spec.path, "code", f"glob {pattern!r} matches Python files ({python[0].name}, ...): "
+                              "modules are found from the entry module's imports; list only other files here")
+        files.update(matched)
+    return sorted(files)
+
+
+def code_hash(spec: StageSpec, hashes: HashCache, root: Path) -> tuple[str, dict[str, str]]:
+    """(digest, {file relative to the project or pipeline root: sha256}) of :func:`code_files`."""
+    roots = (PROJECT_ROOT, root)
+    table = {_rel(f, roots): hashes.file(f) for f in code_files(spec, root)}
+    return digest_of(sorted(table.items())), table
 
 
 # ---------------------------------------------------------------- the stage context
 
 
-@dataclass
+@dataclass(kw_only=True)
 class StageContext:
     """What a stage's ``run(ctx)`` gets. ``outputs`` are temporary paths; see the README."""
 
@@ -156,9 +252,14 @@ class StageContext:
 # ---------------------------------------------------------------- jobs
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Job:
-    """One item to run; picklable, so it can go to a worker process."""
+    """One item to run; picklable, so it can go to a worker process or a Dask worker.
+
+    Everything is decided on the client: ``digest``, ``key``, and ``tmp_outputs`` (the
+    temporary paths beside the final ones, so the client can remove them when a worker
+    dies or the run is stopped).
+    """
 
     stage: str
     entry: str
@@ -166,27 +267,45 @@ class Job:
     per: str
     inputs: dict[str, Any]
     final_outputs: dict[str, Path]
+    tmp_outputs: dict[str, Path]
     params: dict[str, Any]
     dataset: dict[str, Any]
     item_meta: dict[str, Any]
     key: dict[str, Any]
     digest: str
+    code_files: dict[str, str]
     build: BuildDir
     sys_path: str
     left_out: list[str] = field(default_factory=list)
     show_progress: bool = False
+    mark_running: bool = False  # write build/.facepipe/running/STAGE/ITEM.json (process pool)
+
+    def context(self, log: logging.Logger) -> StageContext:
+        return StageContext(stage=self.stage, item=None if self.per == "all" else self.item, params=self.params,
+                            inputs=self.inputs, outputs=self.tmp_outputs, final_outputs=self.final_outputs,
+                            item_meta=self.item_meta, dataset=self.dataset, log=log, left_out=self.left_out,
+                            show_progress=self.show_progress)
+
+    def remove_temporaries(self) -> None:
+        for p in self.tmp_outputs.values():
+            with contextlib.suppress(OSError):
+                p.unlink()
 
 
 @dataclass
 class JobResult:
+    """What became of one job. ``fatal``: the run must stop (the message says why and where)."""
+
     stage: str
     item: str
     ok: bool
     seconds: float
     error: str | None = None
+    fatal: str | None = None
 
 
-def _temp_outputs(final: dict[str, Path]) -> dict[str, Path]:
+def temp_outputs(final: dict[str, Path]) -> dict[str, Path]:
+    """Temporary paths beside ``final``'s, one random token per job; the suffix is kept."""
     token = secrets.token_hex(4)
     return {n: p.parent / f"{TMP_PREFIX}{token}-{p.name}" for n, p in final.items()}
 
@@ -208,65 +327,170 @@ def resolve_entry(entry: str) -> Callable:
     return getattr(importlib.import_module(module), func)
 
 
+def _os_error(exc: BaseException) -> OSError | None:
+    """The first OSError in ``exc``'s cause/context chain (a stage may wrap one)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, OSError):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def fatal_reason(exc: BaseException, job: Job) -> str | None:
+    """A one-line reason when ``exc`` says the build directory takes no writes, else None."""
+    err = _os_error(exc)
+    if err is None or err.errno is None:
+        return None
+    path = str(err.filename) if err.filename else None
+    in_build = path is not None and os.path.abspath(path).startswith(str(job.build.root) + os.sep)
+    if err.errno in FATAL_ERRNOS or (err.errno in FATAL_IN_BUILD_ERRNOS and in_build):
+        shown = path or str(job.build.root)
+        for name, tmp in job.tmp_outputs.items():  # say the file the user knows, not the temporary
+            if shown == str(tmp):
+                shown = str(job.final_outputs[name])
+        return f"{shown}: {err.strerror or err} (while running {job.stage}/{job.item})"
+    return None
+
+
+# Set in worker processes by _worker_init: signals then end the worker after its item is cleaned up.
+_IN_WORKER = False
+_IN_JOB = False
+
+
 def execute(job: Job) -> JobResult:
     """Run one job: call the stage, rename its outputs into place, write the manifest.
 
     On failure, the temporary files are removed and a failure record is written; the
-    previous outputs and manifest (if any) stay as they were.
+    previous outputs and manifest (if any) stay as they were. Errors that say the build
+    directory takes no writes (disk full, read-only) give a ``fatal`` result instead of
+    a quarantine, as does a failure record that cannot be written.
     """
+    global _IN_JOB
     if job.sys_path not in sys.path:
         sys.path.insert(0, job.sys_path)
     start = time.time()
-    tmp = _temp_outputs(job.final_outputs)
-    for p in tmp.values():
-        p.parent.mkdir(parents=True, exist_ok=True)
-    log, handler = _item_logger(job)
-    ctx = StageContext(job.stage, None if job.per == "all" else job.item, job.params, job.inputs, tmp,
-                       job.final_outputs, job.item_meta, job.dataset, log, job.left_out, job.show_progress)
+    log = handler = None
+    _IN_JOB = True
     try:
-        log.info("running %s %s (digest %s)", job.stage, job.item, job.digest[:12])
-        numbers = resolve_entry(job.entry)(ctx)
-        missing = [n for n, p in tmp.items() if not p.is_file()]
-        if missing:
-            raise FacepipeError(f"stage {job.stage} did not write its declared output(s): {', '.join(missing)}")
-        for name, p in tmp.items():
-            os.replace(p, job.final_outputs[name])
-        seconds = time.time() - start
-        manifest = {
-            "stage": job.stage, "item": job.item, "digest": job.digest, "key": job.key,
-            "outputs": {n: str(p) for n, p in job.final_outputs.items()},
-            "numbers": numbers or {}, "seconds": round(seconds, 3), "left_out": job.left_out,
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        }
-        write_text(job.build.manifest(job.stage, job.item), json.dumps(manifest, indent=1, default=str))
-        with contextlib.suppress(FileNotFoundError):
-            job.build.failed(job.stage, job.item).unlink()
-        log.info("done in %.2f s", seconds)
-        return JobResult(job.stage, job.item, True, seconds)
-    except BaseException as exc:
-        for p in tmp.values():
+        try:
+            if job.mark_running:
+                write_text(job.build.running(job.stage, job.item),
+                           json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": start}))
+            for p in job.tmp_outputs.values():
+                p.parent.mkdir(parents=True, exist_ok=True)
+            log, handler = _item_logger(job)
+            log.info("running %s %s (digest %s, pid %d on %s)", job.stage, job.item, job.digest[:12],
+                     os.getpid(), socket.gethostname())
+            numbers = resolve_entry(job.entry)(job.context(log))
+            missing = [n for n, p in job.tmp_outputs.items() if not p.is_file()]
+            if missing:
+                raise FacepipeError(f"stage {job.stage} did not write its declared output(s): {', '.join(missing)}")
+            for name, p in job.tmp_outputs.items():
+                os.replace(p, job.final_outputs[name])
+            seconds = time.time() - start
+            manifest = {
+                "stage": job.stage, "item": job.item, "digest": job.digest, "key": job.key,
+                "outputs": {n: str(p.relative_to(job.build.root)) for n, p in job.final_outputs.items()},
+                "code_files": job.code_files, "numbers": numbers or {}, "seconds": round(seconds, 3),
+                "left_out": job.left_out, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            }
+            write_text(job.build.manifest(job.stage, job.item), json.dumps(manifest, indent=1, default=str))
             with contextlib.suppress(FileNotFoundError):
-                p.unlink()
-        if isinstance(exc, (KeyboardInterrupt, SystemExit)):
-            raise
-        message = str(exc) if isinstance(exc, FacepipeError) else f"{type(exc).__name__}: {exc}"
-        tb = traceback.format_exc()
-        log.error("failed: %s\n%s", message, tb)
-        record = {"stage": job.stage, "item": job.item, "digest": job.digest, "key": job.key,
-                  "error": message, "traceback": tb, "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
-        write_text(job.build.failed(job.stage, job.item), json.dumps(record, indent=1, default=str))
-        return JobResult(job.stage, job.item, False, time.time() - start, message)
+                job.build.failed(job.stage, job.item).unlink()
+            log.info("done in %.2f s", seconds)
+            return JobResult(job.stage, job.item, True, seconds)
+        except BaseException as exc:
+            job.remove_temporaries()
+            if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+                if log is not None:
+                    log.error("interrupted (%s); temporary files removed", type(exc).__name__)
+                raise
+            return _failed(job, exc, start, log)
     finally:
-        log.removeHandler(handler)
-        handler.close()
+        _IN_JOB = False
+        if job.mark_running:
+            with contextlib.suppress(OSError):
+                job.build.running(job.stage, job.item).unlink()
+        if handler is not None:
+            log.removeHandler(handler)
+            handler.close()
+
+
+def _failed(job: Job, exc: BaseException, start: float, log: logging.Logger | None) -> JobResult:
+    seconds = time.time() - start
+    fatal = fatal_reason(exc, job)
+    message = str(exc) if isinstance(exc, FacepipeError) else f"{type(exc).__name__}: {exc}"
+    tb = traceback.format_exc()
+    if log is not None:
+        with contextlib.suppress(OSError):
+            log.error("failed: %s\n%s", message, tb)
+    if fatal:
+        return JobResult(job.stage, job.item, False, seconds, message, fatal=fatal)
+    record = {"stage": job.stage, "item": job.item, "digest": job.digest, "key": job.key,
+              "error": message, "traceback": tb, "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    try:
+        write_text(job.build.failed(job.stage, job.item), json.dumps(record, indent=1, default=str))
+    except OSError as err:
+        return JobResult(job.stage, job.item, False, seconds, message,
+                         fatal=f"{job.stage}/{job.item} failed ({message}) and its failure record could not be "
+                               f"written: {err.filename or job.build.failed(job.stage, job.item)}: "
+                               f"{err.strerror or err}")
+    return JobResult(job.stage, job.item, False, seconds, message)
+
+
+def write_worker_death(job: Job, what: str) -> str | None:
+    """Quarantine ``job`` because its worker died (``what`` says how); None, or why the record failed."""
+    job.remove_temporaries()
+    record = {"stage": job.stage, "item": job.item, "digest": job.digest, "key": job.key,
+              "error": what, "traceback": "", "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    try:
+        write_text(job.build.failed(job.stage, job.item), json.dumps(record, indent=1, default=str))
+    except OSError as err:
+        return f"{err.filename}: {err.strerror or err}"
+    return None
+
+
+def _signal_exit(signum, frame) -> None:
+    """Worker processes: a signal inside an item unwinds it (temporaries removed); idle, just exit."""
+    if _IN_JOB:
+        raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+    os._exit(128 + signum)
 
 
 def _worker_init() -> None:
-    """Workers die with the runner (Linux) and leave SIGINT handling to their job code."""
+    """Workers die with the runner (Linux); SIGINT/SIGTERM end them once their item is cleaned up."""
+    global _IN_WORKER
+    _IN_WORKER = True
     with contextlib.suppress(Exception):
         import ctypes
 
         ctypes.CDLL("libc.so.6").prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    signal.signal(signal.SIGTERM, _signal_exit)
+    signal.signal(signal.SIGINT, _signal_exit)
+
+
+def execute_in_worker(job: Job) -> JobResult:
+    """:func:`execute` in a pool worker: a signal during the item ends the worker after clean-up."""
+    try:
+        return execute(job)
+    except KeyboardInterrupt as exc:
+        os._exit(128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT))
+
+
+def describe_exit(code: int | None) -> str:
+    """``"killed by signal 9 (SIGKILL)"`` / ``"exit status 1"`` / ``"exit status unknown"``."""
+    if code is None:
+        return "exit status unknown"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = "?"
+        hint = "; out of memory? see `dmesg`" if -code == signal.SIGKILL else ""
+        return f"killed by signal {-code} ({name}{hint})"
+    return f"exit status {code}"
 
 
 # ---------------------------------------------------------------- planning
@@ -284,7 +508,8 @@ class ItemPlan:
     failed_error: str | None = None
 
 
-def _stale_reason(key: dict, manifest: dict | None, failed: dict | None, digest: str) -> str:
+def _stale_reason(key: dict, manifest: dict | None, failed: dict | None, digest: str,
+                  code_table: dict[str, str]) -> str:
     if failed and failed.get("digest") == digest:
         return f"failed before: {failed.get('error')}"
     if manifest is None:
@@ -292,7 +517,10 @@ def _stale_reason(key: dict, manifest: dict | None, failed: dict | None, digest:
     old = manifest.get("key", {})
     reasons = []
     if old.get("code") != key["code"]:
-        reasons.append("code changed")
+        old_files = manifest.get("code_files") or {}
+        changed = sorted(f for f in set(old_files) | set(code_table) if old_files.get(f) != code_table.get(f))
+        shown = f": {', '.join(changed[:3])}" + (f" and {len(changed) - 3} more" if len(changed) > 3 else "")
+        reasons.append("code changed" + (shown if old_files and changed else ""))
     if old.get("params") != key["params"]:
         changed = sorted(k for k in set(old.get("params", {})) | set(key["params"])
                          if old.get("params", {}).get(k) != key["params"].get(k))
@@ -307,16 +535,29 @@ def _stale_reason(key: dict, manifest: dict | None, failed: dict | None, digest:
 
 
 class Runner:
-    """Plans and runs a :class:`~facepipe.config.Pipeline` over its build directory."""
+    """Plans and runs a :class:`~facepipe.config.Pipeline` over its build directory.
 
-    def __init__(self, pipeline: Pipeline, jobs: int = 1, out=sys.stderr):
+    ``executor``: ``"processes"`` (this process for ``jobs = 1``, else a pool of
+    ``jobs`` worker processes) or ``"dask"`` (``scheduler``: a ``tcp://HOST:PORT``
+    address, or None to start a local cluster of ``jobs`` worker processes for the run).
+    ``retries``: how often an item whose worker died is run again before it is
+    quarantined (default: the pipeline's ``[pipeline] worker_retries``).
+    """
+
+    def __init__(self, pipeline: Pipeline, jobs: int = 1, out=sys.stderr, executor: str | None = None,
+                 scheduler: str | None = None, retries: int | None = None):
         self.p = pipeline
         self.build = BuildDir(pipeline.build_dir)
+        self.build.check_is_dir()
         self.jobs = max(1, jobs)
         self.out = out
+        self.executor = executor or ("dask" if scheduler else pipeline.executor)
+        self.scheduler = scheduler or pipeline.scheduler
+        self.retries = pipeline.worker_retries if retries is None else retries
         self.hashes = HashCache(self.build.state / "hashes.json")
-        self._code: dict[str, str] = {}
+        self._code: dict[str, tuple[str, dict[str, str]]] = {}
         self._plans: dict[str, list[ItemPlan]] = {}  # unforced plans, dropped when a stage runs
+        self._dask = None  # facepipe.dask_executor.DaskExecutor, opened by run()
 
     # -- resolution
 
@@ -331,7 +572,7 @@ class Runner:
         if kind == "dataset":
             items = list(self.p.entries[value].items)
         elif kind == "stage":
-            items = list(self.done_items(value))
+            items = list(dict.fromkeys(i for name in spec.item_stages for i in self.done_items(name)))
         else:
             try:
                 items = list(resolve_entry(value)(dict(self.p.params[spec.name])))
@@ -349,15 +590,22 @@ class Runner:
         return {name: self.p.build_dir / template.format(item=item)[len("build/"):]
                 for name, template in spec.outputs.items()}
 
+    def _file_input(self, ref: str) -> Path:
+        """A ``{ file = ... }`` input: under the build directory when it starts with ``build/``, else the project's."""
+        if ref.startswith("build/"):
+            return self.p.build_dir / ref[len("build/"):]
+        return (self.p.root / ref).resolve()
+
     def _resolve_inputs(self, spec: StageSpec, item: str, upstream_done: dict[str, dict]) -> tuple[dict, dict, str | None, list[str]]:
         """(paths by input, hashes by input, blocked reason or None, left-out items)."""
         paths: dict[str, Any] = {}
         hashes: dict[str, Any] = {}
         left_out: list[str] = []
         own_collection = spec.items[1] if spec.items and spec.items[0] == "dataset" else None
+        out = self.build.output
         for inp in spec.inputs.values():
             if inp.kind == "file":
-                p = (self.p.root / inp.ref).resolve()
+                p = self._file_input(inp.ref)
                 if not p.is_file():
                     if inp.optional:
                         paths[inp.name] = hashes[inp.name] = None
@@ -381,15 +629,18 @@ class Runner:
                 if up.per == "all":
                     if ALL not in done:
                         return paths, hashes, f"waiting for stage {inp.ref}", left_out
-                    p = Path(done[ALL]["outputs"][inp.field])
+                    p = out(done[ALL], inp.field)
                     paths[inp.name], hashes[inp.name] = p, self.hashes.file(p)
                 elif spec.per == "item":
                     if item not in done:
+                        if inp.optional and item not in self._all_items_of(inp.ref):
+                            paths[inp.name] = hashes[inp.name] = None   # that stage has no such item
+                            continue
                         return paths, hashes, f"waiting for {inp.ref}/{item}", left_out
-                    p = Path(done[item]["outputs"][inp.field])
+                    p = out(done[item], inp.field)
                     paths[inp.name], hashes[inp.name] = p, self.hashes.file(p)
                 else:
-                    files = {i: Path(m["outputs"][inp.field]) for i, m in sorted(done.items())}
+                    files = {i: out(m, inp.field) for i, m in sorted(done.items())}
                     left_out += [i for i in self._all_items_of(inp.ref) if i not in done and i not in left_out]
                     if len(files) < max(spec.min_items, 1):
                         return paths, hashes, (f"only {len(files)} of {inp.ref}'s items are done "
@@ -413,7 +664,8 @@ class Runner:
     def _plan(self, stage: str) -> list[ItemPlan]:
         spec = self.p.stages[stage]
         if stage not in self._code:
-            self._code[stage] = code_hash(spec, self.hashes)
+            self._code[stage] = code_hash(spec, self.hashes, self.p.root)
+        code_digest, code_table = self._code[stage]
         upstream_done = {u: self.done_items(u) for u in spec.upstream}
         plans = []
         for item in self.item_list(spec):
@@ -422,8 +674,8 @@ class Runner:
                 plans.append(ItemPlan(stage, item, "blocked", blocked))
                 continue
             final = self._outputs(spec, item)
-            key = {"code": self._code[stage], "params": self.p.params[stage], "inputs": in_hashes,
-                   "outputs": {n: str(p) for n, p in final.items()}, "item": item}
+            key = {"code": code_digest, "params": self.p.params[stage], "inputs": in_hashes,
+                   "outputs": {n: str(p.relative_to(self.build.root)) for n, p in final.items()}, "item": item}
             digest = digest_of(key)
             manifest = read_record(self.build.manifest(stage, item))
             failed = read_record(self.build.failed(stage, item))
@@ -432,15 +684,17 @@ class Runner:
             meta = {}
             if spec.items and spec.items[0] == "dataset":
                 meta = self.p.entries[spec.items[1]].items[item].meta
-            job = Job(stage, spec.entry, item, spec.per, paths, final, self.p.params[stage], self.p.dataset,
-                      meta, key, digest, self.build, str(self.p.root), left_out)
+            job = Job(stage=stage, entry=spec.entry, item=item, per=spec.per, inputs=paths, final_outputs=final,
+                      tmp_outputs=temp_outputs(final), params=self.p.params[stage], dataset=self.p.dataset,
+                      item_meta=meta, key=key, digest=digest, code_files=code_table, build=self.build,
+                      sys_path=str(self.p.root), left_out=left_out)
             if current and not missing:
                 plans.append(ItemPlan(stage, item, "done", "up to date", job))
             else:
                 if current:
                     reason = f"output missing: {', '.join(missing)}"
                 else:
-                    reason = _stale_reason(key, manifest, failed, digest)
+                    reason = _stale_reason(key, manifest, failed, digest, code_table)
                 err = failed.get("error") if failed and failed.get("digest") == digest else None
                 plans.append(ItemPlan(stage, item, "run", reason, job, err))
         return plans
@@ -448,7 +702,7 @@ class Runner:
     # -- running
 
     def clean_temporaries(self) -> int:
-        """Remove temporary files left by a killed run (call only while holding the lock)."""
+        """Remove temporary files and running markers left by a killed run (only while holding the lock)."""
         n = 0
         if self.p.build_dir.exists():
             for dirpath, _dirs, files in os.walk(self.p.build_dir):
@@ -457,22 +711,39 @@ class Runner:
                         with contextlib.suppress(FileNotFoundError):
                             os.unlink(os.path.join(dirpath, f))
                             n += 1
+        for marker in (self.build.state / "running").glob("*/*.json"):
+            with contextlib.suppress(FileNotFoundError):
+                marker.unlink()
         return n
 
     def run(self, targets: list[str] | None = None, force: bool = False, dry_run: bool = False) -> int:
-        """Run ``targets`` (default: the whole chain) and what they need. Returns an exit code."""
+        """Run ``targets`` (default: the whole chain) and what they need. Returns an exit code.
+
+        SIGTERM is handled like Ctrl-C for the duration: :class:`~facepipe.errors.Terminated`
+        (a ``KeyboardInterrupt``) unwinds the run, in-flight items are abandoned and their
+        temporaries removed.
+        """
         order = self.p.closure(targets) if targets else list(self.p.stages)
         forced = set(targets or order) if force else set()
-        with BuildLock(self.build.state / "lock"):
+        self.build.check_writable()
+        with _sigterm_raises(), BuildLock(self.build.state / "lock"):
             removed = self.clean_temporaries()
             if removed:
                 print(f"removed {removed} temporary file(s) left by an interrupted run", file=self.out)
             failures = 0
+            clean = False
             try:
                 for stage in order:
                     failures += self._run_stage(stage, stage in forced, dry_run)
+                clean = True
+            except KeyboardInterrupt:
+                self.clean_temporaries()
+                raise
             finally:
-                self.hashes.save()
+                if self._dask is not None:
+                    self._dask.close()
+                    self._dask = None
+                self.hashes.save(strict=clean)
         if failures:
             print(f"{failures} item(s) failed and are quarantined; see `facepipe status` and build/logs/",
                   file=self.out)
@@ -499,9 +770,11 @@ class Runner:
         if left_out:
             print(f"{stage}: runs without {len(left_out)} item(s) that are not done: {', '.join(left_out)}",
                   file=self.out)
-        results = self._execute_all(stage, [pl.job for pl in todo])
-        for s in [stage] + self.p.downstream(stage):
-            self._plans.pop(s, None)
+        try:
+            results = self._execute_all(stage, [pl.job for pl in todo])
+        finally:
+            for s in [stage] + self.p.downstream(stage):
+                self._plans.pop(s, None)
         failed = [r for r in results if not r.ok]
         for r in failed:
             print(f"{stage}/{r.item}: FAILED: {r.error}  (log: {self.build.log(stage, r.item)})", file=self.out)
@@ -514,33 +787,133 @@ class Runner:
 
         tty = self.out.isatty() if hasattr(self.out, "isatty") else False
         bar = tqdm(total=len(jobs), desc=stage, unit="item", file=self.out, disable=not tty or len(jobs) < 2)
-        results = []
+        results: list[JobResult] = []
         step = max(1, len(jobs) // 10)
+        fatal: list[str] = []
 
         def finished(r: JobResult) -> None:
+            if r.fatal:
+                fatal.append(r.fatal)
+                return
             results.append(r)
             bar.update()
             if not tty and len(jobs) >= 10 and len(results) % step == 0 and len(results) < len(jobs):
                 print(f"{stage}: {len(results)}/{len(jobs)}", file=self.out, flush=True)
 
+        def stop_requested() -> bool:
+            return bool(fatal)
+
         try:
-            if self.jobs == 1 or len(jobs) == 1:
+            if self.executor == "dask":
+                self._dask_executor().run(jobs, finished, stop_requested)
+            elif self.jobs == 1 or len(jobs) == 1:
                 for job in jobs:
                     job.show_progress = tty
                     finished(execute(job))
+                    if fatal:
+                        break
             else:
-                ctx = multiprocessing.get_context("spawn")
-                with cf.ProcessPoolExecutor(self.jobs, mp_context=ctx, initializer=_worker_init) as pool:
-                    futures = [pool.submit(execute, job) for job in jobs]
-                    try:
-                        for fut in cf.as_completed(futures):
-                            finished(fut.result())
-                    except BaseException:
-                        pool.shutdown(wait=False, cancel_futures=True)
-                        raise
+                self._run_pool(jobs, finished, stop_requested)
         finally:
             bar.close()
+        if fatal:
+            raise RunStopped(f"{fatal[0]}; the run stopped (completed items are kept: free space or "
+                             "fix the permissions, then rerun)")
         return results
+
+    def _dask_executor(self):
+        if self._dask is None:
+            from facepipe.dask_executor import DaskExecutor
+
+            self._dask = DaskExecutor(self.scheduler, self.jobs, self.retries, out=self.out)
+        return self._dask
+
+    def _run_pool(self, jobs: list[Job], finished: Callable[[JobResult], None],
+                  stop_requested: Callable[[], bool]) -> None:
+        """Run ``jobs`` on a pool of worker processes; a pool broken by a dead worker is rebuilt.
+
+        The item the dead worker held (its ``running`` marker names the worker's pid) is run
+        again up to ``self.retries`` times, then quarantined with "worker died" and the
+        signal; items that other workers lost when the pool was torn down are resubmitted.
+        """
+        pending = {id(j): j for j in jobs}
+        deaths: dict[int, int] = {}
+        blind_breaks = 0  # breaks in which no item could be blamed
+        mp = multiprocessing.get_context("spawn")
+        for job in jobs:
+            job.mark_running = True
+        while pending and not stop_requested():
+            n_workers = min(self.jobs, len(pending))
+            pool = cf.ProcessPoolExecutor(n_workers, mp_context=mp, initializer=_worker_init)
+            procs = getattr(pool, "_processes", None)  # pid -> Process (filled as workers start): exit codes
+            if procs is None:
+                procs = {}
+            futures = {pool.submit(execute_in_worker, job): job for job in pending.values()}
+            broken = False
+            try:
+                for fut in cf.as_completed(futures):
+                    if fut.exception() is not None:
+                        if isinstance(fut.exception(), cf.process.BrokenProcessPool):
+                            broken = True
+                            break
+                        raise fut.exception()
+                    job = futures[fut]
+                    pending.pop(id(job))
+                    finished(fut.result())
+                    if stop_requested():
+                        pool.shutdown(wait=True, cancel_futures=True)
+                        break
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)
+                for p in list(procs.values()):
+                    with contextlib.suppress(Exception):
+                        p.terminate()  # SIGTERM: the worker removes its item's temporaries and exits
+                pool.shutdown(wait=True)
+                for job in pending.values():
+                    job.remove_temporaries()
+                raise
+            if not broken:
+                pool.shutdown(wait=True)
+                for fut, job in futures.items():  # results delivered after a stop request
+                    if id(job) in pending and fut.done() and not fut.cancelled() and fut.exception() is None:
+                        pending.pop(id(job))
+                        finished(fut.result())
+                continue
+            pool.shutdown(wait=True)
+            for fut, job in futures.items():  # results that arrived before the break
+                if id(job) in pending and fut.done() and not fut.cancelled() and fut.exception() is None:
+                    pending.pop(id(job))
+                    finished(fut.result())
+            codes = {pid: proc.exitcode for pid, proc in procs.items()}
+            blamed = False
+            for job in list(pending.values()):
+                marker = read_record(job.build.running(job.stage, job.item))
+                if marker is None:
+                    job.remove_temporaries()
+                    continue  # not started, or cleaned up by its worker when the pool was torn down
+                with contextlib.suppress(OSError):
+                    job.build.running(job.stage, job.item).unlink()
+                job.remove_temporaries()
+                code = codes.get(marker.get("pid"))
+                if code in (-signal.SIGTERM, 128 + signal.SIGTERM, 128 + signal.SIGINT):
+                    continue  # torn down with the pool, not the cause
+                blamed = True
+                deaths[id(job)] = deaths.get(id(job), 0) + 1
+                what = f"worker died ({describe_exit(code)}, pid {marker.get('pid')})"
+                print(f"{job.stage}/{job.item}: {what}", file=self.out, flush=True)
+                if deaths[id(job)] > self.retries:
+                    pending.pop(id(job))
+                    why = write_worker_death(job, what)
+                    if why:
+                        finished(JobResult(job.stage, job.item, False, 0.0, what,
+                                           fatal=f"{job.stage}/{job.item}: {what}, and its failure record could "
+                                                 f"not be written: {why}"))
+                    else:
+                        finished(JobResult(job.stage, job.item, False, 0.0, what))
+            blind_breaks = 0 if blamed else blind_breaks + 1
+            if blind_breaks > self.retries + 1:
+                raise RunStopped(f"worker processes keep dying without holding an item "
+                                 f"({', '.join(describe_exit(c) for c in codes.values())}); the run stopped")
 
     # -- status
 
@@ -565,11 +938,28 @@ class Runner:
                 row[kind] += 1
                 row["items"].append({"item": pl.item, "state": kind, "reason": pl.failed_error or pl.reason})
             rows.append(row)
-        self.hashes.save()
+        self.hashes.save(strict=False)  # status works on a read-only build directory
         return rows
 
 
-# ---------------------------------------------------------------- locking
+# ---------------------------------------------------------------- signals and locking
+
+
+@contextlib.contextmanager
+def _sigterm_raises():
+    """While running: SIGTERM raises :class:`Terminated` in the main thread (like SIGINT's KeyboardInterrupt)."""
+    def handler(signum, frame):
+        raise Terminated()
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 class BuildLock:
@@ -580,8 +970,12 @@ class BuildLock:
         self.fh = None
 
     def __enter__(self) -> "BuildLock":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.fh = open(self.path, "a+")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.fh = open(self.path, "a+")
+        except OSError as exc:
+            raise RunStopped(f"cannot write to the build directory: {exc.filename or self.path}: "
+                             f"{exc.strerror or exc}") from None
         try:
             fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -598,7 +992,8 @@ class BuildLock:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.fh.seek(0)
-        self.fh.truncate()
+        with contextlib.suppress(OSError):
+            self.fh.seek(0)
+            self.fh.truncate()
         fcntl.flock(self.fh, fcntl.LOCK_UN)
         self.fh.close()

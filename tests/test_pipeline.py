@@ -40,7 +40,7 @@ def test_every_stage_of_the_chain_is_done(built):
         assert done >= 1 and stale == failed == missing == waiting == 0, status.stdout
         for manifest in (build / ".facepipe/manifest" / stage).glob("*.json"):
             for path in json.loads(manifest.read_text())["outputs"].values():
-                assert Path(path).is_file() and Path(path).is_relative_to(build), path
+                assert not Path(path).is_absolute() and (build / path).is_file(), path  # relative: movable
     report = (build / "report/index.html").read_text()
     for title in ("Simulated raw scans", "Synthetic photographs", "Real scans", "Real photographs"):
         assert title in report

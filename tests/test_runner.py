@@ -63,6 +63,37 @@ def generated(ctx):
 
 def forgetful(ctx):
     _record(ctx)
+
+def helped(ctx):
+    _record(ctx)
+    import testhelper  # inside the function: the code hash must still see it
+    ctx.outputs["out"].write_text(testhelper.shout(ctx.inputs["text"].read_text()))
+
+def mortal(ctx):
+    """Dies (SIGKILL, as the OOM killer does) on "DIE"; on "DIE ONCE" only the first time."""
+    _record(ctx)
+    text = ctx.inputs["text"].read_text()
+    flag = Path(__file__).parent / f"died-{ctx.item}"
+    if "DIE" in text and not ("ONCE" in text and flag.exists()):
+        flag.touch()
+        ctx.outputs["out"].write_text("half")
+        os.kill(os.getpid(), 9)
+    time.sleep(ctx.params["delay"])
+    ctx.outputs["out"].write_text(text.upper())
+
+def disk_full(ctx):
+    import errno
+    _record(ctx)
+    if "FULL" in ctx.inputs["text"].read_text():
+        with open(ctx.outputs["out"], "w") as fh:
+            fh.write("partial")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(ctx.outputs["out"]))
+    ctx.outputs["out"].write_text("ok")
+'''
+
+HELPER_MODULE = '''
+def shout(text):
+    return text.upper()
 '''
 
 UPPER_TOML = '''
@@ -382,3 +413,236 @@ def test_stage_errors_are_facepipe_errors(tmp_path):
     make_project(tmp_path)
     with pytest.raises(FacepipeError, match="unknown stage 'nope'"):
         run(tmp_path, "nope")
+
+
+# ---------------------------------------------------------------- Foundation 2 (issue 7)
+
+
+def stage_like_upper(tmp: Path, name: str, func: str) -> None:
+    """A per-item stage over the texts, like ``upper``, named ``name``, running ``teststages:func``."""
+    (tmp / f"stages/{name}.toml").write_text(UPPER_TOML.replace('"upper"', f'"{name}"').replace(
+        "teststages:upper", f"teststages:{func}").replace("build/upper/", f"build/{name}/"))
+
+
+def test_helper_module_change_reruns_the_stage_without_a_code_entry(tmp_path):
+    make_project(tmp_path, stages=("helped",))
+    stage_like_upper(tmp_path, "helped", "helped")
+    assert "code" not in (tmp_path / "stages/helped.toml").read_text()
+    (tmp_path / "testhelper.py").write_text(HELPER_MODULE)
+    assert run(tmp_path) == 0 and len(runs(tmp_path)) == 4
+    assert run(tmp_path) == 0 and len(runs(tmp_path)) == 4, "nothing changed: no work"
+    (tmp_path / "testhelper.py").write_text(HELPER_MODULE + "\n# the helper changed\n")
+    sys.modules.pop("testhelper", None)
+    proc = _cli(tmp_path, "run", "--dry-run")
+    out, _ = proc.communicate(timeout=60)
+    assert "helped: 4 to run" in out and "code changed: testhelper.py" in out, out
+    assert run(tmp_path) == 0 and len(runs(tmp_path)) == 8
+
+
+def test_project_stage_code_covers_its_transitive_imports_and_kernels():
+    from facepipe import PROJECT_ROOT
+    from facepipe.runner import code_files
+
+    pipeline = load_pipeline(PROJECT_ROOT / "pipeline.toml")
+    # report draws the gallery (facepipe.synth.gallery), which imports facepipe.atomic inside a function;
+    # the renderer's modules bring the kernels and facepipe.device; no hand-written list had all of these
+    for stage, reached in [("report", {"facepipe/synth/gallery.py", "facepipe/report.py"}),
+                           ("synth_scans", {"facepipe/synth/scans.py", "facepipe/synth/scanner.py"})]:
+        files = {str(f.relative_to(PROJECT_ROOT)) for f in code_files(pipeline.stages[stage], PROJECT_ROOT)}
+        assert reached | {"facepipe/__init__.py", "facepipe/errors.py", "facepipe/atomic.py", "facepipe/device.py",
+                          "kernels/raster.cl", f"stages/{stage}.toml", f"facepipe/stages/{stage}.py"} <= files, files
+        assert "facepipe/runner.py" not in files and "facepipe/cli.py" not in files
+
+
+def test_code_globs_are_for_non_python_files_only(tmp_path):
+    make_project(tmp_path)
+    upper = tmp_path / "stages/upper.toml"
+    upper.write_text(upper.read_text().replace('per = "item"', 'per = "item"\ncode = ["*.py"]'))
+    with pytest.raises(ConfigError, match=r"upper.toml: \[code\].*non-Python"):
+        load_pipeline(tmp_path / "pipeline.toml")
+
+
+def mortal_project(tmp: Path, retries: int, texts: dict[str, str]) -> None:
+    make_project(tmp, n_items=0, stages=("mortal",), extra=f"\n[params.mortal]\ndelay = 0.3\n")
+    pipeline = tmp / "pipeline.toml"
+    pipeline.write_text(pipeline.read_text().replace("[pipeline]", f"[pipeline]\nworker_retries = {retries}"))
+    stage_like_upper(tmp, "mortal", "mortal")
+    for name, text in texts.items():
+        (tmp / f"inputs/{name}.txt").write_text(text)
+
+
+def test_killed_worker_quarantines_its_item_and_the_others_go_on(tmp_path):
+    texts = {f"t{i}": f"text {i}" for i in range(6)} | {"t2": "DIE"}
+    mortal_project(tmp_path, 0, texts)
+    assert run(tmp_path, jobs=2) == EXIT_FAILED_ITEMS
+    record = json.loads((tmp_path / "build/.facepipe/failed/mortal/t2.json").read_text())
+    assert "worker died" in record["error"] and "SIGKILL" in record["error"], record
+    for i in (0, 1, 3, 4, 5):
+        assert (tmp_path / f"build/mortal/t{i}.txt").read_text() == f"TEXT {i}"
+    assert not (tmp_path / "build/mortal/t2.txt").exists()
+    assert not list((tmp_path / "build").rglob(".tmp-*")), "the dead worker's half file must be removed"
+    assert not list((tmp_path / "build/.facepipe/running").rglob("*.json"))
+    # the rerun retries the quarantined item (and only it)
+    n = len(runs(tmp_path))
+    (tmp_path / "inputs/t2.txt").write_text("fine now")
+    assert run(tmp_path, jobs=2) == 0
+    assert runs(tmp_path)[n:] == ["mortal/t2"]
+    assert not (tmp_path / "build/.facepipe/failed/mortal/t2.json").exists()
+
+
+def test_killed_worker_item_is_retried_once_by_default(tmp_path):
+    texts = {f"t{i}": f"text {i}" for i in range(4)} | {"t1": "DIE ONCE"}
+    mortal_project(tmp_path, 1, texts)
+    assert run(tmp_path, jobs=2) == 0
+    assert (tmp_path / "build/mortal/t1.txt").read_text() == "DIE ONCE"
+    assert runs(tmp_path).count("mortal/t1") == 2
+    assert not (tmp_path / "build/.facepipe/failed/mortal/t1.json").exists()
+
+
+def test_disk_full_stops_the_run_with_one_line_naming_the_file(tmp_path):
+    make_project(tmp_path, stages=("disk",))
+    stage_like_upper(tmp_path, "disk", "disk_full")
+    (tmp_path / "inputs/t1.txt").write_text("FULL")
+    proc = _cli(tmp_path, "run")
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2, out
+    final = tmp_path / "build/disk/t1.txt"
+    assert f"facepipe: error: {final}: No space left on device" in out, out
+    assert "Traceback" not in out and "the run stopped" in out
+    assert "disk/t2" not in runs(tmp_path), "no more items after the disk is full"
+    assert not final.exists() and not list((tmp_path / "build").rglob(".tmp-*"))
+    assert not (tmp_path / "build/.facepipe/failed/disk/t1.json").exists(), "not the item's fault"
+
+
+def test_failure_record_that_cannot_be_written_stops_the_run_and_says_why(tmp_path, monkeypatch):
+    import errno
+
+    from facepipe import runner as runner_module
+    from facepipe.errors import RunStopped
+
+    make_project(tmp_path, stages=("upper",))
+    (tmp_path / "inputs/t0.txt").write_text("FAIL")
+    real_write = runner_module.write_text
+
+    def full_for_records(path, text):
+        if "/failed/" in str(path):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        real_write(path, text)
+
+    monkeypatch.setattr(runner_module, "write_text", full_for_records)
+    with pytest.raises(RunStopped) as err:
+        run(tmp_path)
+    msg = str(err.value)
+    assert "upper/t0 failed (ValueError: cannot process t0)" in msg
+    assert "failure record could not be written" in msg and "failed/upper/t0.json: No space left" in msg
+
+
+def test_unwritable_or_wrong_build_dir_is_one_clear_line(tmp_path, monkeypatch):
+    import errno
+
+    from facepipe.errors import RunStopped
+
+    make_project(tmp_path)
+    a_file = tmp_path / "not-a-dir"
+    a_file.write_text("x")
+    proc = _cli(tmp_path, "--build-dir", str(a_file), "run")
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and out.count("\n") == 1, out
+    assert f"the build directory {a_file} is not a directory" in out
+    proc = _cli(tmp_path, "--build-dir", str(a_file), "status")
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and "is not a directory" in out and "Traceback" not in out, out
+
+    build = tmp_path / "ro-build"
+    real_mkdir = Path.mkdir
+
+    def read_only(self, *a, **kw):  # as a read-only mount answers (tests may run as root: chmod would not do)
+        if self == build or build in self.parents:
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self))
+        return real_mkdir(self, *a, **kw)
+
+    monkeypatch.setattr(Path, "mkdir", read_only)
+    runner = Runner(load_pipeline(tmp_path / "pipeline.toml", build_dir=build))
+    with pytest.raises(RunStopped, match=f"cannot write to the build directory {build}: .*Read-only file system"):
+        runner.run()
+
+
+def test_status_into_a_closed_pipe_exits_quietly(tmp_path):
+    make_project(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-m", "facepipe", "--pipeline", str(tmp_path / "pipeline.toml"),
+                             "status", "-v"], cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(tmp_path)},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()  # like `| head -1` exiting before the first line
+    err = proc.stderr.read()
+    proc.wait(timeout=60)
+    assert err == "", err
+    assert proc.returncode == 141
+
+
+@pytest.mark.parametrize("whom", ["group", "runner-only"])
+def test_sigterm_stops_like_ctrl_c_with_status_143(tmp_path, whom):
+    make_project(tmp_path, n_items=12, stages=("slow",))
+    (tmp_path / "stages/slow.toml").write_text(SLOW_TOML)
+    proc = _cli(tmp_path, "run", "-j", "2", start_new_session=True)
+    out_dir = tmp_path / "build/slow"
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(out_dir.glob("t*.txt"))) < 2:
+        time.sleep(0.05)
+    if whom == "group":
+        os.killpg(proc.pid, signal.SIGTERM)  # a CI timeout, `kill -- -PGID`
+    else:
+        os.kill(proc.pid, signal.SIGTERM)  # `kill PID`, systemd, a batch scheduler's first warning
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 143, out
+    assert "terminated (SIGTERM)" in out and "Traceback" not in out, out
+    assert not list((tmp_path / "build").rglob(".tmp-*")), "SIGTERM must clean up temporary files"
+    done = sorted(out_dir.glob("t*.txt"))
+    assert 2 <= len(done) < 12
+    for f in done:
+        assert f.read_text().endswith("END\n"), f"{f.name} is half-written"
+    time.sleep(0.5)
+    left = subprocess.run(["pgrep", "-f", f"{tmp_path}"], capture_output=True, text=True).stdout.split()
+    assert not [pid for pid in left if int(pid) != os.getpid()], "worker processes outlived the run"
+
+
+def test_moved_build_dir_stays_up_to_date(tmp_path):
+    import shutil
+
+    make_project(tmp_path)
+    assert run(tmp_path) == 0
+    n = len(runs(tmp_path))
+    manifest = json.loads((tmp_path / "build/.facepipe/manifest/upper/t0.json").read_text())
+    assert manifest["outputs"] == {"out": "upper/t0.txt"}
+    shutil.copytree(tmp_path / "build", tmp_path / "copy")
+    shutil.move(tmp_path / "build", tmp_path / "moved")
+    for build in ("copy", "moved"):
+        runner = Runner(load_pipeline(tmp_path / "pipeline.toml", build_dir=tmp_path / build))
+        assert runner.run() == 0
+        assert len(runs(tmp_path)) == n, f"a {build} build directory must stay current"
+        assert "TEXT NUMBER 3!" in (tmp_path / build / "combine/all.txt").read_text()
+
+
+def test_input_rewritten_with_same_size_and_mtime_is_noticed(tmp_path):
+    make_project(tmp_path)
+    assert run(tmp_path) == 0
+    src = tmp_path / "inputs/t1.txt"
+    st = src.stat()
+    src.write_text("TEXT NUMBER 1"[::-1].lower()[: st.st_size].ljust(st.st_size, "x"))  # same length
+    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns))  # what `cp -p` does
+    assert src.stat().st_size == st.st_size and src.stat().st_mtime_ns == st.st_mtime_ns
+    n = len(runs(tmp_path))
+    assert run(tmp_path) == 0
+    assert runs(tmp_path)[n:] == ["upper/t1", "combine/None"]
+
+
+def test_file_inputs_under_build_are_in_the_build_directory(tmp_path):
+    make_project(tmp_path, stages=("upper",))
+    upper = tmp_path / "stages/upper.toml"
+    upper.write_text(upper.read_text().replace('text = { dataset = "texts" }',
+                                               'text = { dataset = "texts" }\nextra = { file = "build/extra.txt", optional = true }'))
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "extra.txt").write_text("x")
+    runner = Runner(load_pipeline(tmp_path / "pipeline.toml", build_dir=elsewhere))
+    job = runner.plan_stage("upper")[0].job
+    assert job.inputs["extra"] == elsewhere / "extra.txt"
