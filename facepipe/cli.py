@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import sys
 from pathlib import Path
 
 from facepipe import PROJECT_ROOT
-from facepipe.errors import FacepipeError
+from facepipe.errors import FacepipeError, Terminated
 
 PIPELINE_ENV = "FACEPIPE_PIPELINE"
 
@@ -20,6 +21,28 @@ def find_pipeline(arg: str | None) -> Path:
             return Path(candidate)
     here = Path("pipeline.toml")
     return here if here.is_file() else PROJECT_ROOT / "pipeline.toml"
+
+
+def check_outputs(inputs: list[Path | str | None], outputs: list[Path | str]) -> None:
+    """For a per-file command: refuse an output that is one of the inputs, or a directory.
+
+    Paths are compared after resolving links (and by inode when both exist), so
+    ``--out ./a.ply`` against ``a.ply``, or a hard link to it, is refused too.
+    """
+    def same(a: Path, b: Path) -> bool:
+        if a.resolve() == b.resolve():
+            return True
+        try:
+            return os.path.samefile(a, b)
+        except OSError:
+            return False
+
+    for out in map(Path, outputs):
+        if out.is_dir():
+            raise FacepipeError(f"{out}: is a directory; give a file name for the output")
+        for inp in inputs:
+            if inp is not None and same(out, Path(inp)):
+                raise FacepipeError(f"{out}: output would overwrite the input {inp}; choose another output name")
 
 
 def _runner(args):
@@ -73,7 +96,15 @@ def cmd_info(args) -> int:
 def cmd_bench(args) -> int:
     from facepipe.bench import run_all
 
-    run_all(Path(args.out), quick=args.quick, only=args.only)
+    if args.out is None:  # under the pipeline's build directory, wherever this runs from (as `run` writes)
+        from facepipe.config import load_pipeline
+
+        out = load_pipeline(find_pipeline(args.pipeline), args.build_dir).build_dir / "bench"
+    else:
+        out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise FacepipeError(f"{out}: is not a directory; --out names the folder for results.json and results.md")
+    run_all(out, quick=args.quick, only=args.only)
     return 0
 
 
@@ -84,6 +115,7 @@ def cmd_import_scan(args) -> int:
     from facepipe.real import import_scan
 
     side = side_paths(args.out)
+    check_outputs([args.mesh, args.landmarks], [args.out, side.landmarks, side.json])
     scan = import_scan(args.mesh, args.landmarks, args.names, args.units)   # every check before any write
     mesh, landmarks = scan.mesh, scan.landmarks
     with atomic_paths(args.out, side.landmarks, side.json) as (mesh_tmp, lm_tmp, json_tmp):   # all or nothing
@@ -133,7 +165,7 @@ def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="run the benchmarks; write build/bench/results.json and a table")
     p.add_argument("--quick", action="store_true", help="smaller sizes and fewer repeats")
     p.add_argument("--only", nargs="*", help="benchmark modules to run (default: all)")
-    p.add_argument("--out", default="build/bench", help="output folder")
+    p.add_argument("--out", help="output folder (default: the pipeline's build directory's bench/)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("import-scan", help="one real scan (OBJ/PLY + landmarks) to PLY in mm with .pp and .json")
@@ -170,13 +202,36 @@ def main(argv: list[str] | None = None) -> int:
 
         os.environ[ENV_VAR] = args.device
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        return _stdout_closed()
     except FacepipeError as exc:
         print(f"facepipe: error: {exc}", file=sys.stderr)
         return 2
+    except Terminated:
+        print("facepipe: terminated (SIGTERM); completed items are kept, rerun to continue", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("facepipe: interrupted; completed items are kept, rerun to continue", file=sys.stderr)
         return 130
+    except OSError as exc:  # a file the command was told to read or write: one line, no traceback
+        if exc.errno == errno.EPIPE:
+            return _stdout_closed()
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"facepipe: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+
+
+def _stdout_closed() -> int:
+    """The reader of stdout went away (``facepipe status | head -1``): stop quietly, status 141 like SIGPIPE."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not fail again
+    except (OSError, ValueError):
+        pass
+    return 141
 
 
 if __name__ == "__main__":

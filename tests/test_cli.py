@@ -71,3 +71,54 @@ def test_per_file_command_refuses_a_scan_in_the_wrong_units(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "tiny.pp" in err or "DemoFace_10K.obj" in err
     assert not (tmp_path / "x.ply").exists()
+
+
+def test_per_file_command_refuses_to_overwrite_its_input(tmp_path, capsys):
+    import shutil
+
+    from facepipe import DATA_DIR
+    from facepipe.io import read_landmarks, read_mesh, write_landmarks, write_mesh
+
+    src = DATA_DIR / "scans/meshmonk-demoface"
+    write_mesh(tmp_path / "a.ply", read_mesh(src / "DemoFace_10K.obj"))
+    write_landmarks(tmp_path / "a.pp", read_landmarks(src / "DemoFaceLandmarks.csv", names=["39", "42", "30", "48", "54"]))
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    for out in ("a.ply", "./a.ply"):  # the scan itself; a.pp beside the output would be the landmark input too
+        code = cli.main(["import-scan", str(tmp_path / "a.ply"), "--landmarks", str(tmp_path / "a.pp"),
+                         "--out", str(tmp_path / out)])
+        assert code == 2
+        err = capsys.readouterr().err
+        assert "would overwrite the input" in err and "a.ply" in err, err
+    shutil.copy(tmp_path / "a.ply", tmp_path / "b.ply")
+    code = cli.main(["import-scan", str(tmp_path / "b.ply"), "--landmarks", str(tmp_path / "a.pp"),
+                     "--out", str(tmp_path / "a.ply")])  # the output's side file X.pp is the landmark input
+    assert code == 2 and "a.pp" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.name != "b.ply"} == before
+
+
+def test_out_that_is_a_directory_is_a_clear_error(tmp_path, capsys):
+    from facepipe import DATA_DIR
+
+    src = DATA_DIR / "scans/meshmonk-demoface"
+    (tmp_path / "out.ply").mkdir()
+    code = cli.main(["import-scan", str(src / "DemoFace_10K.obj"), "--landmarks", str(src / "DemoFaceLandmarks.csv"),
+                     "--names", "39", "42", "30", "48", "54", "--out", str(tmp_path / "out.ply")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{tmp_path / 'out.ply'}: is a directory" in err, err
+    (tmp_path / "file").write_text("x")
+    assert cli.main(["bench", "--out", str(tmp_path / "file"), "--only", "io"]) == 2
+    assert f"{tmp_path / 'file'}: is not a directory" in capsys.readouterr().err
+
+
+def test_bench_writes_under_the_pipeline_build_dir_from_any_directory(tmp_path, monkeypatch):
+    import facepipe.bench
+    from facepipe import PROJECT_ROOT
+
+    seen = []
+    monkeypatch.setattr(facepipe.bench, "run_all", lambda out, quick, only: seen.append(out))
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["bench", "--quick"]) == 0
+    assert cli.main(["--build-dir", str(tmp_path / "b"), "bench", "--quick"]) == 0
+    assert seen == [PROJECT_ROOT / "build/bench", tmp_path / "b/bench"]
+    assert not (tmp_path / "build").exists()
