@@ -55,7 +55,8 @@ class FitConfig:
     focal_factor: float = 2.4
     fit_focal: bool = False
     crop_margin: float = 1.3
-    support_erode: int = 2
+    support_px: int = 2
+    support: str = "eroded"
     photo_weight: float = 1000.0
     sigma_image: float = 0.05
     landmark_weight: float = 1.0
@@ -65,6 +66,8 @@ class FitConfig:
     light_search: bool = True
     lm_rtol: float = 1e-3
     max_reject: int = 3
+    pose_rounds: int = 4
+    start_search: bool = True
     fine_sweeps: int = 1
 
     def __post_init__(self):
@@ -323,7 +326,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         levels = build_levels(r, cimg, valid, ccam, cfg.levels, bands)
         pts = None if lm_pts is None or not with_landmarks else crop.to_crop(lm_pts)
         return Objective(r, levels, bands, ccam, fm, pts, lm_idx if with_landmarks else None, weights,
-                         cfg.jacobian, cfg.support_erode), ccam
+                         cfg.jacobian, cfg.support_px, cfg.support), ccam
 
     def to_crop(p: Params, crop: Crop) -> Params:
         q = Params(p.pose.copy(), p.light.copy(), p.shape.copy(), p.texture.copy())
@@ -378,6 +381,11 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         raise InputError(where, "no face where the landmarks say: the initial model covers no photo pixels")
     if cfg.light_search:
         p, _, _ = finit.search_light(obj, p, cfg.optimizer == "nlopt")
+    if start is not None and cfg.start_search:
+        p, _ = finit.local_search(obj, p)
+        if cfg.light_search:
+            obj.choose_support(p)
+            p, _, _ = finit.search_light(obj, p, cfg.optimizer == "nlopt")
     timings["light_search"] = time.perf_counter() - t0
 
     # ---- schedule, coarse to fine -----------------------------------------------------------
@@ -387,6 +395,25 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     best = (np.inf, p)
     for level in range(cfg.levels - 1, -1, -1):
         obj.set_level(level, p)
+        if level == cfg.levels - 1 and cfg.pose_rounds:
+            # the basin: pose alone, the support re-chosen each round, until the pose settles
+            cols = _columns("pose", p, fm, cfg, channels)
+            for rnd in range(cfg.pose_rounds):
+                ts = time.perf_counter()
+                obj.choose_support(p)
+                x_before = p.to_vector()
+                p, ev, tr = levenberg_marquardt(obj.evaluate, p, cols, typical_scales(p), lo, hi, 8, cfg.lm_rtol,
+                                                max_reject=cfg.max_reject)
+                n_iter += len(tr.costs) - 1 + tr.rejected
+                n_eval += tr.evaluations
+                costs += tr.costs[1:]
+                moved = np.abs((p.to_vector() - x_before) / typical_scales(p))[cols].max()
+                stages.append({"level": level, "size": obj.levels[level].camera.width, "sweep": -1,
+                               "step": f"pose round {rnd}", "iterations": len(tr.costs) - 1 + tr.rejected,
+                               "evaluations": tr.evaluations, "stop": tr.stop, "cost": ev.cost,
+                               "seconds": time.perf_counter() - ts})
+                if moved < 0.2:
+                    break
         prev_sweep = None
         for sweep in range(cfg.max_sweeps if level else min(cfg.max_sweeps, cfg.fine_sweeps)):
             for step, iters in zip(cfg.schedule, cfg.iterations):

@@ -181,3 +181,33 @@ def coarse_search(obj: Objective, base: Params, camera: Camera, face_width_mm: f
                     if best is None or s < best[1]:
                         best = (p, s)
     return best
+
+
+def local_search(obj: Objective, params: Params, yaw_deg=(-20, -10, 0, 10, 20), shift_mm=(-30, -15, 0, 15, 30)):
+    """Best pose on a grid around ``params`` (yaw, tx, ty) at the current level, for a start
+    that is only roughly right: the support is the start's silhouette dilated by the largest
+    shift, so every candidate is scored on the same pixels (off-face pixels count with the
+    model's background 0, so a face over background that does not look like it loses).
+    Returns (Params, cost)."""
+    from scipy.ndimage import binary_dilation
+
+    lev = obj.levels[obj.level]
+    obj.r.camera = lev.camera
+    mask = obj.r.render(obj.level_params(params)).mask
+    reach = int(np.ceil(max(abs(s) for s in shift_mm) * lev.camera.fx / max(params.pose[5], 1.0)))
+    obj.support = binary_dilation(mask, np.ones((3, 3), bool), iterations=max(reach, 1)) & lev.valid
+    ring = obj.support & ~mask
+    obj.set_background(np.median(lev.target[ring], axis=0) if ring.sum() >= 8 else obj.background)
+    best = None
+    for yaw in np.radians(yaw_deg):
+        for dy in shift_mm:
+            for dx in shift_mm:
+                x = params.to_vector()
+                x[1] += yaw
+                x[3] += dx
+                x[4] += dy
+                p = params.from_vector(x)
+                c = obj.evaluate(p, np.zeros(0, np.int64), jac=False).cost
+                if best is None or c < best[1]:
+                    best = (p, c)
+    return best

@@ -10,7 +10,7 @@ Cost (dimensionless)::
          + w_prior * (sum_k c_k^2 / var_k + sum_l t_l^2 / var_l)
 
 **Support.** ``S`` is fixed while a schedule step runs: the model's own silhouette at the
-start of the step, eroded by ``support_erode`` pixels of that pyramid level, and inside the
+start of the step, eroded by ``support_px`` pixels of that pyramid level, and inside the
 photo (crop pixels outside the original image are never used). Inside ``S`` a pixel the
 model no longer covers counts with the model's background value 0 (``r = -I_sample``), so
 moving or shrinking the face off the photo raises the cost instead of lowering it (a cost
@@ -31,7 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import binary_erosion
+from scipy.ndimage import binary_dilation, binary_erosion
 
 from facepipe.fit import bands as bandlib
 from facepipe.render import Camera, Params, Renderer
@@ -116,12 +116,14 @@ class Objective:
 
     def __init__(self, renderer: Renderer, levels: list[Level], bands: tuple[str, ...], fine_camera: Camera,
                  fit_model, landmarks=None, landmark_index=None, weights: Weights | None = None,
-                 jacobian: str = "analytic", support_erode: int = 2):
+                 jacobian: str = "analytic", support_px: int = 2, support_kind: str = "band"):
         self.r, self.levels, self.bands, self.fine_camera = renderer, levels, bands, fine_camera
         self.fm = fit_model
         self.w = weights or Weights()
         self.jacobian_mode = jacobian
-        self.support_erode = support_erode
+        self.support_px = support_px
+        self.support_kind = support_kind
+        self.background = None
         self.level = len(levels) - 1
         self.support = None
         self.device_path = renderer is not None and \
@@ -145,16 +147,34 @@ class Objective:
         return p
 
     def choose_support(self, params: Params) -> np.ndarray:
-        """S = model silhouette at ``params`` eroded by ``support_erode`` px, inside the photo."""
+        """S at ``params`` (see module docstring): ``support = "band"``: the silhouette dilated
+        by ``support_px`` pixels of this level, with the background value b = the median
+        sample colour over the band outside the silhouette; ``"eroded"``: the silhouette eroded
+        by ``support_px``, b = 0. Inside the photo only."""
         lev = self.levels[self.level]
         self.r.camera = lev.camera
         mask = self.r.render(self.level_params(params)).mask
         self.calls["render"] += 1
-        if self.support_erode > 0:
-            mask = binary_erosion(mask, np.ones((3, 3), bool), iterations=self.support_erode)
-        self.support = mask & lev.valid
-        self._norm = self.w.photo / (self.w.sigma_image ** 2 * max(1, int(self.support.sum())) * len(self.bands))
+        box = np.ones((3, 3), bool)
+        k = self.support_px
+        if self.support_kind == "band":
+            S = binary_dilation(mask, box, iterations=k) if k > 0 else mask.copy()
+            ring = S & ~mask & lev.valid
+            self.background = np.median(lev.target[ring], axis=0) if ring.sum() >= 8 else \
+                np.zeros(lev.target.shape[2], np.float32)
+        else:
+            S = binary_erosion(mask, box, iterations=k) if k > 0 else mask.copy()
+            self.background = np.zeros(lev.target.shape[2], np.float32)
+        self.support = S & lev.valid
+        self.set_background(self.background)
         return self.support
+
+    def set_background(self, b: np.ndarray):
+        """Background colour b (C,) of the model image off the face, and the normaliser."""
+        lev = self.levels[self.level]
+        self.background = np.asarray(b, np.float32)
+        self.bg_sq = ((lev.target.astype(np.float64) - self.background) ** 2).sum(axis=2)
+        self._norm = self.w.photo / (self.w.sigma_image ** 2 * max(1, int(self.support.sum())) * len(self.bands))
 
     # ---- terms ----------------------------------------------------------------------------
     def _photo_analytic(self, p: Params, cols: np.ndarray):
@@ -164,10 +184,11 @@ class Objective:
         if self.device_path:
             ne = self.r.jacobian(p, target=lev.target, mask=S)
             self.last_used = ne.used
-            rtr = ne.rtr + float(lev.target_sq[S & ~ne.used].sum())
+            rtr = ne.rtr + float(self.bg_sq[S & ~ne.used].sum())
             JtJ, Jtr = ne[0], ne[1]
             return rtr, JtJ[np.ix_(cols, cols)], Jtr[cols]
-        img = self.r.render(p).image
+        out = self.r.render(p)
+        img = np.where(out.mask[..., None], out.image, self.background)
         self.calls["render"] += 1
         ne = self.r.jacobian(p, None, mask=S, full=True)
         self.last_used = ne.used
@@ -187,7 +208,8 @@ class Objective:
         lev, S = self.levels[self.level], self.support
         self.r.camera = lev.camera
         self.calls["render"] += 1
-        img = self.r.render(p).image[S]
+        out = self.r.render(p)
+        img = np.where(out.mask[..., None], out.image, self.background)[S]
         if self.device_path:
             return (img - lev.target[S]).reshape(-1).astype(np.float64)
         return bandlib.residual(bandlib.compute(img, self.bands), lev.target_bands[S], self.bands

@@ -1,0 +1,220 @@
+"""The fit (facepipe.fit, issue 11): recovery on small synthetic images from perturbed
+starts and from 5 landmarks, numeric vs analytic agreement, crops reported in the original
+image's pixels, the output files, and bad inputs (tiny/greyscale/unreadable images, wrong
+point counts, landmarks outside the image, divergence)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from facepipe import PROJECT_ROOT
+from facepipe.errors import InputError
+from facepipe.fit import FitConfig, fit_image, fit_model_from_ict
+from facepipe.fit.fit import original_camera
+from facepipe.fit.objective import Objective
+from facepipe.render import Params, Renderer, procedural_texture
+
+ICT = PROJECT_ROOT / "data" / "ict-face" / "ict_face_lite.npz"
+CFG = FitConfig(size=128, levels=2, iterations=(6, 4, 4, 4), max_sweeps=2)
+SUBSET5 = [36, 45, 30, 48, 54]
+
+
+@pytest.fixture(scope="module")
+def fm():
+    return fit_model_from_ict(ICT, texture=procedural_texture(128, 3, 2), n_identity=4, max_triangles=3000)
+
+
+def truth_params(fm, cam, yaw=0.2, tx=5.0, ty=8.0, tz=600.0) -> Params:
+    p = Params.default(cam, fm.render.n_shape, fm.render.n_texture)
+    p.pose[:6] = [0.05, yaw, -0.04, tx, ty, tz]
+    p.pose[6] = cam.fx
+    p.light[:] = [0.5, 0.3, 0.4, 0.6, 0.15, 12.0, 0.05]
+    p.shape[:] = [0.8, -0.6, 0.4, -0.3]
+    p.texture[:] = [0.7, -0.5]
+    return p
+
+
+def synth(fm, width=128, height=128, seed=0, **kw):
+    """(image (H,W,3), truth Params in the original camera, 68 landmarks 0-based dict)."""
+    cam = original_camera(width, height, CFG.focal_factor)
+    p = truth_params(fm, cam, **kw)
+    out = Renderer(fm.render, cam).render(p)
+    rng = np.random.default_rng(seed)
+    bg = np.stack([ndimage.gaussian_filter(rng.standard_normal((height, width)), 6) for _ in range(3)], -1)
+    bg = np.clip(0.45 + 2.0 * bg, 0, 1)
+    img = np.clip(np.where(out.mask[..., None], out.image, bg) + rng.normal(0, 0.01, out.image.shape), 0, 1)
+    obj = Objective(None, [], ("R", "G", "B"), cam, fm, np.zeros((68, 2)), np.arange(68))
+    q = obj.landmark_residual(p)[0]
+    return img.astype(np.float32), p, {str(k): q[k] - 0.5 for k in range(68)}
+
+
+def rot_err_deg(a, b):
+    from facepipe.render.geometry import euler
+
+    R = euler(a.pose[:3])[0].T @ euler(b.pose[:3])[0]
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def landmark_err(res, pts):
+    P = np.array([pts[str(k)] for k in range(68)])
+    return float(np.linalg.norm(res.landmarks2d - 0.5 - P, axis=1).mean())
+
+
+@pytest.mark.parametrize("dyaw,dtx,dty", [(np.radians(8), 10.0, -6.0), (np.radians(-8), -8.0, 8.0)])
+def test_recovers_pose_from_perturbed_start_without_landmarks(fm, dyaw, dtx, dty):
+    img, truth, pts = synth(fm)
+    start = Params(truth.pose.copy(), [0.0, 0.3, 0.4, 0.6, 0.1, 10.0, 0.0], np.zeros(4), np.zeros(2))
+    start.pose[1] += dyaw
+    start.pose[3] += dtx
+    start.pose[4] += dty
+    res = fit_image(img, fm, CFG, start=start)
+    assert rot_err_deg(res.params, truth) < 3.0                   # 128 px: 1 px ~ 2 mm at 600 mm
+    assert np.abs(res.params.pose[3:5] - truth.pose[3:5]).max() < 4.0
+    assert landmark_err(res, pts) < 1.5
+    assert not res.flags
+
+
+def test_five_landmarks_face_off_centre_in_a_larger_image(fm):
+    """Crop around the face, resampled; everything reported in the original image's pixels."""
+    img, truth, pts = synth(fm, width=480, height=360, yaw=-0.25, tx=-70.0, ty=25.0, tz=1500.0, seed=1)
+    res = fit_image(img, fm, CFG, pts, SUBSET5)
+    assert res.init.startswith("pose from 5 landmarks")
+    assert res.crop.size == 128 and res.crop.side < 200           # a crop, not the whole image
+    assert res.camera.width == 480 and res.camera.height == 360
+    assert landmark_err(res, pts) < 2.0
+    assert rot_err_deg(res.params, truth) < 3.0
+    assert np.isclose(res.params.pose[6], res.camera.fx)         # focal in the original camera
+
+
+def test_numeric_and_analytic_fits_agree(fm):
+    img, truth, _ = synth(fm, seed=2)
+    start = Params(truth.pose.copy(), truth.light.copy(), truth.shape.copy(), truth.texture.copy())
+    start.pose[1] += np.radians(5)
+    start.pose[3] += 5.0
+    cfg = replace(CFG, levels=1, schedule=("pose", "light"), iterations=(10, 6), max_sweeps=1, light_search=False,
+                  start_search=False, pose_rounds=0)
+    a = fit_image(img, fm, cfg, start=start)
+    n = fit_image(img, fm, replace(cfg, jacobian="numeric"), start=start)
+    assert rot_err_deg(a.params, truth) < 1.0 and rot_err_deg(n.params, truth) < 2.0
+    assert rot_err_deg(a.params, n.params) < 1.5
+    assert np.abs(a.params.pose[3:5] - n.params.pose[3:5]).max() < 2.0
+    assert abs(a.cost - n.cost) < 0.1 * a.cost
+    assert n.calls["render"] > 5 * a.calls["render"]              # numeric: two renders per column
+
+
+def test_greyscale_image_fits_the_I_band(fm):
+    img, truth, pts = synth(fm, seed=3)
+    grey = img.mean(axis=2)
+    res = fit_image(grey, fm, CFG, pts, SUBSET5)
+    assert res.bands == ("I",)
+    assert landmark_err(res, pts) < 2.0
+
+
+def test_outputs_in_original_pixels(fm, tmp_path):
+    from facepipe.fit.output import write_outputs
+    from facepipe.io import read_exr, read_landmarks
+
+    img, truth, pts = synth(fm, width=160, height=140, seed=4)
+    res = fit_image(img, fm, replace(CFG, levels=1, max_sweeps=1), pts, SUBSET5)
+    names = {"params": "params.json", "landmarks": "landmarks.pts", "overlay": "overlay.png",
+             "render": "render.exr", "residual": "residual.exr", "cost_plot": "cost.png"}
+    out = {k: tmp_path / v for k, v in names.items()}
+    write_outputs(out, res, fm, img)
+    d = json.loads(out["params"].read_text())
+    lm = read_landmarks(out["landmarks"])                        # .pts: 1-based in the file
+    P = np.array([lm[str(k)] for k in range(68)])
+    assert np.allclose(np.array(d["landmarks2d"]) - 1, P, atol=1e-4)
+    assert np.abs(P - np.array([pts[str(k)] for k in range(68)])).mean() < 2.0
+    assert set(d["params"]) >= {"rx", "ry", "tz", "azimuth", "shininess", "shape0", "tex1"}
+    assert d["camera"]["width"] == 160 and d["iterations"] > 0
+    assert read_exr(out["render"])["R"].shape == (140, 160)
+    assert all(p.stat().st_size > 0 for p in out.values())
+
+
+def test_light_bounds_hold(fm):
+    img, truth, pts = synth(fm, seed=5)
+    res = fit_image(img, fm, replace(CFG, levels=1, max_sweeps=1), pts, SUBSET5)
+    lt = res.params.light
+    assert lt[5] >= 1.0 and (lt[2:5] >= 0).all()
+
+
+def test_tiny_image_is_refused(fm):
+    with pytest.raises(InputError, match="too small"):
+        fit_image(np.zeros((20, 20, 3), np.float32), fm, CFG)
+
+
+def test_landmarks_outside_the_image_are_refused(fm):
+    img, _, pts = synth(fm, seed=6)
+    pts = dict(pts)
+    pts["30"] = np.array([500.0, 40.0])
+    with pytest.raises(InputError, match="landmark 30 .* outside the 128x128 image"):
+        fit_image(img, fm, CFG, pts, SUBSET5)
+
+
+def test_missing_subset_points_are_refused(fm):
+    img, _, pts = synth(fm, seed=6)
+    few = {k: v for k, v in pts.items() if k in ("36", "45", "30")}
+    with pytest.raises(InputError, match="lacks"):
+        fit_image(img, fm, CFG, few, SUBSET5)
+
+
+def test_no_face_where_the_landmarks_say(fm):
+    img, _, pts = synth(fm, seed=6)
+    flat = {k: np.array([64.0, 64.0]) + 1e-9 * int(k) for k in pts}
+    with pytest.raises(InputError):
+        fit_image(img, fm, CFG, flat, SUBSET5)
+
+
+def test_divergence_is_caught_and_best_kept(fm, monkeypatch):
+    """Renders turn NaN after a few calls: the fit ends, keeps its best parameters, is flagged."""
+    img, truth, pts = synth(fm, seed=7)
+    calls = {"n": 0}
+    orig = Renderer.jacobian
+
+    def poisoned(self, params, target=None, mask=None, full=False):
+        calls["n"] += 1
+        ne = orig(self, params, target, mask, full)
+        if calls["n"] > 12:
+            ne[0][:] = np.nan
+            ne.rtr = float("nan")
+        return ne
+
+    monkeypatch.setattr(Renderer, "jacobian", poisoned)
+    res = fit_image(img, fm, replace(CFG, light_search=False), pts, SUBSET5)
+    assert res.flags and "non-finite" in res.flags[0]
+    assert np.isfinite(res.params.to_vector()).all()
+    assert rot_err_deg(res.params, truth) < 10.0
+
+
+def test_stage_bad_files(fm, tmp_path):
+    """Per-item errors name the file: unreadable image, a .pts with the wrong point count."""
+    from facepipe.io import write_image, write_landmarks
+    from facepipe.stages.fit import fit_one
+
+    img, _, pts = synth(fm, seed=8)
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not an image")
+    with pytest.raises(InputError) as e:
+        fit_one(bad, None, ICT, None, {"landmark_subset": "none"}, {})
+    assert "bad.png" in str(e.value)
+    good = tmp_path / "good.png"
+    write_image(good, img)
+    five = tmp_path / "five.pts"
+    write_landmarks(five, {str(i): pts[str(k)] for i, k in enumerate(SUBSET5)})
+    with pytest.raises(InputError, match="68") as e:
+        fit_one(good, five, ICT, None, {"landmark_subset": "all"}, {})
+    assert "five.pts" in str(e.value)
+
+
+def test_wrong_model_layout(tmp_path):
+    from facepipe.fit import load_fit_model
+
+    p = tmp_path / "m.npz"
+    np.savez(p, mean=np.zeros((3, 3)))
+    with pytest.raises(InputError, match="layout"):
+        load_fit_model(p)
