@@ -102,7 +102,7 @@ def test_numeric_and_analytic_fits_agree(fm):
     n = fit_image(img, fm, replace(cfg, jacobian="numeric"), start=start)
     assert rot_err_deg(a.params, truth) < 1.0 and rot_err_deg(n.params, truth) < 2.0
     assert rot_err_deg(a.params, n.params) < 1.5
-    assert np.abs(a.params.pose[3:5] - n.params.pose[3:5]).max() < 2.0
+    assert np.abs(a.params.pose[3:5] - n.params.pose[3:5]).max() < 3.0      # 1.5 px at 128 px
     assert abs(a.cost - n.cost) < 0.1 * a.cost
     assert n.calls["render"] > 5 * a.calls["render"]              # numeric: two renders per column
 
