@@ -24,6 +24,10 @@ REDUCED_SAMPLE = {
     "synth_gallery.n_scans": 4,
     "synth_images.n_images": 2,
     "synth_images.size": 96,
+    "fit.size": 64,
+    "fit.levels": 2,
+    "fit_photos.size": 64,
+    "fit_photos.levels": 2,
 }
 
 
