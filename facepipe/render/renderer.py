@@ -104,6 +104,7 @@ class Renderer:
         self._pool: dict = {}
         self.model, self.camera, self.shadow_size = model, camera, shadow_size
         self._texture_key = None
+        self._target_ref = None      # the read-only target array last uploaded (jacobian)
         if model is not None:
             if camera is None:
                 raise InputError(None, "a Renderer with a model needs a camera", "Renderer")
@@ -244,8 +245,8 @@ class Renderer:
                  full: bool = False) -> NormalEquations:
         """Gauss-Newton normal equations of r = I_model(params) - target over face pixels.
 
-        ``target`` (H,W,C) (None: zeros), ``mask`` (H,W) bool restricts the pixels (it is
-        intersected with the rendered face). Columns follow ``Params.to_vector`` order.
+        ``target`` (H,W,C) (None: zeros; a read-only array passed again is not uploaded again),
+        ``mask`` (H,W) bool restricts the pixels (it is intersected with the rendered face). Columns follow ``Params.to_vector`` order.
         J^T J and J^T r are reduced on the device; the full Jacobian (H,W,C,P) and the
         residual r (H,W,C) are read back only with ``full=True`` (zero outside the used pixels;
         r is ``render(params).image - target`` there, bit for bit).
@@ -285,7 +286,10 @@ class Renderer:
         vrow[rows] = np.arange(rows.size, dtype=np.int32)
         self._upload("vrow", vrow)
         self._upload("deriv", geo.vertex_derivatives(m, self.topology, params, vd, rows))
-        self._upload("target", target)
+        # a read-only target passed again (the fit's per-level images) stays on the device (issue 11)
+        if not (target is self._target_ref and not target.flags.writeable):
+            self._upload("target", target)
+            self._target_ref = target if not target.flags.writeable else None
         jbuf = self._buf("J", 4 * npanels * ROWBLOCK * nc)
         th, tw, _ = m.texture_mean.shape
         if npix:
