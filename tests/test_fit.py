@@ -218,3 +218,23 @@ def test_wrong_model_layout(tmp_path):
     np.savez(p, mean=np.zeros((3, 3)))
     with pytest.raises(InputError, match="layout"):
         load_fit_model(p)
+
+
+def test_read_only_target_stays_on_the_device(fm):
+    """Renderer.jacobian skips re-uploading a read-only target passed again; a new or
+    writable array is uploaded (the normal equations follow the target's values)."""
+    img, truth, _ = synth(fm, seed=9)
+    r = Renderer(fm.render, original_camera(128, 128, CFG.focal_factor))
+    ro = img.copy()
+    ro.flags.writeable = False
+    a = r.jacobian(truth, ro)
+    b = r.jacobian(truth, ro)                                   # cached upload
+    assert np.array_equal(a[1], b[1]) and a.rtr == b.rtr
+    w = img.copy()
+    w += 0.1
+    c = r.jacobian(truth, w)
+    w -= 0.2                                                    # writable: changed in place, uploaded again
+    d = r.jacobian(truth, w)
+    assert c.rtr != d.rtr
+    e = r.jacobian(truth, ro)
+    assert np.allclose(e[1], a[1]) and np.isclose(e.rtr, a.rtr)

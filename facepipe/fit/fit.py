@@ -196,7 +196,9 @@ def build_levels(renderer: Renderer, crop_image: np.ndarray, valid: np.ndarray, 
         cam = Camera(im.shape[1], im.shape[0], camera.fx * s, camera.fy * s, camera.cx * s, camera.cy * s,
                      camera.model)
         tb = bandlib.compute(im, bands)
-        out.append(Level(cam, s, np.ascontiguousarray(im, np.float32), tb,
+        im = np.ascontiguousarray(im, np.float32)
+        im.flags.writeable = False                     # read-only: the renderer keeps it on the device
+        out.append(Level(cam, s, im, tb,
                          (im.astype(np.float64) ** 2).sum(axis=2), (tb.astype(np.float64) ** 2).sum(axis=2), v))
     return out
 
