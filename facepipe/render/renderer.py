@@ -246,7 +246,8 @@ class Renderer:
         """Gauss-Newton normal equations of r = I_model(params) - target over face pixels.
 
         ``target`` (H,W,C) (None: zeros; a read-only array passed again is not uploaded again),
-        ``mask`` (H,W) bool restricts the pixels (it is intersected with the rendered face). Columns follow ``Params.to_vector`` order.
+        ``mask`` (H,W) bool restricts the pixels (it is intersected with the rendered face).
+        Columns follow ``Params.to_vector`` order.
         J^T J and J^T r are reduced on the device; the full Jacobian (H,W,C,P) and the
         residual r (H,W,C) are read back only with ``full=True`` (zero outside the used pixels;
         r is ``render(params).image - target`` there, bit for bit).
