@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 FACEPIPE := $(BIN)/facepipe
 RUN := $(FACEPIPE) run -j $(JOBS)
 
-.PHONY: all pipeline test bench clean synth import fit report status info
+.PHONY: all pipeline test bench clean synth import fit register report status info
 
 all: pipeline
 
@@ -32,6 +32,9 @@ import: $(INSTALLED)
 
 fit: $(INSTALLED)
 	$(RUN) fit fit_photos
+
+register: $(INSTALLED)
+	$(RUN) register
 
 report: $(INSTALLED)
 	$(RUN) report

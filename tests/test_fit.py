@@ -238,3 +238,11 @@ def test_read_only_target_stays_on_the_device(fm):
     assert c.rtr != d.rtr
     e = r.jacobian(truth, ro)
     assert np.allclose(e[1], a[1]) and np.isclose(e.rtr, a.rtr)
+
+
+def test_both_fit_stage_files_share_their_parameters():
+    """stages/fit.toml (synthetic photos) and fit_photos.toml (real photos) run the same fit."""
+    from facepipe.config import load_stage
+
+    a, b = (load_stage(PROJECT_ROOT / "stages" / f"{n}.toml") for n in ("fit", "fit_photos"))
+    assert a.params == b.params and a.outputs == b.outputs and a.entry == b.entry

@@ -47,7 +47,8 @@ def params_dict(res: FitResult, extra: dict | None = None) -> dict:
         "crop": res.crop.as_dict(), "bands": "".join(res.bands), "init": getattr(res, "init", ""),
         "cost": res.cost, "cost_parts": getattr(res, "final_parts", {}), "iterations": res.iterations,
         "evaluations": res.evaluations, "seconds": res.timings, "stages": res.stages,
-        "ambient_ratio": res.ambient_ratio, "texture_solved": res.texture_solved, "flags": res.flags, "notes": getattr(res, "notes", []),
+        "ambient_ratio": res.ambient_ratio, "texture_solved": res.texture_solved, "flags": res.flags,
+        "notes": getattr(res, "notes", []),
         "flagged": bool(res.flags), "landmarks2d": res.landmarks2d + 0.5,   # renderer px -> iBUG 1-based
         "landmarks2d_convention": "iBUG .pts: 1-based pixel coordinates of the original image",
         **(extra or {}),
