@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 FACEPIPE := $(BIN)/facepipe
 RUN := $(FACEPIPE) run -j $(JOBS)
 
-.PHONY: all pipeline test bench clean synth import fit register report status info
+.PHONY: all pipeline test bench clean synth import fit register cleanup report status info
 
 all: pipeline
 
@@ -35,6 +35,9 @@ fit: $(INSTALLED)
 
 register: $(INSTALLED)
 	$(RUN) register
+
+cleanup: $(INSTALLED)
+	$(RUN) cleanup
 
 report: $(INSTALLED)
 	$(RUN) report

@@ -1,0 +1,215 @@
+"""Step 4 of the scan cleanup (paper, section 2: "the polygonal mesh between lips are
+separated").
+
+Where the mouth is closed the scanner joins the lips into one surface. The contact line
+is a crease: along every vertical profile through the mouth between the corners (iBUG 48
+and 54) it is the deepest valley of the radial height (see :mod:`facepipe.cleanup.surface`).
+:func:`crease_path` finds it as the cheapest left-to-right path through the valley measure
+(dynamic programming, one node per column, smooth from column to column); :func:`cut_mesh`
+then splits the final mesh along the mesh edges that follow it, so that the upper and
+lower lip become separate surfaces with a slit between them. A mouth that is open (the
+scan sees deep into it, or nothing between the lips) keeps its opening: :func:`mouth_opening`
+finds it and the surface simply has no triangles there.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.path import Path as PolyPath
+from scipy import ndimage, sparse
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+OUTER_LIP = list(range(48, 60))
+"""iBUG-68 outer lip contour, in order around the mouth."""
+
+
+def lip_polygon_mask(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Nodes (rows, cols) bool inside the polygon with vertices (rows, cols) (fractional)."""
+    I, J = np.mgrid[0:shape[0], 0:shape[1]]
+    return PolyPath(np.c_[cols, rows]).contains_points(np.c_[J.ravel(), I.ravel()]).reshape(shape)
+
+
+def mouth_opening(data_r: np.ndarray, lips: np.ndarray, depth_mm: float, min_height: int) -> np.ndarray:
+    """Nodes of an open mouth's opening (rows, cols) bool, empty when the mouth is closed.
+
+    data_r (rows, cols): mean radius (mm) of the scan's samples at each node, NaN where
+    none; lips: nodes inside the outer lip contour. A node is deep when it lies more than
+    ``depth_mm`` below the lips' crest in its column (the largest radius of the lip nodes
+    there): the scanner sees teeth, tongue or the mouth's inside, not the contact crease of
+    closed lips, which is shallower and only a node or two high. The mouth is open when a
+    connected set of deep nodes is at least ``min_height`` rows high in some column; the
+    opening is those sets plus, in their columns, the nodes without data between the upper
+    and the lower lip's crest (the steep inner lip walls and the shadowed part of the mouth
+    that the scanner misses). Missing data alone (dark lips, a dropout) is no evidence of
+    an opening.
+    """
+    shape = data_r.shape
+    none = np.zeros(shape, bool)
+    vals = np.where(lips, data_r, np.nan)
+    enough = np.isfinite(vals).sum(0) >= 3
+    if not enough.any():
+        return none
+    crest = np.full(shape[1], np.nan)
+    with np.errstate(invalid="ignore"):
+        crest[enough] = np.nanmax(vals[:, enough], axis=0)
+        deep = lips & np.isfinite(data_r) & (crest[None, :] - data_r > depth_mm)
+    lab, n = ndimage.label(deep)
+    keep = [c for c in range(1, n + 1) if (lab == c).sum(0).max() >= min_height]
+    if not keep:
+        return none
+    opening = np.isin(lab, keep)
+    missing = lips & ~np.isfinite(data_r)
+    for j in np.flatnonzero(opening.any(0)):
+        col = vals[:, j]
+        rows = np.flatnonzero(opening[:, j])
+        below, above = col[:rows.min()], col[rows.max() + 1:]
+        lo = int(np.nanargmax(below)) if np.isfinite(below).any() else 0
+        hi = rows.max() + 1 + int(np.nanargmax(above)) if np.isfinite(above).any() else shape[0] - 1
+        opening[lo + 1:hi, j] |= missing[lo + 1:hi, j]
+    lab2, _ = ndimage.label(opening)
+    return np.isin(lab2, np.unique(lab2[np.isin(lab, keep)]))
+
+
+def crease_path(r: np.ndarray, lips: np.ndarray, start: tuple[float, float], end: tuple[float, float],
+                probe_nodes: int = 3, slope_cost: float = 0.3, corner_slack: int = 3) -> np.ndarray | None:
+    """Rows (float) of the lip contact crease for columns ``start[1]..end[1]`` (ints), or None.
+
+    r (rows, cols) fitted radius (NaN outside the surface); lips: nodes allowed for the
+    path (the outer lip contour's inside); start/end (row, col): mouth corners 48 and 54.
+    The valley measure at a node is r minus the mean of r ``probe_nodes`` above and below
+    (negative in a crease); the path moves at most one row per column, pays
+    ``slope_cost`` (mm) per row step, and starts and ends within ``corner_slack`` rows of
+    the corners.
+    """
+    H, W = r.shape
+    c0, c1 = int(round(min(start[1], end[1]))), int(round(max(start[1], end[1])))
+    if c1 - c0 < 3:
+        return None
+    k = probe_nodes
+    up = np.full_like(r, np.nan)
+    dn = np.full_like(r, np.nan)
+    up[:-k] = r[k:]
+    dn[k:] = r[:-k]
+    valley = r - 0.5 * (up + dn)
+    allowed = lips.copy()
+    s_row, e_row = (start[0], end[0]) if start[1] <= end[1] else (end[0], start[0])
+    for col, row in ((c0, s_row), (c1, e_row)):
+        lo, hi = int(np.floor(row)) - corner_slack, int(np.ceil(row)) + corner_slack
+        allowed[max(lo, 0):hi + 1, col] = True
+    cost = np.where(allowed & np.isfinite(valley), valley, np.inf)
+    # endpoints: only near the corners
+    first = np.full(H, np.inf)
+    lo, hi = int(np.floor(s_row)) - corner_slack, int(np.ceil(s_row)) + corner_slack
+    first[max(lo, 0):hi + 1] = cost[max(lo, 0):hi + 1, c0]
+    acc = first
+    back = np.zeros((c1 - c0 + 1, H), np.int64)
+    for t, col in enumerate(range(c0 + 1, c1 + 1), start=1):
+        cand = np.stack([np.r_[np.inf, acc[:-1]] + slope_cost, acc, np.r_[acc[1:], np.inf] + slope_cost])
+        choice = np.argmin(cand, 0)
+        acc = cand[choice, np.arange(H)] + cost[:, col]
+        back[t] = np.arange(H) + (choice - 1)
+    last = np.full(H, np.inf)
+    lo, hi = int(np.floor(e_row)) - corner_slack, int(np.ceil(e_row)) + corner_slack
+    last[max(lo, 0):hi + 1] = acc[max(lo, 0):hi + 1]
+    if not np.isfinite(last).any():
+        return None
+    rows = np.zeros(c1 - c0 + 1, np.int64)
+    rows[-1] = int(np.argmin(last))
+    for t in range(c1 - c0, 0, -1):
+        rows[t - 1] = back[t, rows[t]]
+    return rows.astype(np.float64)
+
+
+def _edge_graph(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, sparse.csr_matrix]:
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
+    e = np.unique(e, axis=0)
+    return e, sparse.csr_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(vertices),) * 2)
+
+
+def trace_on_mesh(vertices: np.ndarray, faces: np.ndarray, polyline: np.ndarray, sigma_mm: float = 0.6
+                  ) -> np.ndarray:
+    """Vertex path (K,) along mesh edges from the vertex nearest ``polyline[0]`` to the one
+    nearest ``polyline[-1]`` that follows the polyline (P,3): Dijkstra with edge cost
+    length × (1 + (distance of the edge midpoint to the polyline / sigma)²)."""
+    seg = np.concatenate([np.linspace(polyline[i], polyline[i + 1], 8, endpoint=False)
+                          for i in range(len(polyline) - 1)] + [polyline[-1:]])
+    tree = cKDTree(seg)
+    e, _ = _edge_graph(vertices, faces)
+    mid = 0.5 * (vertices[e[:, 0]] + vertices[e[:, 1]])
+    d, _ = tree.query(mid)
+    near = d < 6.0 * sigma_mm + 3.0
+    e, d = e[near], d[near]
+    length = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
+    cost = length * (1.0 + (d / sigma_mm) ** 2) + 1e-9
+    G = sparse.csr_matrix((np.r_[cost, cost], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                          shape=(len(vertices),) * 2)
+    vt = cKDTree(vertices)
+    a = int(vt.query(polyline[0])[1])
+    b = int(vt.query(polyline[-1])[1])
+    dist, pred = dijkstra(G, indices=a, return_predecessors=True)
+    if not np.isfinite(dist[b]) or a == b:
+        return np.zeros(0, np.int64)
+    path = [b]
+    while path[-1] != a:
+        path.append(int(pred[path[-1]]))
+    return np.array(path[::-1], np.int64)
+
+
+def cut_mesh(vertices: np.ndarray, faces: np.ndarray, path: np.ndarray, up: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split the mesh along the vertex path (K,) (interior vertices of the mesh, the ends
+    excepted): every interior path vertex is duplicated and the faces on the lower side
+    (against ``up`` (3,)) take the copy. The ends stay shared, so the slit becomes one
+    boundary loop. Returns (vertices (N+K-2,3), faces, index (K-2,) of the original of
+    each new vertex)."""
+    V, F = vertices.copy(), faces.copy()
+    if len(path) < 3:
+        return V, F, np.zeros(0, np.int64)
+    path_edges = {tuple(sorted((int(path[i]), int(path[i + 1])))) for i in range(len(path) - 1)}
+    # vertex -> incident faces
+    order = np.argsort(F.ravel(), kind="stable")
+    fid = order // 3
+    starts = np.searchsorted(F.ravel()[order], np.arange(len(V) + 1))
+    new_vertices, originals = [], []
+    lower_faces_all: list[tuple[int, int]] = []
+    for k in range(1, len(path) - 1):
+        v = int(path[k])
+        inc = fid[starts[v]:starts[v + 1]]
+        # group the fan around v by adjacency through edges (v, x) that are not on the path
+        groups: dict[int, int] = {int(f): int(f) for f in inc}
+
+        def find(x: int) -> int:
+            while groups[x] != x:
+                groups[x] = groups[groups[x]]
+                x = groups[x]
+            return x
+        by_other: dict[int, list[int]] = {}
+        for f in inc:
+            for x in F[f]:
+                x = int(x)
+                if x != v and tuple(sorted((v, x))) not in path_edges:
+                    by_other.setdefault(x, []).append(int(f))
+        for fl in by_other.values():
+            for f2 in fl[1:]:
+                ra, rb = find(fl[0]), find(f2)
+                if ra != rb:
+                    groups[ra] = rb
+        roots: dict[int, list[int]] = {}
+        for f in inc:
+            roots.setdefault(find(int(f)), []).append(int(f))
+        if len(roots) != 2:
+            continue
+        sides = list(roots.values())
+        height = [float((V[F[s]].mean((0, 1)) - V[v]) @ up) for s in sides]
+        lower = sides[int(np.argmin(height))]
+        new_vertices.append(V[v])
+        originals.append(v)
+        lower_faces_all.append((v, len(V) + len(new_vertices) - 1))
+        for f in lower:
+            F[f][F[f] == v] = -(len(new_vertices))          # placeholder, replaced below
+    if not new_vertices:
+        return V, F, np.zeros(0, np.int64)
+    for n_new, (v, new_idx) in enumerate(lower_faces_all, start=1):
+        F[F == -n_new] = new_idx
+    return np.concatenate([V, np.array(new_vertices)]), F, np.array(originals, np.int64)

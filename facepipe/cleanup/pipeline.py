@@ -1,0 +1,260 @@
+"""The scan cleanup of the paper's section 2, end to end, for one scan.
+
+"Shapes acquired are edited, surrounding points are deleted, holes filled, and the polygonal
+mesh between lips are separated." The paper did this by hand; :func:`clean_scan` does it
+from the scan and its landmarks:
+
+1. sanity and repair (:mod:`facepipe.cleanup.repair`): units to mm, duplicates, zero-area
+   faces, non-manifold edges and vertices, spikes, unreferenced vertices;
+2. face region (:mod:`facepipe.cleanup.region`): the prototype's face warped onto the
+   landmarks; small pieces, outliers, surroundings dropped;
+3. holes and gaps filled by a faired radial fit (:mod:`facepipe.cleanup.surface`): one surface;
+4. lips separated along the contact crease (:mod:`facepipe.cleanup.lips`);
+5. smoothing and isotropic remeshing (:mod:`facepipe.cleanup.remesh`);
+6. landmarks snapped to the cleaned surface, and a record of what was done.
+
+The output stays in the scan's coordinate frame, only scaled to millimetres.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from facepipe.cleanup import lips as lipsmod
+from facepipe.cleanup.region import Prototype, drop_small_pieces, face_frame, load_prototype
+from facepipe.cleanup.remesh import remesh
+from facepipe.cleanup.repair import check_input, repair, unit_scale
+from facepipe.cleanup.surface import (cell_faces, fair_fit, fix_pinches, make_grid, prototype_radius,
+                                      region_mask, subdivide, support_mask, surface_mask)
+from facepipe.errors import InputError
+from facepipe.io import Mesh
+from facepipe.geom.topology import mesh_summary
+
+
+@dataclass(frozen=True)
+class CleanupParams:
+    """Parameters of the cleanup (the same names as in ``stages/cleanup.toml``; lengths mm)."""
+
+    units: str = "auto"                 # scan units: auto, m, cm, mm
+    merge_mm: float = 1e-3              # vertices closer than this are merged
+    spike_factor: float = 8.0           # drop triangles with an edge > this x the median edge
+    min_piece_faces: int = 40           # pieces with fewer faces are dropped (outliers, bits)
+    min_piece_area_mm2: float = 40.0    # ... or less area
+    landmark_max_mm: float = 10.0       # a landmark farther than this from the surface is an error
+    tps_smoothing: float = 5.0          # thin-plate regularisation of the prototype warp (mm)
+    region_margin_mm: float = 0.0       # grow (+) or shrink (-) the prototype's outline
+    forehead_margin_mm: float = 0.0     # extra growth above the brows
+    surface_tolerance_mm: float = 25.0  # data farther than this from the warped prototype is dropped
+    grid_mm: float = 1.0                # spacing of the radial fit's grid
+    smoothness: float = 0.3             # fairing weight (relative to the data weight per node)
+    huber_mm: float = 0.8               # robust fit: residuals beyond this are down-weighted
+    gap_mm: float = 12.0                # shadow gaps up to this width are bridged
+    max_hole_mm2: float = 3000.0        # holes up to this area are filled
+    mouth_open_depth_mm: float = 9.0    # deeper than this below the lips' crest = inside an open mouth
+    mouth_open_min_mm: float = 3.0      # ... over at least this height
+    crease_probe_mm: float = 3.0        # the crease's valley measure looks this far up and down
+    target_vertices: int = 10000        # working resolution of the cleaned mesh
+    remesh_iterations: int = 4          # isotropic remeshing iterations
+    taubin_steps: int = 4               # Taubin smoothing steps after the remesh
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "CleanupParams":
+        """From a dict (a stage's params); unknown keys are ignored (the runner checks them)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+@dataclass
+class CleanResult:
+    """The cleaned scan: mesh (mm, the scan's frame), landmarks (snapped, mm) and the record."""
+
+    mesh: Mesh
+    landmarks: dict[str, np.ndarray]
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+def _closest(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    import igl
+
+    d2, _, c = igl.point_mesh_squared_distance(np.asarray(points, np.float64), V, F.astype(np.int64))
+    return np.sqrt(d2), c
+
+
+def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupParams | None = None,
+               prototype: Prototype | None = None, path: str | Path | None = None,
+               item: str | None = None) -> CleanResult:
+    """Clean one raw scan (see the module doc). mesh: the raw scan in its file units;
+    landmarks: name (iBUG-68 index) -> (3,) in the same units. Raises InputError naming
+    ``path``/``item`` for what cannot be cleaned."""
+    p = params or CleanupParams()
+    t_start = time.perf_counter()
+    times: dict[str, float] = {}
+    warnings: list[str] = []
+
+    def lap(name: str, t: list[float] = [t_start]) -> None:  # noqa: B006 - a running clock
+        now = time.perf_counter()
+        times[name] = round(now - t[0], 4)
+        t[0] = now
+
+    # 1. sanity, units, repair
+    check_input(mesh, landmarks, path, item)
+    scale = unit_scale(mesh, landmarks, p.units, path, item)
+    lm = {k: np.asarray(v, np.float64) * scale for k, v in landmarks.items()}
+    V, F, C, repaired = repair(np.asarray(mesh.vertices, np.float64) * scale, mesh.faces, mesh.colors,
+                               p.merge_mm, p.spike_factor)
+    if len(F) < 100:
+        raise InputError(path, f"only {len(F)} triangles left after repair: nothing to clean", item)
+    lap("repair")
+
+    # 2. face region
+    proto = prototype if prototype is not None else load_prototype()
+    keepf, piece_counts = drop_small_pieces(V, F, p.min_piece_faces, p.min_piece_area_mm2)
+    Fk = F[keepf]
+    if len(Fk) == 0:
+        raise InputError(path, "no piece of the scan is large enough to be a face", item)
+    names = list(lm)
+    d_lm, _ = _closest(np.array([lm[n] for n in names]), V, Fk)
+    before = {n: float(d) for n, d in zip(names, d_lm)}
+    if np.median(d_lm) > p.landmark_max_mm:
+        raise InputError(path, f"no surface near the landmarks (median distance {np.median(d_lm):.1f} mm, "
+                         f"more than {p.landmark_max_mm:g} mm): wrong landmark file, or other units", item)
+    for n in ("48", "54"):
+        if n in before and before[n] > p.landmark_max_mm:
+            raise InputError(path, f"mouth-corner landmark {n} lies {before[n]:.1f} mm off the surface "
+                             f"(at most {p.landmark_max_mm:g} mm)", item)
+    far = [n for n in names if before[n] > p.landmark_max_mm]
+    if far:
+        warnings.append(f"landmarks {far} lie more than {p.landmark_max_mm:g} mm off the surface")
+    frame = face_frame(lm, proto, p.tps_smoothing, path, item)
+    W = frame.warped
+    L = proto.landmarks68
+    eye_mid = 0.5 * (W[L[36]] + W[L[45]])
+    eye_width = float(np.linalg.norm(W[L[36]] - W[L[45]]))
+    grid = make_grid(W, eye_mid, eye_width, p.grid_mm)
+    brow_row = grid.angles(0.5 * (W[L[19]] + W[L[24]])[None])[0][0]
+    region = region_mask(grid, W, proto.border, p.region_margin_mm, p.forehead_margin_mm, brow_row)
+    rproto = prototype_radius(grid, W)
+    Q = frame.to_face(V)
+    vr, vc, vrad = grid.angles(Q)
+    H, Wd = grid.shape
+    vi, vj = np.clip(np.rint(vr).astype(int), 0, H - 1), np.clip(np.rint(vc).astype(int), 0, Wd - 1)
+    inb = (vr > -0.5) & (vr < H - 0.5) & (vc > -0.5) & (vc < Wd - 0.5)
+    vin = inb & region[vi, vj] & (np.abs(vrad - rproto[vi, vj]) < p.surface_tolerance_mm)
+    # outward-facing only: the rays leave the face through its outside
+    Fr = Fk[vin[Fk].all(1)]
+    if len(Fr) < 100:
+        raise InputError(path, f"only {len(Fr)} triangles of the scan lie in the face region around the "
+                         "landmarks", item)
+    used = np.unique(Fr)
+    remap = np.full(len(V), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    S, sw = subdivide(Q[used], remap[Fr], max_edge=p.grid_mm)
+    sr, sc, srad = grid.angles(S)
+    support = support_mask(grid.shape, sr, sc)
+    lap("region")
+
+    # 3. one surface: holes and gaps filled by the faired fit
+    cell_mm = grid.rho * grid.step
+    lm_nodes = np.zeros(grid.shape, bool)
+    lr, lc, _ = grid.angles(np.array(list(frame.landmarks.values())))
+    ok = (lr >= 0) & (lr < H) & (lc >= 0) & (lc < Wd)
+    lm_nodes[np.rint(lr[ok]).astype(int).clip(0, H - 1), np.rint(lc[ok]).astype(int).clip(0, Wd - 1)] = True
+    gap_nodes = max(int(round(0.5 * p.gap_mm / cell_mm)), 1)
+    mask, holes = surface_mask(support, region, gap_nodes, int(p.max_hole_mm2 / cell_mm ** 2), lm_nodes)
+    # mouth: open (keep the opening) or closed (cut later)
+    lip_r, lip_c, _ = grid.angles(W[L[lipsmod.OUTER_LIP]])
+    lipmask = lipsmod.lip_polygon_mask(grid.shape, lip_r, lip_c)
+    si, sj = np.rint(sr).astype(int), np.rint(sc).astype(int)
+    okn = (si >= 0) & (si < H) & (sj >= 0) & (sj < Wd)
+    flat = si[okn] * Wd + sj[okn]
+    cnt = np.bincount(flat, minlength=H * Wd)
+    data_r = (np.bincount(flat, srad[okn], minlength=H * Wd) / np.maximum(cnt, 1)).reshape(grid.shape)
+    data_r[cnt.reshape(grid.shape) == 0] = np.nan
+    opening = lipsmod.mouth_opening(data_r, lipmask, p.mouth_open_depth_mm,
+                                    max(int(round(p.mouth_open_min_mm / cell_mm)), 1))
+    mouth_open = bool(opening.any())
+    mask &= ~opening
+    cells = fix_pinches(mask)
+    nodes = np.zeros(grid.shape, bool)
+    for di in (0, 1):
+        for dj in (0, 1):
+            nodes[di:H - 1 + di, dj:Wd - 1 + dj] |= cells
+    rfit, _ = fair_fit(grid, nodes, sr, sc, srad, sw, p.smoothness, p.huber_mm, iterations=2, prior=rproto)
+    node_index = -np.ones(grid.shape, np.int64)
+    ni, nj = np.nonzero(nodes)
+    node_index[ni, nj] = np.arange(len(ni))
+    GV = grid.points(ni, nj, rfit[ni, nj])
+    GF = cell_faces(cells, node_index)
+    filled_nodes = nodes & ~ndimage.binary_dilation(support)
+    lap("fill")
+
+    # 4a. the lip crease on the fitted grid (the cut itself is made on the final mesh)
+    polyline = None
+    if not mouth_open and "48" in frame.landmarks and "54" in frame.landmarks:
+        a = grid.angles(frame.landmarks["48"][None])
+        b = grid.angles(frame.landmarks["54"][None])
+        probe = max(int(round(p.crease_probe_mm / cell_mm)), 1)
+        band = lipmask & nodes
+        rows = lipsmod.crease_path(rfit, band, (a[0][0], a[1][0]), (b[0][0], b[1][0]), probe)
+        if rows is None:
+            warnings.append("no lip crease found between the mouth corners: lips not separated")
+        else:
+            c0 = int(round(min(a[1][0], b[1][0])))
+            cols = np.arange(c0, c0 + len(rows))
+            rr = rfit[rows.astype(int), cols]
+            good = np.isfinite(rr)
+            polyline = grid.points(rows[good], cols[good], rr[good])
+
+    # 5. smooth and remesh
+    RV, RF = remesh(GV, GF, p.target_vertices, p.remesh_iterations, p.taubin_steps)
+    lap("remesh")
+
+    # 4b. cut the lips apart along the crease
+    cut_len = 0.0
+    if polyline is not None and len(polyline) >= 3:
+        vpath = lipsmod.trace_on_mesh(RV, RF, polyline)
+        if len(vpath) >= 3:
+            RV, RF, _ = lipsmod.cut_mesh(RV, RF, vpath, np.array([0.0, 1.0, 0.0]))
+            cut_len = float(np.linalg.norm(np.diff(RV[vpath], axis=0), axis=1).sum())
+        else:
+            warnings.append("the lip crease could not be traced on the mesh: lips not separated")
+    lap("lips")
+
+    # 6. back to the scan frame, colours, landmarks snapped
+    out_V = frame.to_scan(RV)
+    colors = None
+    if C is not None:
+        _, k = cKDTree(V[used]).query(out_V)
+        colors = C[used][k]
+    d_after, snapped = _closest(np.array([lm[n] for n in names]), out_V, RF)
+    out_lm = {n: snapped[i] for i, n in enumerate(names)}
+    summary = mesh_summary(out_V, RF)
+    if summary["components"] != 1:
+        warnings.append(f"cleaned surface has {summary['components']} pieces")
+    lap("write")
+    seconds = time.perf_counter() - t_start
+    report = {
+        "item": item, "units_scale": scale, "units": p.units,
+        "vertices_in": int(len(mesh.vertices)), "faces_in": int(len(mesh.faces)),
+        "vertices_out": int(len(out_V)), "faces_out": int(len(RF)),
+        "repaired": repaired, **piece_counts,
+        "faces_in_region": int(len(Fr)),
+        "holes_filled_mm2": [round(h * cell_mm ** 2, 1) for h in holes],
+        "filled_area_mm2": round(float(filled_nodes.sum()) * cell_mm ** 2, 1),
+        "mouth": "open" if mouth_open else "closed",
+        "lip_cut_length_mm": round(cut_len, 2),
+        "components": summary["components"], "boundary_loops": summary["boundary_loops"],
+        "landmark_distance_before_mm": before,
+        "landmark_distance_after_mm": {n: float(d) for n, d in zip(names, d_after)},
+        "warnings": warnings, "seconds": round(seconds, 3), "step_seconds": times,
+        "params": asdict(p),
+    }
+    return CleanResult(Mesh(out_V, RF, colors), out_lm, report)
+

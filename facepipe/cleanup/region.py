@@ -1,0 +1,176 @@
+"""Step 2 of the scan cleanup (paper, section 2: "surrounding points are deleted"): the face
+region, defined from the scan's landmarks.
+
+The region is the registration prototype's face (``data/prototype/``: the area the
+registered shapes cover) warped onto the scan by its landmarks: a rigid alignment of the
+prototype's landmarks to the scan's, then a regularised thin-plate spline for the rest.
+Everything is then expressed in the *face frame*: the scan's frame rotated and shifted so
+that the face looks along +z with y up and x to the subject's left (the prototype's axes),
+lengths still in mm. Selecting by landmarks rather than by the largest piece matters: in
+many scans the chin shadow cuts the face off the neck, so the largest piece is the torso,
+and the landmarks themselves may lie on several pieces.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from facepipe import DATA_DIR
+from facepipe.errors import InputError
+from facepipe.geom.align import similarity
+from facepipe.geom.topology import connected_components
+from facepipe.geom.triangles import face_areas
+
+DEFAULT_PROTOTYPE = DATA_DIR / "prototype" / "prototype.npz"
+LEFT_RIGHT_PAIRS = (("36", "45"), ("39", "42"), ("31", "35"), ("48", "54"), ("0", "16"), ("17", "26"))
+"""Landmark pairs (subject's right, subject's left) used for the handedness check."""
+
+
+@dataclass(frozen=True)
+class Prototype:
+    """The registration prototype: vertices (P,3) mm (x subject's left, y up, +z forward),
+    faces (T,3) int32, landmarks68 (68,) vertex index per iBUG point, border (B,) the outer
+    boundary loop (vertex indices in order)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    landmarks68: np.ndarray
+    border: np.ndarray
+
+
+def load_prototype(path: str | Path = DEFAULT_PROTOTYPE) -> Prototype:
+    """Read ``prototype.npz`` (see ``data/prototype/README.md``); InputError on a bad file."""
+    import igl
+
+    path = Path(path)
+    try:
+        d = np.load(path)
+        V, F, L = d["vertices"].astype(np.float64), d["faces"].astype(np.int32), d["landmarks68"].astype(np.int64)
+    except (OSError, KeyError, ValueError) as e:
+        raise InputError(path, f"cannot read the prototype: {e}") from None
+    loops = igl.boundary_loop_all(F)
+    if not loops:
+        raise InputError(path, "the prototype has no boundary loop")
+    border = np.asarray(max(loops, key=lambda lp: np.linalg.norm(np.diff(V[lp], axis=0), axis=1).sum()))
+    return Prototype(V, F, L, border)
+
+
+def rigid(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rotation and translation with ``dst ≈ src @ R.T + t`` (src, dst (K,3),
+    K >= 3): :func:`facepipe.geom.align.similarity` without scale. Returns R (3,3), t (3,)."""
+    _, R, t = similarity(src, dst, scale=False)
+    return R, t
+
+
+@dataclass(frozen=True)
+class Tps:
+    """A 3D thin-plate spline (kernel |r|) with an affine part: f(x) = A x + b + Σ w_k |x - c_k|."""
+
+    centres: np.ndarray   # (K,3)
+    weights: np.ndarray   # (K,3)
+    affine: np.ndarray    # (4,3): rows x, y, z, 1
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Warp points x (N,3) -> (N,3)."""
+        x = np.asarray(x, np.float64)
+        K = np.linalg.norm(x[:, None, :] - self.centres[None], axis=2)
+        return K @ self.weights + np.c_[x, np.ones(len(x))] @ self.affine
+
+
+def fit_tps(src: np.ndarray, dst: np.ndarray, smoothing: float = 5.0) -> Tps:
+    """Regularised 3D thin-plate spline with f(src) ≈ dst (K,3) each; ``smoothing`` in mm
+    (added on the kernel diagonal: larger follows noisy landmarks less). With fewer than 5
+    points only the rigid-plus-scale part can be trusted, so the kernel weights are zero."""
+    K = len(src)
+    P = np.c_[src, np.ones(K)]
+    if K < 5:
+        A, *_ = np.linalg.lstsq(P, dst, rcond=None)
+        return Tps(src, np.zeros((K, 3)), A)
+    G = np.linalg.norm(src[:, None] - src[None], axis=2) + smoothing * np.eye(K)
+    M = np.zeros((K + 4, K + 4))
+    M[:K, :K], M[:K, K:], M[K:, :K] = G, P, P.T
+    rhs = np.zeros((K + 4, 3))
+    rhs[:K] = dst
+    sol = np.linalg.lstsq(M, rhs, rcond=None)[0]
+    return Tps(src, sol[:K], sol[K:])
+
+
+@dataclass(frozen=True)
+class FaceFrame:
+    """The face frame of one scan: ``face = (scan - t) @ R`` (scan = face @ R.T + t), mm.
+
+    warped (P,3): the prototype warped onto the scan's landmarks, in the face frame;
+    landmarks: the scan's landmarks in the face frame; used: the names used for the warp.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    warped: np.ndarray
+    landmarks: dict[str, np.ndarray]
+    used: tuple[str, ...]
+
+    def to_face(self, p: np.ndarray) -> np.ndarray:
+        return (np.asarray(p, np.float64) - self.t) @ self.R
+
+    def to_scan(self, q: np.ndarray) -> np.ndarray:
+        return np.asarray(q, np.float64) @ self.R.T + self.t
+
+
+def face_frame(landmarks: dict[str, np.ndarray], proto: Prototype, tps_smoothing: float = 5.0,
+               path: str | Path | None = None, item: str | None = None) -> FaceFrame:
+    """Align the prototype to the scan's landmarks (names = iBUG-68 indices, points in mm).
+
+    Needs at least 4 landmarks that are not all on a line, one of them off the eye/mouth
+    line (e.g. the nose tip 30). Raises InputError for too few landmarks and for left/right
+    swapped landmarks (a reflection fits them better than any rotation).
+    """
+    names = tuple(sorted((n for n in landmarks if n.isdigit() and 0 <= int(n) < 68), key=int))
+    if len(names) < 4:
+        raise InputError(path, f"the cleanup needs at least 4 iBUG-68 landmarks, got {sorted(landmarks)}", item)
+    src = proto.vertices[proto.landmarks68[[int(n) for n in names]]]
+    dst = np.array([landmarks[n] for n in names], np.float64)
+    if np.linalg.svd(dst - dst.mean(0), compute_uv=False)[1] < 5.0:
+        raise InputError(path, f"landmarks {list(names)} lie on a line: no face frame", item)
+    _check_handedness(src, dst, names, path, item)
+    R, t = rigid(src, dst)
+    local = (dst - t) @ R
+    tps = fit_tps(src, local, tps_smoothing)
+    warped = tps(proto.vertices)
+    return FaceFrame(R, t, warped, {n: local[i] for i, n in enumerate(names)}, names)
+
+
+def _check_handedness(src: np.ndarray, dst: np.ndarray, names: tuple[str, ...], path, item) -> None:
+    """Left/right swapped landmarks: a mirror image of the prototype fits them much better
+    than the prototype itself (the face is not symmetric under a swap of the landmark names)."""
+    def residual(s: np.ndarray) -> float:
+        R, t = rigid(s, dst)
+        return float(np.sqrt(((s @ R.T + t - dst) ** 2).sum(1).mean()))
+
+    mirrored = src * np.array([-1.0, 1.0, 1.0])
+    direct, mirror = residual(src), residual(mirrored)
+    # a swap of a right/left pair moves points by a face width; mirror-fitting undoes it
+    if mirror < 0.5 * direct and direct > 8.0:
+        pairs = [f"{a}/{b}" for a, b in LEFT_RIGHT_PAIRS if a in names and b in names]
+        raise InputError(path, f"landmarks look left/right swapped (handedness): the mirrored face fits them "
+                         f"{direct / max(mirror, 1e-9):.1f}x better (rms {mirror:.1f} mm against {direct:.1f} mm); "
+                         f"check the pairs {pairs}", item)
+
+
+def pieces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Connected piece label of every face (M,) int (pieces joined by shared edges)."""
+    return connected_components(faces, n_vertices)[np.asarray(faces)[:, 0]]
+
+
+def drop_small_pieces(vertices: np.ndarray, faces: np.ndarray, min_faces: int, min_area_mm2: float
+                      ) -> tuple[np.ndarray, dict]:
+    """Mask (M,) of faces in pieces with at least ``min_faces`` faces and ``min_area_mm2`` area:
+    outlier clusters, floating bits and hair tips are small pieces."""
+    lab = pieces(faces, len(vertices))
+    a = face_areas(vertices, faces)
+    n = np.bincount(lab)
+    area = np.bincount(lab, a)
+    big = (n >= min_faces) & (area >= min_area_mm2)
+    return big[lab], {"pieces": int(len(n)), "small_pieces_dropped": int((~big).sum())}

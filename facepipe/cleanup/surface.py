@@ -1,0 +1,283 @@
+"""Steps 2-3 of the scan cleanup (paper, section 2: "surrounding points are deleted, holes
+filled"): the face surface as one piece, with holes and gaps filled by fairing.
+
+In the face frame (see :mod:`facepipe.cleanup.region`) the face is a radial height field
+seen from a centre inside the head: every ray from the centre meets the face once (the
+region ends before the ears and under the jaw). The surface is sampled on a regular grid
+of directions (azimuth θ, elevation φ) and its radius r(θ, φ) is the robust least-squares
+fit of the scan's points with a thin-plate (squared Laplacian) fairing term:
+
+    min_r  Σ_i w_i (B r - r_i)²  +  λ Σ_nodes (Δ r)²
+
+where B interpolates the grid bilinearly at each scan point and w_i are Huber weights.
+Where the scan has data the fit follows it (and smooths its noise); in holes and gaps,
+where there is none, the fairing term alone decides, which continues the surrounding
+curvature (a biharmonic fill, not a flat fan). Pieces of the face cut apart by a shadow
+gap become one surface because the grid spans the gap. Which nodes carry surface: the
+nodes with data, closed over gaps up to ``gap_mm`` and holes up to ``max_hole_mm2``,
+inside the warped prototype's outline; the outer border stays open.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from matplotlib.path import Path as PolyPath
+from scipy import ndimage, sparse
+from scipy.interpolate import LinearNDInterpolator
+from scipy.sparse.linalg import spsolve
+
+
+@dataclass
+class Grid:
+    """A grid of directions from ``centre`` (3,) in the face frame: rows φ (elevation,
+    radians, ``phi0 + i*step``), columns θ (azimuth about +y from +z, ``theta0 + j*step``);
+    ``rho`` (mm) the radius at which one ``step`` spans ``spacing`` mm."""
+
+    centre: np.ndarray
+    theta0: float
+    phi0: float
+    step: float
+    shape: tuple[int, int]
+    rho: float
+
+    def angles(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Face-frame points q (N,3) -> (fractional row, fractional column, radius mm)."""
+        d = np.asarray(q, np.float64) - self.centre
+        th = np.arctan2(d[:, 0], d[:, 2])
+        ph = np.arctan2(d[:, 1], np.hypot(d[:, 0], d[:, 2]))
+        return (ph - self.phi0) / self.step, (th - self.theta0) / self.step, np.linalg.norm(d, axis=1)
+
+    def points(self, rows: np.ndarray, cols: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """(row, column, radius) -> face-frame points (N,3)."""
+        ph = self.phi0 + np.asarray(rows, np.float64) * self.step
+        th = self.theta0 + np.asarray(cols, np.float64) * self.step
+        dirs = np.stack([np.cos(ph) * np.sin(th), np.sin(ph), np.cos(ph) * np.cos(th)], -1)
+        return self.centre + dirs * np.asarray(r, np.float64)[..., None]
+
+    def node_area(self, r: np.ndarray) -> np.ndarray:
+        """Surface area (mm²) a node stands for at radius r (array over rows, cols)."""
+        ph = self.phi0 + np.arange(self.shape[0]) * self.step
+        return (r * self.step) ** 2 * np.cos(ph)[:, None]
+
+
+def make_grid(warped: np.ndarray, eye_mid: np.ndarray, eye_width: float, spacing_mm: float,
+              depth_factor: float = 0.85, pad_mm: float = 20.0) -> Grid:
+    """The grid for one scan: centre ``depth_factor * eye_width`` behind ``eye_mid`` (3,),
+    spanning the warped prototype (P,3) plus ``pad_mm``; spacing ``spacing_mm`` at the
+    prototype's median radius."""
+    centre = np.asarray(eye_mid, np.float64) - np.array([0.0, 0.0, depth_factor * eye_width])
+    d = warped - centre
+    rho = float(np.median(np.linalg.norm(d, axis=1)))
+    step = spacing_mm / rho
+    th = np.arctan2(d[:, 0], d[:, 2])
+    ph = np.arctan2(d[:, 1], np.hypot(d[:, 0], d[:, 2]))
+    pad = pad_mm / rho
+    t0, t1 = th.min() - pad, th.max() + pad
+    p0, p1 = ph.min() - pad, ph.max() + pad
+    shape = (int(np.ceil((p1 - p0) / step)) + 1, int(np.ceil((t1 - t0) / step)) + 1)
+    return Grid(centre, float(t0), float(p0), float(step), shape, rho)
+
+
+def region_mask(grid: Grid, warped: np.ndarray, border: np.ndarray, margin_mm: float,
+                forehead_margin_mm: float, forehead_row: float) -> np.ndarray:
+    """Nodes (rows, cols) bool inside the warped prototype's outer border (``border``: its
+    vertex loop), grown by ``margin_mm`` (negative shrinks) and, above ``forehead_row``, by
+    ``forehead_margin_mm`` more."""
+    rr, cc, _ = grid.angles(warped[border])
+    poly = PolyPath(np.c_[cc, rr])
+    I, J = np.mgrid[0:grid.shape[0], 0:grid.shape[1]]
+    inside = poly.contains_points(np.c_[J.ravel(), I.ravel()]).reshape(grid.shape)
+    mm = grid.rho * grid.step
+    out_d = ndimage.distance_transform_edt(~inside) * mm
+    in_d = ndimage.distance_transform_edt(inside) * mm
+    signed = np.where(inside, in_d, -out_d)           # > 0 inside, mm
+    margin = np.where(I > forehead_row, margin_mm + forehead_margin_mm, margin_mm)
+    return signed > -margin
+
+
+def prototype_radius(grid: Grid, warped: np.ndarray) -> np.ndarray:
+    """Radius (rows, cols) mm of the warped prototype along each node's ray (NaN off it)."""
+    rr, cc, r = grid.angles(warped)
+    I, J = np.mgrid[0:grid.shape[0], 0:grid.shape[1]]
+    f = LinearNDInterpolator(np.c_[rr, cc], r)
+    out = f(I.ravel().astype(float), J.ravel().astype(float)).reshape(grid.shape)
+    # extend beyond the prototype's outline by the nearest value (only used as a tolerance band)
+    miss = np.isnan(out)
+    if miss.any() and (~miss).any():
+        idx = ndimage.distance_transform_edt(miss, return_distances=False, return_indices=True)
+        out = out[tuple(idx)]
+    return out
+
+
+def subdivide(vertices: np.ndarray, faces: np.ndarray, max_edge: float, max_levels: int = 4
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Sample points on the triangles: the vertices plus midpoints of triangles split 1-to-4
+    until no edge is longer than ``max_edge`` (mm). Returns (points (S,3), weights (S,) mm²)."""
+    V, F = vertices, faces
+    pts = [V]
+    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    w = np.bincount(F.ravel(), np.repeat(area / 3.0, 3), minlength=len(V))
+    wts = [w]
+    tri = V[F]                                             # (M,3,3)
+    for _ in range(max_levels):
+        el = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2).max(1)
+        tri = tri[el > max_edge]
+        if not len(tri):
+            break
+        m01, m12, m20 = (tri[:, 0] + tri[:, 1]) / 2, (tri[:, 1] + tri[:, 2]) / 2, (tri[:, 2] + tri[:, 0]) / 2
+        a = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        new = np.concatenate([m01, m12, m20])
+        pts.append(new)
+        wts.append(np.tile(a / 4.0, 3))
+        tri = np.concatenate([np.stack([tri[:, 0], m01, m20], 1), np.stack([m01, tri[:, 1], m12], 1),
+                              np.stack([m20, m12, tri[:, 2]], 1), np.stack([m01, m12, m20], 1)])
+    return np.concatenate(pts), np.concatenate(wts)
+
+
+def support_mask(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Nodes (rows, cols) bool with a sample within half a cell."""
+    m = np.zeros(shape, bool)
+    i, j = np.rint(rows).astype(int), np.rint(cols).astype(int)
+    ok = (i >= 0) & (i < shape[0]) & (j >= 0) & (j < shape[1])
+    m[i[ok], j[ok]] = True
+    return m
+
+
+def surface_mask(support: np.ndarray, region: np.ndarray, gap_nodes: int, max_hole_nodes: int,
+                 keep: np.ndarray | None = None) -> tuple[np.ndarray, list[int]]:
+    """Nodes that carry the cleaned surface: the data support within the region, closed
+    over gaps (``gap_nodes`` radius), holes of at most ``max_hole_nodes`` filled, and the one
+    connected piece that holds the most ``keep`` nodes (landmark nodes) or else the largest.
+    Returns (mask, sizes in nodes of the holes that were filled)."""
+    s = support & region
+    st = ndimage.generate_binary_structure(2, 1)
+    closed = ndimage.binary_closing(np.pad(s, gap_nodes + 1), st, iterations=gap_nodes)[
+        gap_nodes + 1:-gap_nodes - 1, gap_nodes + 1:-gap_nodes - 1]
+    closed &= region
+    closed |= s
+    lab, n = ndimage.label(closed, st)
+    if n == 0:
+        return closed, []
+    if keep is not None and keep.any():
+        score = np.bincount(lab[keep], minlength=n + 1)[1:]
+        best = int(np.argmax(score)) + 1 if score.max() > 0 else int(np.argmax(np.bincount(lab.ravel())[1:])) + 1
+    else:
+        best = int(np.argmax(np.bincount(lab.ravel())[1:])) + 1
+    face = lab == best
+    holes, nh = ndimage.label(~face, st)
+    border = np.unique(np.concatenate([holes[0], holes[-1], holes[:, 0], holes[:, -1]]))
+    sizes = np.bincount(holes.ravel(), minlength=nh + 1)
+    filled = []
+    for h in range(1, nh + 1):
+        if h in border:
+            continue
+        if sizes[h] <= max_hole_nodes:
+            face |= holes == h
+            filled.append(int(sizes[h]))
+    return face, filled
+
+
+def fair_fit(grid: Grid, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r: np.ndarray,
+             w: np.ndarray, smoothness: float, huber_mm: float, iterations: int = 2,
+             prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Robust faired fit of r over the ``mask`` nodes (see the module doc).
+
+    rows, cols (S,) fractional grid coordinates of the samples, r (S,) mm, w (S,) weights
+    (mm² of surface each stands for). ``smoothness``: λ relative to the mean data weight per
+    node. ``huber_mm``: residuals beyond it are down-weighted (outliers, spikes). ``prior``
+    (rows, cols) a radius used with a tiny weight so that every node is determined.
+    Returns (r on the grid (rows, cols), NaN outside the mask; per-sample final weights).
+    """
+    H, W = grid.shape
+    idx = -np.ones((H, W), np.int64)
+    nodes = np.flatnonzero(mask.ravel())
+    idx.ravel()[nodes] = np.arange(len(nodes))
+    n = len(nodes)
+    i0, j0 = np.floor(rows).astype(int), np.floor(cols).astype(int)
+    inb = (i0 >= 0) & (i0 < H - 1) & (j0 >= 0) & (j0 < W - 1)
+    i0, j0, fr, fc, r, w = i0[inb], j0[inb], rows[inb] - i0[inb], cols[inb] - j0[inb], r[inb], w[inb]
+    corner = np.stack([idx[i0, j0], idx[i0, j0 + 1], idx[i0 + 1, j0], idx[i0 + 1, j0 + 1]], 1)
+    bw = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc], 1)
+    ok = (corner >= 0).all(1)
+    corner, bw, r, w = corner[ok], bw[ok], r[ok], w[ok]
+    S = len(r)
+    B = sparse.csr_matrix((bw.ravel(), (np.repeat(np.arange(S), 4), corner.ravel())), shape=(S, n))
+    # graph Laplacian over the mask's 4-neighbours (natural boundary at the mask's edge)
+    ii, jj = np.divmod(nodes, W)
+    e_src, e_dst = [], []
+    for di, dj in ((0, 1), (1, 0)):
+        a, b = ii + di, jj + dj
+        okn = (a < H) & (b < W)
+        nb = np.full(n, -1)
+        nb[okn] = idx[a[okn], b[okn]]
+        sel = nb >= 0
+        e_src.append(np.arange(n)[sel])
+        e_dst.append(nb[sel])
+    es, ed = np.concatenate(e_src), np.concatenate(e_dst)
+    Adj = sparse.csr_matrix((np.ones(len(es)), (es, ed)), shape=(n, n))
+    Adj = Adj + Adj.T
+    L = sparse.diags(np.asarray(Adj.sum(1)).ravel()) - Adj
+    per_node = max(float(w.sum()) / max(n, 1), 1e-12)
+    lam = smoothness * per_node
+    LtL = (L.T @ L).tocsr()
+    if prior is None:
+        prior_vec = np.full(n, float(np.median(r)) if S else grid.rho)
+    else:
+        prior_vec = prior.ravel()[nodes]
+    eps = 1e-6 * per_node
+    weights = w.copy()
+    sol = prior_vec.copy()
+    for it in range(max(iterations, 1)):
+        Wd = sparse.diags(weights)
+        A = (B.T @ Wd @ B + lam * LtL + eps * sparse.eye(n)).tocsc()
+        rhs = B.T @ (weights * r) + eps * prior_vec
+        sol = spsolve(A, rhs)
+        if it + 1 < iterations:
+            res = np.abs(B @ sol - r)
+            weights = w * np.where(res <= huber_mm, 1.0, huber_mm / np.maximum(res, 1e-12))
+    out = np.full((H, W), np.nan)
+    out.ravel()[nodes] = sol
+    full_w = np.zeros(len(rows))
+    full_w[np.flatnonzero(inb)[ok]] = weights
+    return out, full_w
+
+
+def fix_pinches(mask: np.ndarray) -> np.ndarray:
+    """The cells (2x2 node blocks with all corners in ``mask`` (rows, cols) bool) that carry
+    triangles, with every corner-only contact removed: two cells that touch only at a corner
+    would make a non-manifold vertex, so one of the two empty cells between them is added.
+    Returns the cell mask (rows-1, cols-1) bool; its cells' nodes are the surface's nodes."""
+    cells = mask[:-1, :-1] & mask[:-1, 1:] & mask[1:, :-1] & mask[1:, 1:]
+    for _ in range(50):
+        a, b, c, d = cells[:-1, :-1], cells[:-1, 1:], cells[1:, :-1], cells[1:, 1:]
+        pinch1 = a & d & ~b & ~c
+        pinch2 = b & c & ~a & ~d
+        if not (pinch1.any() or pinch2.any()):
+            break
+        # fill one of the two empty cells of the pinch (it lies between surface on two sides)
+        ys, xs = np.nonzero(pinch1)
+        cells[ys, xs + 1] = True
+        ys, xs = np.nonzero(pinch2)
+        cells[ys, xs] = True
+    return cells
+
+
+def cell_faces(cells: np.ndarray, node_index: np.ndarray) -> np.ndarray:
+    """Two triangles per cell (rows-1, cols-1) bool, oriented with normals pointing away from
+    the grid centre (outwards); node_index (rows, cols) vertex index of each node."""
+    ys, xs = np.nonzero(cells)
+    a = node_index[ys, xs]
+    b = node_index[ys, xs + 1]
+    c = node_index[ys + 1, xs]
+    d = node_index[ys + 1, xs + 1]
+    # rows go up (φ), columns go to the subject's left (θ about +y from +z): (a, b, d) is
+    # counter-clockwise seen from outside
+    return np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)]).astype(np.int32)
+
+
+def node_area_sum(grid: Grid, mask: np.ndarray, r: np.ndarray) -> float:
+    """Area (mm²) covered by ``mask`` nodes at the fitted radius r."""
+    a = grid.node_area(np.where(mask, np.nan_to_num(r), 0.0))
+    return float(a[mask].sum())
