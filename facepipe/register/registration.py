@@ -1,0 +1,551 @@
+"""Registration of a scan onto the prototype (paper §3.1, step 1), several ways.
+
+The paper's recipe (step 1 of §3.1): geodesic distances from landmarks on both meshes; for
+each of 3 landmark triples an embedding of every surface point in R³ by its distances to
+the triple; in each embedding and in plain Euclidean space a thin-plate-spline (TPS) warp
+of the prototype onto the scan's landmarks followed by a closest-surface-point search; a
+resistant mean of the 4 candidates per prototype vertex.
+
+:func:`register` runs one of these methods (``Params.method``):
+
+- ``"euclidean"``: Euclidean TPS + closest point only (the paper's Fig. 1e/1g).
+- ``"embedding:K"``: the K-th geodesic embedding alone.
+- ``"paper"``: the paper's combination exactly: 4 candidates, geometric median (Weiszfeld),
+  then the closest scan point.
+- ``"geodesic"``: the project's method (the stage's default), the paper's made to work:
+  1. each embedding's candidate is weighted by how well conditioned the embedding is at
+     that point on *both* meshes (the second singular value of the three unit geodesic
+     gradients: 1 where they spread, 0 where they are parallel and the embedded surface
+     degenerates towards a curve, i.e. folds), instead of a blind resistant mean;
+  2. the candidates are combined by a weighted Tukey-biweight M-estimate (scale
+     ``agree_mm``) started at the Euclidean candidate;
+  3. dense refinement: the vertices where at least two candidates agree become anchors of
+     a regularised TPS re-warp of the whole prototype (R³), followed by closest points;
+     a few such rounds, the anchors taken from the previous round's agreeing points;
+  4. missing data: vertices whose warped position has no scan under it (too far, or the
+     closest point on the scan's border) and those whose candidates disagree are flagged
+     and placed by the warp alone.
+- ``"rigid_icp"``: similarity from the landmarks, rigid ICP (libigl), closest point.
+
+Geodesics: heat method on the scan (:class:`~facepipe.register.geodesic.HeatGeodesics`),
+exact on the prototype (:func:`~facepipe.register.geodesic.exact_geodesics`, cached per
+prototype); on both, small boundary loops (the mouth) are bridged first, so the mouth is
+treated the same way on both meshes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import igl
+import numpy as np
+from scipy.spatial import cKDTree
+
+from facepipe.register.geodesic import HeatGeodesics, exact_geodesics, geodesic_domain
+from facepipe.register.surface import SurfaceQuery, on_surface
+from facepipe.register.tps import DegenerateLandmarks, check_landmarks, tps_warp
+
+FLAG_MISSING = 1        # no scan under the vertex: placed by the warp alone
+FLAG_DISAGREE = 2       # the candidates disagree beyond ``disagree_mm``: placed by the warp alone
+METHODS = ("geodesic", "paper", "euclidean", "rigid_icp")
+
+log = logging.getLogger(__name__)
+
+
+class RegistrationError(ValueError):
+    """The inputs cannot be registered (too few usable landmarks, degenerate landmarks...)."""
+
+
+@dataclass
+class Params:
+    """Registration parameters (the stage file's ``[params]``; lengths in mm).
+
+    landmarks: the configured landmark set (iBUG names); those present in both landmark
+    sets are used, at least ``min_landmarks``. triples: the embeddings' landmark triples.
+    smoothing: TPS regulariser of the landmark warps (R³ and embeddings); refine_smoothing:
+    of the dense re-warp. max_loop_mm: boundary loops shorter than this are bridged for the
+    geodesics (the mouth). agree_mm: scale of the biweight (candidates farther apart count
+    as disagreeing). min_condition: embeddings below this conditioning get no weight.
+    euclid_weight: the Euclidean candidate's weight (an embedding's is its conditioning²).
+    disagree_mm: a vertex whose weighted candidate spread exceeds it is flagged.
+    missing_mm: a vertex farther than this from the scan after the warp is flagged missing.
+    refine_rounds / refine_anchors: dense re-warp rounds and anchors per round.
+    landmark_tolerance_mm: a landmark farther than this from the scan surface, or from the
+    similarity-aligned prototype landmark by more than ``outlier_landmark_mm``, is dropped.
+    heat_t_mm2: the heat method's time step t (mm²), the same on both meshes.
+    proto_geodesics: "heat" (on the prototype upsampled once, errs like the scan's) or "exact".
+    """
+
+    method: str = "geodesic"
+    landmarks: tuple[str, ...] = ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51", "57", "8")
+    triples: tuple[tuple[str, str, str], ...] = (("36", "45", "8"), ("39", "42", "51"), ("48", "54", "30"))
+    min_landmarks: int = 8
+    smoothing: float = 1.0
+    refine_smoothing: float = 10.0
+    max_loop_mm: float = 200.0
+    agree_mm: float = 3.0
+    min_condition: float = 0.2
+    euclid_weight: float = 0.25
+    disagree_mm: float = 6.0
+    missing_mm: float = 5.0
+    refine_rounds: int = 2
+    refine_anchors: int = 300
+    landmark_tolerance_mm: float = 10.0
+    outlier_landmark_mm: float = 45.0
+    heat_t_mm2: float = 4.0
+    proto_geodesics: str = "heat"
+
+
+@dataclass
+class Prototype:
+    """The registration template: vertices (P,3) mm, faces (T,3), landmarks {name: vertex index}.
+
+    ``output_landmarks`` {name: vertex index} are written at their registered positions
+    (REG.pp); the geodesic domain and exact distances per landmark are computed once here.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    landmarks: dict[str, int]
+    output_landmarks: dict[str, int]
+    max_loop_mm: float = 200.0
+    _dist: dict[str, np.ndarray] = field(default_factory=dict)
+    _domain: tuple[np.ndarray, np.ndarray] | None = None
+    _cond: dict[tuple, np.ndarray] = field(default_factory=dict)
+    _heat: HeatGeodesics | None = None
+
+    def domain(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._domain is None:
+            corners = None
+            if "48" in self.landmarks and "54" in self.landmarks:
+                corners = self.vertices[[self.landmarks["48"], self.landmarks["54"]]]
+            self._domain = geodesic_domain(self.vertices, self.faces, self.max_loop_mm, corners)
+        return self._domain
+
+    def distances(self, name: str, solver: str = "exact", t_mm2: float = 4.0) -> np.ndarray:
+        """Geodesic distances (P,) mm from landmark ``name`` (cached): ``solver`` "exact", or
+        "heat" on the prototype upsampled once (t = ``t_mm2``, as on the scan)."""
+        key = (name, solver, t_mm2)
+        if key not in self._dist:
+            V, F = self.domain()
+            if solver == "exact":
+                self._dist[key] = exact_geodesics(V, F, self.landmarks[name])[: len(self.vertices)]
+            else:
+                if self._heat is None:
+                    Vu, Fu = igl.upsample(V, F.astype(np.int64), 1)     # the first len(V) vertices are kept
+                    self._heat = HeatGeodesics(np.asarray(Vu), np.asarray(Fu), t_mm2=t_mm2)
+                self._dist[key] = self._heat.distances([self.landmarks[name]])[: len(self.vertices)]
+        return self._dist[key]
+
+
+@dataclass
+class Registration:
+    """The prototype registered onto a scan (scan frame, mm).
+
+    vertices (P,3): the prototype's vertices at their corresponding scan positions.
+    distance (P,): distance of each to the scan surface (0 where snapped). spread (P,): the
+    weighted RMS distance of the candidates from the combined point (NaN for one-candidate
+    methods). flags (P,) uint8: FLAG_MISSING | FLAG_DISAGREE. confidence (P,) in [0,1].
+    used / missing: landmark names used / absent or dropped (with reasons in ``notes``).
+    candidates: name -> (P,3) per-space candidates. seconds: wall time.
+    """
+
+    vertices: np.ndarray
+    distance: np.ndarray
+    spread: np.ndarray
+    flags: np.ndarray
+    confidence: np.ndarray
+    used: list[str]
+    missing: list[str]
+    notes: list[str]
+    candidates: dict[str, np.ndarray]
+    seconds: float = 0.0
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Umeyama similarity (s, R, t) with dst ≈ s R src + t; src, dst (K,3)."""
+    from facepipe.geom.align import similarity as _sim
+    return _sim(src, dst)
+
+
+def vertex_average(values: np.ndarray, faces: np.ndarray, n: int, weights: np.ndarray) -> np.ndarray:
+    """Per-vertex weighted average (n,) of per-face ``values`` (M,) with face ``weights`` (M,)."""
+    num = np.zeros(n)
+    den = np.zeros(n)
+    for k in range(3):
+        np.add.at(num, faces[:, k], values * weights)
+        np.add.at(den, faces[:, k], weights)
+    return num / np.maximum(den, 1e-300)
+
+
+def conditioning(vertices: np.ndarray, faces: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Per-face conditioning (M,) of the embedding x ↦ dist(x) (dist (N,3) mm).
+
+    The second singular value of the 3×3 matrix of the three unit geodesic gradients on the
+    face: the embedding's smallest stretch of a tangent direction. 1 for orthogonal
+    gradients, 0 when they are parallel (the embedding folds or degenerates to a curve).
+    """
+    G = igl.grad(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
+    m = len(faces)
+    g = np.stack([(G @ dist[:, k]).reshape(3, m).T for k in range(3)], 1)      # (M, 3 fields, 3)
+    g /= np.maximum(np.linalg.norm(g, axis=2, keepdims=True), 1e-12)
+    s = np.linalg.svd(g, compute_uv=False)
+    return s[:, 1] / np.sqrt(1.5)         # three unit vectors in a plane: at best σ₂ = √1.5
+
+
+def geometric_median(points: np.ndarray, iters: int = 30) -> np.ndarray:
+    """Geometric median per row: points (P,C,3) → (P,3) (Weiszfeld iterations)."""
+    x = points.mean(1)
+    for _ in range(iters):
+        d = np.linalg.norm(points - x[:, None], axis=2)
+        w = 1.0 / np.maximum(d, 1e-6)
+        x = (w[..., None] * points).sum(1) / w.sum(1, keepdims=True)
+    return x
+
+
+def biweight(points: np.ndarray, weights: np.ndarray, start: np.ndarray, scale: float,
+             iters: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted Tukey-biweight M-estimate of location per row.
+
+    points (P,C,3), prior weights (P,C) ≥ 0, start (P,3), scale c (mm): a candidate's
+    robustness weight is (1 − (d/c)²)² for d < c, else 0. Returns (location (P,3),
+    final total weights (P,C)); rows with no weight left keep ``start``.
+    """
+    x = start.copy()
+    w = weights
+    for _ in range(iters):
+        d = np.linalg.norm(points - x[:, None], axis=2)
+        u = np.clip(1.0 - (d / scale) ** 2, 0.0, None) ** 2
+        w = weights * u
+        tot = w.sum(1)
+        ok = tot > 1e-12
+        x[ok] = (w[ok, :, None] * points[ok]).sum(1) / tot[ok, None]
+    return x, w
+
+
+def farthest_points(points: np.ndarray, k: int, first: np.ndarray) -> np.ndarray:
+    """Indices of ≤ k points (Q,3) chosen by farthest-point sampling, starting from ``first``."""
+    chosen = list(first)
+    d = np.full(len(points), np.inf)
+    for i in chosen:
+        d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
+    while len(chosen) < min(k, len(points)):
+        i = int(np.argmax(d))
+        if d[i] <= 0:
+            break
+        chosen.append(i)
+        d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
+    return np.asarray(chosen, np.int64)
+
+
+# ----------------------------------------------------------------------------- scan side
+
+
+class ScanSide:
+    """What the registration needs of the scan, computed once: surface queries in R³,
+    the geodesic domain and its heat-method solver, boundary faces."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, params: Params):
+        self.V = np.asarray(vertices, np.float64)
+        self.F = np.asarray(faces, np.int64)
+        self.params = params
+        self.query = SurfaceQuery(self.V, self.F)
+        self._heat: HeatGeodesics | None = None
+        self.mouth_corners: np.ndarray | None = None    # (2,3): set from landmarks 48, 54 when given
+        self._domain = None
+        bnd = igl.is_border_vertex(self.F) if hasattr(igl, "is_border_vertex") else None
+        if bnd is None:
+            edges = igl.boundary_facets(self.F)
+            bnd = np.zeros(len(self.V), bool)
+            bnd[np.asarray(edges).reshape(-1)] = True
+        self.border_vertex = np.asarray(bnd, bool)
+        self.border_face = self.border_vertex[self.F].any(1)
+        self.components = np.asarray(igl.vertex_components(self.F), np.int64) if hasattr(igl, "vertex_components") \
+            else _components(self.F, len(self.V))
+
+    def heat(self) -> HeatGeodesics:
+        if self._heat is None:
+            V, F = geodesic_domain(self.V, self.F, self.params.max_loop_mm, self.mouth_corners)
+            self._domain = (V, F)
+            self._heat = HeatGeodesics(V, F, t_mm2=self.params.heat_t_mm2)
+        return self._heat
+
+    def distances(self, vertex: int) -> np.ndarray:
+        return self.heat().distances([vertex])[: len(self.V)]
+
+
+def _components(F: np.ndarray, n: int) -> np.ndarray:
+    from scipy.sparse.csgraph import connected_components
+    import scipy.sparse as sp
+    A = sp.coo_matrix((np.ones(len(F) * 3), (F.reshape(-1), np.roll(F, 1, 1).reshape(-1))), shape=(n, n))
+    return connected_components(A, directed=False)[1]
+
+
+# ----------------------------------------------------------------------------- landmarks
+
+
+def select_landmarks(scan: ScanSide, scan_lm: dict[str, np.ndarray], proto: Prototype, params: Params,
+                     notes: list[str]) -> tuple[list[str], list[str]]:
+    """The configured landmarks usable for this scan: present on both, on the scan surface,
+    in the scan's main connected piece, consistent with a similarity of the prototype's
+    (worst offenders dropped one by one). Returns (used, missing) names; RegistrationError
+    below ``params.min_landmarks``."""
+    missing = []
+    used = []
+    for n in params.landmarks:
+        if n not in proto.landmarks:
+            missing.append(n)
+            notes.append(f"landmark {n}: not on the prototype")
+        elif n not in scan_lm:
+            missing.append(n)
+            notes.append(f"landmark {n}: absent from the scan's landmarks")
+        else:
+            used.append(n)
+    if used:
+        P = np.array([scan_lm[n] for n in used])
+        d2, tri, _ = scan.query.query(P)
+        comp = scan.components[scan.F[tri, 0]]
+        main = np.bincount(comp).argmax()
+        keep = []
+        for n, d, c in zip(used, np.sqrt(d2), comp):
+            if d > params.landmark_tolerance_mm:
+                missing.append(n)
+                notes.append(f"landmark {n}: {d:.1f} mm off the scan surface, dropped")
+            elif c != main:
+                missing.append(n)
+                notes.append(f"landmark {n}: on a piece of the scan disconnected from the others, dropped")
+            else:
+                keep.append(n)
+        used = keep
+    if len(used) >= 4:
+        # two landmarks swapped (left/right mix-up): exchanging them fits a similarity far better
+        src = proto.vertices[[proto.landmarks[n] for n in used]]
+        dst = np.array([scan_lm[n] for n in used])
+
+        def rms(d):
+            s, R, t = similarity(src, d)
+            return float(np.sqrt(((src @ R.T * s + t - d) ** 2).sum(1).mean()))
+
+        base = rms(dst)
+        best, pair = base, None
+        for i in range(len(used)):
+            for j in range(i + 1, len(used)):
+                d = dst.copy()
+                d[[i, j]] = d[[j, i]]
+                r = rms(d)
+                if r < best:
+                    best, pair = r, (i, j)
+        if pair is not None and best < 0.5 * base and base > 4.0:
+            names = [used[pair[0]], used[pair[1]]]
+            notes.append(f"landmarks {names[0]} and {names[1]} look swapped (a similarity fits with RMS "
+                         f"{best:.1f} mm swapped, {base:.1f} mm as given), both dropped")
+            missing.extend(names)
+            used = [n for n in used if n not in names]
+    while len(used) >= max(params.min_landmarks, 4):
+        src = proto.vertices[[proto.landmarks[n] for n in used]]
+        dst = np.array([scan_lm[n] for n in used])
+        s, R, t = similarity(src, dst)
+        res = np.linalg.norm(src @ R.T * s + t - dst, axis=1)
+        worst = int(np.argmax(res))
+        if res[worst] <= params.outlier_landmark_mm:
+            break
+        notes.append(f"landmark {used[worst]}: {res[worst]:.1f} mm from the similarity-aligned prototype's "
+                     "(contradicts the others), dropped")
+        missing.append(used.pop(worst))
+    if len(used) < params.min_landmarks:
+        raise RegistrationError(f"only {len(used)} usable landmarks ({', '.join(used) or 'none'}), "
+                                f"need at least {params.min_landmarks}; " + "; ".join(notes))
+    return used, missing
+
+
+# ----------------------------------------------------------------------------- candidates
+
+
+def euclidean_candidate(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params):
+    """Euclidean TPS warp of the prototype onto the landmarks; closest points.
+    Returns (warped (P,3), closest (P,3), squared distance (P,), triangle (P,))."""
+    src = proto.vertices[[proto.landmarks[n] for n in used]]
+    dst = np.array([scan_lm[n] for n in used])
+    check_landmarks(dst, 5.0, "scan landmarks")
+    check_landmarks(src, 5.0, "prototype landmarks")
+    W = tps_warp(src, dst, params.smoothing)(proto.vertices)
+    d2, tri, bary = scan.query.query(W)
+    return W, on_surface(scan.V, scan.F, tri, bary), d2, tri
+
+
+def embedding_candidate(scan: ScanSide, proto: Prototype, triple, used, scan_lm, params: Params,
+                        cache: dict):
+    """One geodesic embedding: TPS in the embedding, closest point there, mapped back to R³.
+
+    Returns (candidate (P,3), conditioning (P,) = min over the two meshes, triangle (P,))."""
+    lm_vertex = {}
+    Ds = []
+    for n in triple:
+        if n not in cache:
+            v = int(scan.query.query(np.asarray(scan_lm[n])[None])[1][0])
+            # source: the nearest vertex of the landmark's triangle
+            corners = scan.F[v]
+            j = corners[np.argmin(np.linalg.norm(scan.V[corners] - scan_lm[n], axis=1))]
+            cache[n] = scan.distances(int(j))
+        Ds.append(cache[n])
+        lm_vertex[n] = True
+    Ds = np.stack(Ds, 1)                                    # (N,3)
+    Dp = np.stack([proto.distances(n, params.proto_geodesics, params.heat_t_mm2) for n in triple], 1)  # (P,3)
+    if not np.isfinite(Ds).all():
+        raise RegistrationError(f"geodesics from landmarks {triple} do not reach the whole scan")
+    # landmarks in embedding space: scan side interpolated at the landmark's surface point
+    pts = np.array([scan_lm[n] for n in used])
+    _, tri, bary = scan.query.query(pts)
+    dst = on_surface(Ds, scan.F, tri, bary)
+    src = Dp[[proto.landmarks[n] for n in used]]
+    check_landmarks(dst, 2.0, f"scan landmarks in the embedding {triple}")
+    Q = tps_warp(src, dst, params.smoothing)(Dp)
+    emb = SurfaceQuery(Ds, scan.F)
+    _, etri, ebary = emb.query(Q)
+    cand = on_surface(scan.V, scan.F, etri, ebary)
+    key = (tuple(triple), params.proto_geodesics, params.heat_t_mm2)
+    if key not in proto._cond:
+        cf = conditioning(proto.vertices, proto.faces, Dp)
+        area = np.linalg.norm(np.cross(*(proto.vertices[proto.faces[:, 1:]] - proto.vertices[proto.faces[:, :1]]).transpose(1, 0, 2)), axis=1)
+        proto._cond[key] = vertex_average(cf, proto.faces, len(proto.vertices), area)
+    cs = conditioning(scan.V, scan.F, Ds)
+    return cand, np.minimum(proto._cond[key], cs[etri]), etri
+
+
+# ----------------------------------------------------------------------------- the methods
+
+
+def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: dict[str, np.ndarray],
+             proto: Prototype, params: Params | None = None, scan: ScanSide | None = None) -> Registration:
+    """Register ``proto`` onto the scan (vertices (N,3) mm, faces (M,3), landmarks {name: (3,)}).
+
+    ``params.method`` picks the method (module doc). Raises RegistrationError when the
+    landmarks cannot define a registration (too few usable, degenerate).
+    """
+    params = params or Params()
+    t0 = time.perf_counter()
+    scan = scan or ScanSide(scan_vertices, scan_faces, params)
+    notes: list[str] = []
+    used, missing = select_landmarks(scan, scan_landmarks, proto, params, notes)
+    if scan._heat is None and "48" in used and "54" in used:
+        scan.mouth_corners = np.array([scan_landmarks["48"], scan_landmarks["54"]], np.float64)
+    P = len(proto.vertices)
+    try:
+        W, Ce, d2e, trie = euclidean_candidate(scan, proto, used, scan_landmarks, params)
+    except DegenerateLandmarks as e:
+        raise RegistrationError(str(e)) from None
+    cands = {"euclidean": Ce}
+    method = params.method
+    nan = np.full(P, np.nan)
+
+    def triples():
+        out = []
+        for tr in params.triples:
+            if all(n in used for n in tr):
+                out.append(tuple(tr))
+            else:
+                notes.append(f"embedding {'/'.join(tr)}: a landmark is missing, embedding skipped")
+        return out
+
+    cache: dict = {}
+    if method == "euclidean":
+        X, spread, d2, tri = Ce, nan, d2e, trie
+        flags = _missing_flags(scan, d2, tri, params)
+        X = np.where(flags[:, None] > 0, W, X)
+    elif method.startswith("embedding:"):
+        k = int(method.split(":")[1])
+        tr = tuple(params.triples[k])
+        if not all(n in used for n in tr):
+            raise RegistrationError(f"embedding {'/'.join(tr)}: a landmark is missing")
+        X, _, tri = embedding_candidate(scan, proto, tr, used, scan_landmarks, params, cache)
+        cands["/".join(tr)] = X
+        spread = nan
+        flags = _missing_flags(scan, d2e, trie, params)
+    elif method == "paper":
+        C = [Ce]
+        for tr in triples():
+            c, _, _ = embedding_candidate(scan, proto, tr, used, scan_landmarks, params, cache)
+            cands["/".join(tr)] = c
+            C.append(c)
+        C = np.stack(C, 1)
+        M = geometric_median(C)
+        d2, tri, bary = scan.query.query(M)
+        X = on_surface(scan.V, scan.F, tri, bary)
+        spread = np.sqrt((np.linalg.norm(C - M[:, None], axis=2) ** 2).mean(1))
+        flags = _missing_flags(scan, d2e, trie, params)
+    elif method == "geodesic":
+        X, spread, flags, W = _geodesic(scan, proto, used, scan_landmarks, params, W, Ce, cands, cache, triples())
+        d2 = np.zeros(P)
+    elif method == "rigid_icp":
+        src = proto.vertices[[proto.landmarks[n] for n in used]]
+        dst = np.array([scan_landmarks[n] for n in used])
+        s, R, t = similarity(src, dst)
+        V0 = proto.vertices @ R.T * s + t
+        R2, t2 = igl.iterative_closest_point(V0, proto.faces.astype(np.int64), scan.V, scan.F, 1000, 30)
+        V1 = V0 @ R2 + np.asarray(t2).reshape(1, 3)
+        d2, tri, bary = scan.query.query(V1)
+        X = on_surface(scan.V, scan.F, tri, bary)
+        flags = _missing_flags(scan, d2, tri, params)
+        X = np.where(flags[:, None] > 0, V1, X)
+        spread = nan
+    else:
+        raise ValueError(f"unknown registration method {method!r} (expected one of {METHODS} or embedding:K)")
+    dist = np.sqrt(scan.query.query(X)[0])
+    conf = _confidence(flags, spread, params)
+    return Registration(X, dist, spread, flags, conf, used, missing, notes, cands, time.perf_counter() - t0)
+
+
+def _missing_flags(scan: ScanSide, d2: np.ndarray, tri: np.ndarray, params: Params) -> np.ndarray:
+    """FLAG_MISSING where the warped vertex is farther than ``missing_mm`` from the scan or
+    its closest point lies on a border triangle (the scan ends there)."""
+    far = np.sqrt(d2) > params.missing_mm
+    edge = scan.border_face[tri] & (np.sqrt(d2) > 0.5 * params.missing_mm)
+    return np.where(far | edge, FLAG_MISSING, 0).astype(np.uint8)
+
+
+def _confidence(flags: np.ndarray, spread: np.ndarray, params: Params) -> np.ndarray:
+    """1 for an unflagged vertex with agreeing candidates, falling with the spread; 0 flagged."""
+    s = np.nan_to_num(spread, nan=0.0)
+    c = np.exp(-(s / params.agree_mm) ** 2)
+    return np.where(flags > 0, 0.0, c).astype(np.float32)
+
+
+def _geodesic(scan, proto, used, scan_lm, params: Params, W, Ce, cands, cache, triples):
+    """The project's method (module doc, steps 1-4). Returns (X, spread, flags, final warp)."""
+    P = len(proto.vertices)
+    C = [Ce]
+    w = [np.full(P, params.euclid_weight)]
+    for tr in triples:
+        c, cond, _ = embedding_candidate(scan, proto, tr, used, scan_lm, params, cache)
+        cands["/".join(tr)] = c
+        C.append(c)
+        w.append(np.where(cond >= params.min_condition, cond ** 2, 0.0))
+    C = np.stack(C, 1)
+    w = np.stack(w, 1)
+    X, wf = biweight(C, w, Ce.copy(), params.agree_mm)
+    tot = np.maximum(wf.sum(1), 1e-12)
+    spread = np.sqrt((wf * np.linalg.norm(C - X[:, None], axis=2) ** 2).sum(1) / tot)
+    n_agree = (wf > 1e-3 * w.max()).sum(1)
+    lm_idx = np.array([proto.landmarks[n] for n in used])
+    lm_dst = np.array([scan_lm[n] for n in used])
+    good = (n_agree >= 2) & (spread < params.agree_mm)
+    Y = X
+    for _ in range(params.refine_rounds):
+        cand_idx = np.flatnonzero(good)
+        cand_idx = cand_idx[~np.isin(cand_idx, lm_idx)]
+        sel = cand_idx[farthest_points(proto.vertices[cand_idx], params.refine_anchors, [0])] if len(cand_idx) else cand_idx
+        src = np.concatenate([proto.vertices[lm_idx], proto.vertices[sel]])
+        dst = np.concatenate([lm_dst, Y[sel]])
+        W = tps_warp(src, dst, params.refine_smoothing)(proto.vertices)
+        d2, tri, bary = scan.query.query(W)
+        Y = on_surface(scan.V, scan.F, tri, bary)
+        flags = _missing_flags(scan, d2, tri, params)
+        good = (flags == 0) & (np.linalg.norm(Y - X, axis=1) < params.agree_mm) | ((flags == 0) & (n_agree == 0))
+    flags = flags | np.where(spread > params.disagree_mm, FLAG_DISAGREE, 0).astype(np.uint8)
+    Y = np.where((flags & FLAG_MISSING)[:, None] > 0, W, Y)
+    return Y, spread, flags, W

@@ -1,0 +1,176 @@
+"""Registration (paper §3.1 step 1): known-answer cases, the geodesic solvers, bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import igl
+import numpy as np
+import pytest
+
+from facepipe import PROJECT_ROOT
+from facepipe.errors import InputError
+from facepipe.io import Mesh, read_mesh, write_landmarks, write_mesh
+from facepipe.register import (FLAG_MISSING, Params, RegistrationError, load_prototype, register,
+                               register_scan)
+from facepipe.register.geodesic import HeatGeodesics, exact_geodesics, geodesic_domain
+from facepipe.register.tps import DegenerateLandmarks, check_landmarks
+
+PROTO = PROJECT_ROOT / "data" / "prototype"
+CANON = ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51", "57", "8")
+
+
+@pytest.fixture(scope="module")
+def proto():
+    return load_prototype(PROTO / "prototype.ply", PROTO / "prototype.pp", PROTO / "prototype.npz")
+
+
+def deform(x: np.ndarray) -> np.ndarray:
+    """A known smooth, expression-like deformation (mm): the lower face drops and turns
+    (jaw opening, up to ~12 mm), the cheeks bulge, the whole face bends a little."""
+    y = x.copy()
+    lower = 1.0 / (1.0 + np.exp((x[:, 1] + 45.0) / 6.0))          # ~1 below the mouth, 0 above
+    y[:, 1] -= 12.0 * lower
+    y[:, 2] -= 5.0 * lower
+    y[:, 2] += 4.0 * np.exp(-(((np.abs(x[:, 0]) - 45.0) / 15.0) ** 2 + ((x[:, 1] + 20.0) / 20.0) ** 2))
+    y[:, 0] *= 1.0 + 0.04 * np.sin(x[:, 1] / 40.0)
+    return y
+
+
+@pytest.fixture(scope="module")
+def deformed_scan(proto):
+    """The prototype upsampled once (a different, finer mesh), with the mouth sheet closed
+    like a fused-lips scan, deformed by :func:`deform`, plus a rigid motion."""
+    V, F = igl.upsample(proto.vertices, proto.faces.astype(np.int64), 1)
+    V = np.asarray(V)
+    F = np.asarray(F, np.int64)
+    ang = np.radians(12.0)
+    R = np.array([[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]])
+    t = np.array([5.0, -3.0, -600.0])
+    Vs = deform(V) @ R.T + t
+    truth = deform(proto.vertices) @ R.T + t
+    lm = {n: truth[proto.landmarks[n]] for n in CANON}
+    return Vs, F, lm, truth
+
+
+def test_self_registration_under_known_deformation_recovers_it(proto, deformed_scan):
+    V, F, lm, truth = deformed_scan
+    reg = register(V, F, lm, proto, Params(method="geodesic"))
+    err = np.linalg.norm(reg.vertices - truth, axis=1)
+    eu = register(V, F, lm, proto, Params(method="euclidean"))
+    err_eu = np.linalg.norm(eu.vertices - truth, axis=1)
+    assert reg.vertices.shape == proto.vertices.shape
+    # measured: geodesic 0.97 / 4.1 mm (mean / p95), Euclidean-only 0.87 / 3.5 mm
+    assert err.mean() < 1.3 and np.percentile(err, 95) < 5.0, (err.mean(), np.percentile(err, 95))
+    assert err.mean() <= 1.3 * err_eu.mean()
+    assert reg.used == list(CANON) and reg.missing == []
+    assert (reg.flags & FLAG_MISSING).sum() < 0.02 * len(err)      # the whole prototype is under the scan
+
+
+def test_single_embeddings_and_paper_run_and_land_on_the_scan(proto, deformed_scan):
+    V, F, lm, truth = deformed_scan
+    for method in ("paper", "embedding:0", "rigid_icp"):
+        reg = register(V, F, lm, proto, Params(method=method))
+        assert np.isfinite(reg.vertices).all()
+        ok = reg.flags == 0
+        assert np.median(reg.distance[ok]) < 0.05, method          # candidates are scan surface points
+
+
+def test_heat_geodesics_match_exact_on_a_fine_plane_and_the_prototype(proto):
+    n = 41
+    x, y = np.meshgrid(np.linspace(0, 80, n), np.linspace(0, 80, n))
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+    g = np.arange(n * n).reshape(n, n)
+    F = np.concatenate([np.stack([g[:-1, :-1], g[:-1, 1:], g[1:, 1:]], -1).reshape(-1, 3),
+                        np.stack([g[:-1, :-1], g[1:, 1:], g[1:, :-1]], -1).reshape(-1, 3)])
+    src = g[20, 20]
+    d_heat = HeatGeodesics(V, F).distances([src])
+    d_true = np.linalg.norm(V - V[src], axis=1)
+    assert np.abs(d_heat - d_true).mean() < 0.02 * d_true.max()
+    d_exact = exact_geodesics(V, F, int(src))
+    assert np.abs(d_exact - d_true).max() < 1e-6
+    # on the (finer) upsampled prototype with the mouth bridged: heat within a few mm of exact
+    Vu, Fu = igl.upsample(proto.vertices, proto.faces.astype(np.int64), 1)
+    Vd, Fd = geodesic_domain(np.asarray(Vu), np.asarray(Fu), 200.0)
+    s = proto.landmarks["30"]
+    e = np.abs(HeatGeodesics(Vd, Fd).distances([s]) - exact_geodesics(Vd, Fd, s))
+    assert e.mean() < 2.0 and np.percentile(e, 95) < 5.0, (e.mean(), np.percentile(e, 95))
+
+
+def test_geodesic_domain_bridges_the_mouth_only(proto):
+    corners = proto.vertices[[proto.landmarks["48"], proto.landmarks["54"]]]
+    V, F = geodesic_domain(proto.vertices, proto.faces, 200.0, corners)
+    assert len(V) == len(proto.vertices)                         # the mouth zipped, the outer rim left
+    assert len(igl.boundary_loop_all(F.astype(np.int64))) == 1
+    # across the bridged mouth the lips are close; around it (open mouth) far
+    up, lo = proto.landmarks["62"], proto.landmarks["66"]
+    bridged = exact_geodesics(V, F, up)[lo]
+    opened = exact_geodesics(proto.vertices, proto.faces, up)[lo]
+    assert bridged < 0.6 * opened, (bridged, opened)     # 27 vs 50 mm: the lips roll 10 mm inwards
+
+
+def test_missing_landmarks_are_reported_and_too_few_refused(proto, deformed_scan):
+    V, F, lm, truth = deformed_scan
+    partial = {k: v for k, v in lm.items() if k not in ("8", "48")}
+    reg = register(V, F, partial, proto, Params())
+    assert set(reg.missing) == {"8", "48"} and len(reg.used) == 11
+    assert any("36/45/8" in n for n in reg.notes)                 # the triple with the chin is skipped
+    assert np.linalg.norm(reg.vertices - truth, axis=1).mean() < 2.0
+    with pytest.raises(RegistrationError, match="need at least 8"):
+        register(V, F, {k: lm[k] for k in CANON[:7]}, proto, Params())
+
+
+def test_swapped_and_off_surface_landmarks_are_dropped(proto, deformed_scan):
+    V, F, lm, truth = deformed_scan
+    bad = dict(lm)
+    bad["36"], bad["45"] = lm["45"], lm["36"]
+    reg = register(V, F, bad, proto, Params())
+    assert {"36", "45"} <= set(reg.missing) and any("swapped" in n for n in reg.notes)
+    far = dict(lm)
+    far["30"] = lm["30"] + np.array([0.0, 0.0, 40.0])
+    reg = register(V, F, far, proto, Params())
+    assert "30" in reg.missing and any("off the scan surface" in n for n in reg.notes)
+
+
+def test_disconnected_landmark_and_degenerate_landmarks(proto, deformed_scan):
+    V, F, lm, truth = deformed_scan
+    # a small separate piece under landmark 33: geodesics cannot reach it
+    piece = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0]], float) + lm["33"] + np.array([0, 0, 3.0])
+    V2 = np.concatenate([V, piece])
+    F2 = np.concatenate([F, np.array([[0, 1, 2]]) + len(V)])
+    lm2 = dict(lm)
+    lm2["33"] = piece[0]
+    reg = register(V2, F2, lm2, proto, Params())
+    assert "33" in reg.missing and any("disconnected" in n for n in reg.notes)
+    with pytest.raises(DegenerateLandmarks, match="collinear"):
+        check_landmarks(np.stack([np.linspace(0, 1, 6)] * 3, 1) * 50.0, 5.0, "test")
+    with pytest.raises(DegenerateLandmarks, match="coincide"):
+        check_landmarks(np.array([[0, 0, 0], [0, 0, 0], [10, 0, 0], [0, 10, 0.0]]), 1.0, "test")
+    collinear = {n: np.array([float(k) * 10.0, 0.0, -600.0]) for k, n in enumerate(CANON)}
+    with pytest.raises(RegistrationError):
+        register(V, F, collinear, proto, Params())
+
+
+def test_register_scan_writes_confidence_and_record(tmp_path, proto, deformed_scan):
+    V, F, lm, truth = deformed_scan
+    scan, lmp = tmp_path / "s.ply", tmp_path / "s.pp"
+    write_mesh(scan, Mesh(V, F.astype(np.int32)))
+    write_landmarks(lmp, lm)
+    out = tmp_path / "reg.ply"
+    r = subprocess.run([sys.executable, "-m", "facepipe", "register", str(scan), "--landmarks", str(lmp),
+                        "--out", str(out)], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    m = read_mesh(out)
+    assert m.vertices.shape == proto.vertices.shape and (m.faces == proto.faces).all()
+    assert set(m.vertex_data) >= {"confidence", "flags", "distance_mm", "spread_mm"}
+    rec = json.loads(out.with_suffix(".json").read_text())
+    assert len(rec["confidence"]) == len(proto.vertices) and rec["landmarks_missing"] == []
+    assert np.linalg.norm(m.vertices - truth, axis=1).mean() < 1.3
+    lm_out = out.with_suffix(".pp").read_text()
+    assert lm_out.count("<point ") == 68
+    # bad input: a landmark file with 3 points -> a clear error naming the scan
+    write_landmarks(lmp, {k: lm[k] for k in CANON[:3]})
+    with pytest.raises(InputError, match="s.ply"):
+        register_scan(scan, lmp, proto, Params())
