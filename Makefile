@@ -39,6 +39,9 @@ register: $(INSTALLED)
 cleanup: $(INSTALLED)
 	$(RUN) cleanup
 
+register: $(INSTALLED)
+	$(RUN) register
+
 report: $(INSTALLED)
 	$(RUN) report
 
