@@ -67,6 +67,7 @@ class Scan:
     vertices: np.ndarray
     faces: np.ndarray
     rim: np.ndarray = field(init=False)   # (V,) bool: vertex on a boundary edge
+    _tree: object = field(init=False, repr=False)
 
     def __post_init__(self):
         self.vertices = np.asarray(self.vertices, np.float64)
@@ -78,10 +79,12 @@ class Scan:
         self.rim = np.zeros(n, bool)
         self.rim[b // n] = True
         self.rim[b % n] = True
+        self._tree = igl.AABB()          # built once, queried every iteration
+        self._tree.init(self.vertices, self.faces)
 
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(closest surface points (P,3), distance (P,) mm, on_rim (P,) bool: the hit triangle touches the rim)."""
-        d2, tri, c = igl.point_mesh_squared_distance(points, self.vertices, self.faces)
+        d2, tri, c = self._tree.squared_distance(self.vertices, self.faces, np.asarray(points, np.float64))
         return c, np.sqrt(d2), self.rim[self.faces[tri]].any(1)
 
 

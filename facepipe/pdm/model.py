@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from facepipe.errors import InputError
-from facepipe.pdm.pca import PCAModel, fit_pca, n_modes_for_fraction
+from facepipe.pdm.pca import PCAModel, fit_pca, n_modes_for_fraction, thin_svd
 from facepipe.pdm.procrustes import check_shapes, generalized_procrustes, robust_similarity
 from facepipe.pdm.texture import TexturePCA
 from facepipe.render import RenderModel
@@ -98,7 +98,7 @@ def expression_model(offsets: np.ndarray, fraction: float = 1.0, max_modes: int 
     if E < 1:
         raise InputError(None, "the expression model needs at least 1 expression scan", "expression")
     Xf = D.reshape(E, -1)
-    _, sv, Vt = np.linalg.svd(Xf, full_matrices=False)
+    sv, Vt = thin_svd(Xf)
     var = sv ** 2 / E
     total = float(var.sum())
     keep = var > max(total, 1e-300) * 1e-12

@@ -117,7 +117,7 @@ def fit_pca(data: np.ndarray, fraction: float = 1.0, max_modes: int | None = Non
         raise InputError(None, "non-finite values in the data", where)
     S = X.shape[0]
     mean = X.mean(0)
-    U, sv, Vt = np.linalg.svd(X - mean, full_matrices=False)
+    sv, Vt = thin_svd(X - mean)
     var = sv ** 2 / (S - 1)
     total = float(var.sum())
     keep = var > max(total, 1e-300) * 1e-12
@@ -128,6 +128,26 @@ def fit_pca(data: np.ndarray, fraction: float = 1.0, max_modes: int | None = Non
     sign = np.sign(basis[idx, np.arange(k)])
     basis *= np.where(sign == 0, 1.0, sign)
     return PCAModel(mean, basis, var[:k].copy(), total, S)
+
+
+def thin_svd(Xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Singular values (r,) and right singular vectors (r,D) of an (S,D) matrix.
+
+    For S ≪ D (shapes: a few dozen samples of thousands of coordinates) through the S×S Gram
+    matrix ``Xc Xcᵀ = U Σ² Uᵀ``, ``V = Xcᵀ U Σ⁻¹`` (same result, far cheaper than LAPACK's SVD
+    of the wide matrix); otherwise NumPy's SVD.
+    """
+    S, D = Xc.shape
+    if D <= 4 * S:
+        _, sv, Vt = np.linalg.svd(Xc, full_matrices=False)
+        return sv, Vt
+    w, U = np.linalg.eigh(Xc @ Xc.T)
+    order = np.argsort(w)[::-1]
+    w, U = np.clip(w[order], 0, None), U[:, order]
+    sv = np.sqrt(w)
+    keep = sv > max(sv[0] if len(sv) else 0.0, 1e-300) * 1e-9
+    Vt = (U[:, keep].T @ Xc) / sv[keep, None]
+    return sv[keep], Vt
 
 
 def generalisation(data: np.ndarray, ks: list[int] | None = None, n_points: int | None = None) -> dict[int, float]:

@@ -101,7 +101,7 @@ def scan_texture(raster: UVRaster, shape: np.ndarray, observed: np.ndarray, face
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     d2, hit, c = igl.point_mesh_squared_distance(pts, scan_vertices, scan_faces)
     sf = np.asarray(scan_faces, np.int64)[hit]
-    bc = igl.barycentric_coordinates_tri(c, scan_vertices[sf[:, 0]], scan_vertices[sf[:, 1]],
+    bc = igl.barycentric_coordinates(c, scan_vertices[sf[:, 0]], scan_vertices[sf[:, 1]],
                                          scan_vertices[sf[:, 2]])
     col = np.einsum("pk,pkd->pd", np.clip(bc, 0, 1), scan_colors[sf].astype(np.float64))
     ok = observed[f[t]].all(1) & (d2 <= max_distance_mm ** 2)
@@ -134,7 +134,7 @@ def fit_shading(luma: np.ndarray, albedo_luma: np.ndarray, normals: np.ndarray) 
 
 
 def normalise_lighting(colours: np.ndarray, valid: np.ndarray, normals: np.ndarray, rounds: int = 3,
-                       max_texels: int = 20000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                       max_texels: int = 4000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Divide out each scan's fitted shading (module docstring).
 
     colours (S,H,W,3), valid (S,H,W), normals (S,H,W,3). Returns (albedo maps (S,H,W,3),
@@ -144,7 +144,9 @@ def normalise_lighting(colours: np.ndarray, valid: np.ndarray, normals: np.ndarr
     S = colours.shape[0]
     rng = np.random.default_rng(seed)
     luma = colours @ LUMA
-    albedo_luma = np.nanmedian(np.where(valid, luma, np.nan), axis=0)
+    seen = valid.any(0)
+    albedo_luma = np.full(valid.shape[1:], np.nan)
+    albedo_luma[seen] = np.nanmedian(np.where(valid[:, seen], luma[:, seen], np.nan), axis=0)
     albedo_luma = np.where(np.isfinite(albedo_luma), albedo_luma, np.nanmean(albedo_luma))
     light = np.tile([1.0, 0.0, 0.0, 1.0], (S, 1))
     shade = np.ones(valid.shape)
@@ -158,7 +160,8 @@ def normalise_lighting(colours: np.ndarray, valid: np.ndarray, normals: np.ndarr
             light[s] = fit_shading(L, A, N)
             shade[s] = light[s, 3] * _shading(light[s, :3], normals[s].reshape(-1, 3)).reshape(valid.shape[1:])
         ratio = np.where(valid, luma / np.maximum(shade, 0.05), np.nan)
-        new = np.nanmedian(ratio, axis=0)
+        new = np.full(valid.shape[1:], np.nan)
+        new[seen] = np.nanmedian(ratio[:, seen], axis=0)
         albedo_luma = np.where(np.isfinite(new), new, albedo_luma)
     # fix the gain so the median scan gain is 1 (the albedo's level stays that of the data)
     g = np.median(light[:, 3])

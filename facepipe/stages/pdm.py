@@ -1,0 +1,64 @@
+"""Stage pdm (per = "all"): the iterated point distribution model (paper §3.1 steps 2–3).
+
+Reads every registered scan (``build/register/ITEM.ply`` in the prototype's topology and
+``ITEM.json`` with the per-vertex ``flags``), the cleaned scans they lie on, runs
+:func:`facepipe.pdm.iterate.iterate_pdm` and writes the final shapes, the figures of the
+iterations and a summary. Items are named by their registration item ids.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from facepipe.io import read_mesh, write_json
+from facepipe.pdm import figures
+from facepipe.pdm.iterate import PDMParams, Scan, iterate_pdm
+from facepipe.pdm.registered import read_registered
+
+
+def params_of(p: dict) -> PDMParams:
+    return PDMParams(subset_fraction=p["subset_fraction"], variance_fraction=p["variance_fraction"],
+                     prior=p["prior_mm2"], model_weight=p["model_weight"], max_distance_mm=p["max_distance_mm"],
+                     tol_mm=p["tol_mm"], max_iterations=p["max_iterations"], poor_rms_mm=p["poor_rms_mm"],
+                     leave_one_out=p["leave_one_out"])
+
+
+def run(ctx):
+    items = sorted(ctx.inputs["registered"])
+    proto = np.load(ctx.inputs["prototype"])
+    faces = proto["faces"]
+    reg = read_registered(items, ctx.inputs["registered"], ctx.inputs["record"], len(proto["vertices"]))
+    scans = []
+    for it in ctx.progress(items, desc="pdm: scans"):
+        m = read_mesh(ctx.inputs["scan"][it])
+        scans.append(Scan(m.vertices, m.faces))
+    result = iterate_pdm(reg.shapes, reg.observed, reg.quality, scans, faces, params_of(ctx.params), items,
+                         log=ctx.log)
+    np.savez_compressed(ctx.outputs["shapes"], items=np.array(items), shapes=result.shapes,
+                        observed=result.observed, registered=reg.shapes, registered_observed=reg.observed,
+                        aligned=result.aligned, accepted=result.accepted, fit_rms_mm=result.fit_rms_mm,
+                        subset=result.subset, changes=np.array(result.changes), n_modes=np.array(result.n_modes),
+                        faces=faces)
+    figures.iterations_figure(ctx.outputs["iterations_figure"], result.changes)
+    show = [items[i] for i in np.linspace(0, len(items) - 1, min(5, len(items))).round().astype(int)]
+    figures.shapes_figure(ctx.outputs["shapes_figure"], {
+        it: (result.shapes[items.index(it)], (~result.observed[items.index(it)]).astype(float),
+             _frontal(result.shapes[items.index(it)], proto["vertices"])) for it in show},
+        faces, label="filled from the model (1) / placed on the scan (0)", vmax=1.0)
+    poor = [items[i] for i in np.nonzero(~result.accepted)[0]]
+    summary = {"items": items, "iterations": len(result.changes), "changes_mm": result.changes,
+               "n_modes": result.n_modes, "converged": result.converged,
+               "subset": [items[i] for i in result.subset], "poorly_registered": poor,
+               "fit_rms_mm": dict(zip(items, result.fit_rms_mm.round(4).tolist())),
+               "filled_fraction": dict(zip(items, (~result.observed).mean(1).round(4).tolist())),
+               "left_out_upstream": list(ctx.left_out)}
+    write_json(ctx.outputs["summary"], summary)
+    return {"scans": len(items), "iterations": len(result.changes), "final_change_mm": result.changes[-1],
+            "poorly_registered": len(poor), "converged": result.converged}
+
+
+def _frontal(shape: np.ndarray, prototype: np.ndarray) -> np.ndarray:
+    """Rotation (3,3) that turns ``shape`` into the prototype's (frontal) orientation."""
+    from facepipe.pdm.procrustes import fit_similarity
+
+    return fit_similarity(shape, prototype).R
