@@ -131,33 +131,6 @@ def cmd_import_scan(args) -> int:
     return 0
 
 
-def cmd_register(args) -> int:
-    """One file: a cleaned scan + landmarks -> ``--out REG.ply`` (prototype topology, scan frame, mm), ``REG.pp``, ``REG.json``."""
-    from facepipe.atomic import atomic_paths
-    from facepipe.io import side_paths, write_json, write_landmarks, write_mesh
-    from facepipe.register import load_prototype, params_from_dict, register_scan
-
-    side = side_paths(args.out)
-    proto_dir = PROJECT_ROOT / "data" / "prototype"
-    proto_mesh = args.prototype or proto_dir / "prototype.ply"
-    proto_lm = args.prototype_landmarks or (proto_dir / "prototype.pp" if args.prototype is None else None)
-    if proto_lm is None:
-        raise FacepipeError("--prototype needs --prototype-landmarks (its landmarks, .pp/.ljson/.csv)")
-    npz = proto_dir / "prototype.npz" if args.prototype is None else None
-    check_outputs([args.scan, args.landmarks, proto_mesh, proto_lm], [args.out, side.landmarks, side.json])
-    params = params_from_dict({"method": args.method})
-    proto = load_prototype(proto_mesh, proto_lm, npz, max_loop_mm=params.max_loop_mm)
-    mesh, landmarks, record, reg = register_scan(args.scan, args.landmarks, proto, params)
-    with atomic_paths(args.out, side.landmarks, side.json) as (mesh_tmp, lm_tmp, json_tmp):   # all or nothing
-        write_mesh(mesh_tmp, mesh)
-        write_landmarks(lm_tmp, landmarks, mesh_name=Path(args.out).name)
-        write_json(json_tmp, {"command": "register", "source": str(args.scan), "prototype": str(proto_mesh), **record})
-    for note in reg.notes:
-        print(f"note: {note}", file=sys.stderr)
-    print(f"wrote {args.out}, {side.landmarks}, {side.json}")
-    return 0
-
-
 def cmd_cleanup(args) -> int:
     """One file: a raw scan + landmarks -> ``--out CLEAN.ply`` (mm, the scan's frame), ``CLEAN.pp``, ``CLEAN.json``."""
     from facepipe.atomic import atomic_paths
@@ -249,15 +222,6 @@ def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
     p.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
     p.add_argument("--out", type=Path, required=True, help="X.ply; X.pp and X.json are written beside it")
     p.set_defaults(func=cmd_import_scan)
-
-    p = sub.add_parser("register", help="one cleaned scan + landmarks onto the prototype: REG.ply (prototype topology), .pp, .json")
-    p.add_argument("scan", type=Path, help="cleaned scan (PLY/OBJ, mm)")
-    p.add_argument("--landmarks", type=Path, required=True, help=".pp, .ljson or .csv (names = iBUG-68 indices)")
-    p.add_argument("--prototype", type=Path, help="prototype mesh (default: data/prototype/prototype.ply)")
-    p.add_argument("--prototype-landmarks", type=Path, help="the prototype's landmarks (vertices of it)")
-    p.add_argument("--method", default="geodesic", help="geodesic (default), paper, euclidean, rigid_icp, embedding:K")
-    p.add_argument("--out", type=Path, required=True, help="REG.ply; REG.pp and REG.json are written beside it")
-    p.set_defaults(func=cmd_register)
 
     p = sub.add_parser("register", help="one cleaned scan + landmarks onto the prototype: REG.ply (prototype topology), .pp, .json")
     p.add_argument("scan", type=Path, help="cleaned scan (PLY/OBJ, mm)")
