@@ -1,9 +1,10 @@
 """Reading the registration stage's outputs (``build/register/ITEM.ply`` + ``ITEM.json``).
 
 ``ITEM.ply`` is the prototype registered onto the scan (same vertex count and order, scan
-frame, mm). ``ITEM.json`` (issue 9) carries per-vertex lists ``flags`` (bit 1: no scan
-under the vertex, bit 2: the candidates disagree; 0 = trusted), ``spread`` (mm, the
-candidates' spread; may be null) and ``distance`` (mm to the scan surface).
+frame, mm). ``ITEM.json`` (issue 9, ``facepipe.register.register_scan``) carries per-vertex
+lists ``flags`` (bit 1: no scan under the vertex, bit 2: the candidates disagree; 0 =
+trusted), ``spread_mm`` (the candidates' spread; null/NaN for one-candidate methods) and
+``distance_mm`` (to the scan surface).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def read_registered(items: list[str], meshes: dict, records: dict, n_vertices: i
         if flags is None or len(flags) != n_vertices:
             raise InputError(rpath, f"needs per-vertex 'flags' ({n_vertices} values)", it)
         obs = np.asarray(flags, np.int64) == 0
-        spread = np.asarray([np.nan if s is None else s for s in rec.get("spread") or [np.nan] * n_vertices], float)
+        spread = np.asarray([np.nan if s is None else s for s in rec.get("spread_mm") or [np.nan] * n_vertices], float)
         if spread.shape != (n_vertices,):
             spread = np.full(n_vertices, np.nan)
         ok = obs & np.isfinite(spread)
