@@ -25,7 +25,8 @@ resistant mean of the 4 candidates per prototype vertex.
   4. missing data: vertices whose warped position has no scan under it (too far, or the
      closest point on the scan's border) and those whose candidates disagree are flagged
      and placed by the warp alone.
-- ``"rigid_icp"``: similarity from the landmarks, rigid ICP (libigl), closest point.
+- ``"rigid_icp"``: similarity from the landmarks, rigid point-to-surface ICP (closest points
+  on libigl's AABB tree, Umeyama without scale, pairs within 10 mm), closest point.
 
 Geodesics: heat method on the scan (:class:`~facepipe.register.geodesic.HeatGeodesics`),
 exact on the prototype (:func:`~facepipe.register.geodesic.exact_geodesics`, cached per
@@ -171,6 +172,11 @@ def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.
     """Umeyama similarity (s, R, t) with dst ≈ s R src + t; src, dst (K,3)."""
     from facepipe.geom.align import similarity as _sim
     return _sim(src, dst)
+
+
+def _rigid(src: np.ndarray, dst: np.ndarray):
+    from facepipe.geom.align import similarity as _sim
+    return _sim(src, dst, scale=False)
 
 
 def vertex_average(values: np.ndarray, faces: np.ndarray, n: int, weights: np.ndarray) -> np.ndarray:
@@ -486,8 +492,14 @@ def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: 
         dst = np.array([scan_landmarks[n] for n in used])
         s, R, t = similarity(src, dst)
         V0 = proto.vertices @ R.T * s + t
-        R2, t2 = igl.iterative_closest_point(V0, proto.faces.astype(np.int64), scan.V, scan.F, 1000, 30)
-        V1 = V0 @ R2 + np.asarray(t2).reshape(1, 3)
+        V1 = V0
+        for _ in range(30):        # point-to-surface rigid ICP; pairs farther than 10 mm ignored
+            d2, tri, bary = scan.query.query(V1)
+            near = d2 < 100.0
+            if near.sum() < 10:
+                break
+            _, R2, t2 = _rigid(V1[near], on_surface(scan.V, scan.F, tri[near], bary[near]))
+            V1 = V1 @ R2.T + t2
         d2, tri, bary = scan.query.query(V1)
         X = on_surface(scan.V, scan.F, tri, bary)
         flags = _missing_flags(scan, d2, tri, params)
