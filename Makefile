@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 FACEPIPE := $(BIN)/facepipe
 RUN := $(FACEPIPE) run -j $(JOBS)
 
-.PHONY: all pipeline test bench clean synth import fit register cleanup report status info
+.PHONY: all pipeline test bench clean synth import fit register cleanup model report status info
 
 all: pipeline
 
@@ -41,6 +41,9 @@ cleanup: $(INSTALLED)
 
 register: $(INSTALLED)
 	$(RUN) register
+
+model: $(INSTALLED)
+	$(RUN) pdm model
 
 report: $(INSTALLED)
 	$(RUN) report

@@ -31,6 +31,8 @@ REDUCED_SAMPLE = {
     "fit.levels": 2,
     "fit_photos.size": 64,
     "fit_photos.levels": 2,
+    "pdm.max_iterations": 2,
+    "model.texture_size": 64,
 }
 
 

@@ -22,9 +22,9 @@ surface under them and the candidates agreed) and a per-scan registration qualit
    scan's rim. Vertices without a scan under them (flagged, or rejected here) are **filled
    from the model**: m plus the harmonic extension (over the prototype mesh) of the
    residual between the placed vertices and m, so the fill meets the scan without a step.
-4. Repeat 1–3 with the PDM of all accepted scans until the mean vertex change between two
-   iterations is below ``tol_mm``. A scan whose observed vertices stay further than
-   ``poor_rms_mm`` (RMS) from its model fit after the last iteration is flagged as poorly
+4. Repeat 1–3 with the PDM of all scans until the mean vertex change between two
+   iterations is below ``tol_mm``. A scan whose trusted vertices stay further than
+   ``poor_rms_mm`` (RMS) from their fit by the final PDM of all scans is flagged as poorly
    registered and left out of the model (reported, not silently dropped).
 """
 
@@ -246,15 +246,21 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
         if log:
             log.info("pdm iteration %d: %d modes from %d scans, mean vertex change %.4f mm",
                      it, model.n_modes, len(members), change)
-        accepted = rms <= p.poor_rms_mm
-        if accepted.sum() < 3:
-            accepted = np.zeros(S, bool)
-            accepted[np.argsort(rms)[:3]] = True
-        members = np.nonzero(accepted)[0]
+        members = np.arange(S)              # after the crude PDM: the PDM of all scans
         if it > 1 and change < p.tol_mm:
             converged = True
             break
-    # the final model of the accepted shapes, and every shape in its frame
+    # poorly registered: far (RMS over its trusted vertices) from the fit of the PDM of all
+    # scans (itself included, modes truncated); the final model is of the others
+    gpa = generalized_procrustes(cur, cur_obs.astype(float))
+    model, _ = _em_pca(gpa.aligned, cur_obs, p.variance_fraction, p.em_rounds)
+    for s in range(S):
+        rms[s] = fit_to_shape(model, cur[s], obs[s], p.prior, p.fit_rounds)[2]
+    accepted = rms <= p.poor_rms_mm
+    if accepted.sum() < 3:
+        accepted = np.zeros(S, bool)
+        accepted[np.argsort(rms)[:3]] = True
+    members = np.nonzero(accepted)[0]
     gpa = generalized_procrustes(cur[members], cur_obs[members].astype(float))
     model, _ = _em_pca(gpa.aligned, cur_obs[members], p.variance_fraction, p.em_rounds)
     aligned = np.empty_like(cur)
