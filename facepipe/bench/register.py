@@ -180,6 +180,46 @@ def records(res: dict, ctx: dict) -> list[dict]:
     return out
 
 
+def figure(build: Path, item: str, out: Path) -> None:
+    """The paper's Fig. 1 (c–h) for one scan: the scan coloured by one geodesic embedding (its
+    three distances as RGB), the Euclidean-only result and the project's combined result
+    coloured by correspondence error (0–10 mm), frontal view (x, y of the scan frame)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    proto = load_prototype(PROTO / "prototype.ply", PROTO / "prototype.pp", PROTO / "prototype.npz")
+    truth = np.load(build / "scans" / f"{item}.truth.npz")
+    mesh = read_mesh(build / "clean" / f"{item}.ply")
+    lm = read_landmarks(build / "clean" / f"{item}.pp")
+    X = true_points(truth)
+    seen = seen_mask(read_mesh(build / "scans" / f"{item}.ply").vertices, truth, X)
+    params = Params()
+    scan = ScanSide(mesh.vertices, mesh.faces, params)
+    D = np.stack([scan.distances(int(np.argmin(np.linalg.norm(mesh.vertices - lm[n], axis=1))))
+                  for n in params.triples[0]], 1)
+    D = D / D.max(0)
+    fig, ax = plt.subplots(1, 4, figsize=(14, 4.2))
+    ax[0].tripcolor(mesh.vertices[:, 0], mesh.vertices[:, 1], mesh.faces, np.zeros(len(mesh.faces)),
+                    cmap="Greys", shading="flat")
+    ax[0].scatter(mesh.vertices[:, 0], mesh.vertices[:, 1], c=np.clip(D, 0, 1), s=0.5)
+    ax[0].set_title(f"{item}: embedding {'/'.join(params.triples[0])}")
+    for k, m in enumerate(("euclidean", "paper", "geodesic")):
+        reg = register(mesh.vertices, mesh.faces, lm, proto, Params(method=m))
+        e = np.linalg.norm(reg.vertices - X, axis=1)
+        a = ax[k + 1]
+        a.triplot(mesh.vertices[:, 0], mesh.vertices[:, 1], mesh.faces[::7], lw=0.1, color="0.8")
+        sc = a.scatter(reg.vertices[seen, 0], reg.vertices[seen, 1], c=e[seen], s=4, cmap="inferno_r", vmin=0, vmax=10)
+        a.set_title(f"{m}: mean {e[seen].mean():.2f} mm")
+    for a in ax:
+        a.set_aspect("equal")
+        a.axis("off")
+    fig.colorbar(sc, ax=ax[1:], shrink=0.8, label="correspondence error (mm)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+
+
 def benchmarks(quick: bool = False) -> list[dict]:
     """All methods on the cleaned sample scans (quick: every 4th expression scan and every 6th
     identity scan). Needs ``make register`` (or at least ``make cleanup``) to have run."""
@@ -190,6 +230,9 @@ def benchmarks(quick: bool = False) -> list[dict]:
     if quick:
         items = [i for i in items if i.startswith("expr")][::4] + [i for i in items if i.startswith("id")][::6]
     res = evaluate(build, items)
+    extreme = [i.split(" ")[0] for i in res["classes"]["extreme"]]
+    if extreme:                       # the Fig. 1 figure beside results.json, shown by the report
+        figure(build, extreme[0], build / "bench" / "register_fig1.png")
     ctx = {"build": str(build), "items": len(items), "classes": res["classes"],
            "nicp": {"steps (ws, wl, wn, max_iter)": NICP_STEPS, "distance_threshold (bbox diagonals)":
                     NICP_DISTANCE_THRESHOLD, "init": "similarity from the landmarks"},

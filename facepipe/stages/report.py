@@ -100,9 +100,31 @@ def _bench_section(path) -> Section:
                    ["record", "value", "unit", "better"], rows)
 
 
+def _register_section(path) -> Section | None:
+    """Registration benchmark (issue 9): methods x classes from results.json, the Fig. 1-like figure."""
+    records = {r["name"]: r["value"] for r in json.loads(path.read_text()) if r["name"].startswith("register_")}
+    if not records:
+        return None
+    rows = []
+    for m in ("paper", "geodesic", "euclidean", "single_embedding", "single_embedding_worst", "rigid_icp", "nicp"):
+        row = [m] + [records.get(f"register_{m}_{c}_{k}_mm", float("nan")) for c in ("neutral", "moderate", "extreme")
+                     for k in ("mean", "p95")] + [records.get(f"register_{m}_s_per_scan", float("nan"))]
+        rows.append(row)
+    fig = path.parent / "register_fig1.png"
+    return Section("Registration (paper 3.1 step 1)", "Correspondence error against the truth (mm) on the seen "
+                   "prototype vertices, per expression class, and seconds per scan (one core), from `make bench`.",
+                   [("one extreme scan: a geodesic embedding; Euclidean-only, paper and project results by error",
+                     fig)] if fig.is_file() else [],
+                   ["method", "neutral mean", "neutral p95", "moderate mean", "moderate p95", "extreme mean",
+                    "extreme p95", "s / scan"], rows)
+
+
 def run(ctx):
     sections = [_scans_section(ctx), _images_section(ctx), _real_scans_section(ctx), _photos_section(ctx)]
     if ctx.inputs.get("bench") is not None:
+        reg = _register_section(ctx.inputs["bench"])
+        if reg is not None:
+            sections.append(reg)
         sections.append(_bench_section(ctx.inputs["bench"]))
     write_html(ctx.outputs["html"], "facepipe report: sample dataset", sections)
     return {"sections": len(sections), "scans": len(ctx.inputs["scans"]), "left_out": ctx.left_out}
