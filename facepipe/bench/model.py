@@ -115,7 +115,8 @@ def benchmarks(quick: bool = False) -> list[dict]:
     build = _build_dir()
     shapes_path, model_path = build / "pdm" / "shapes.npz", build / "model" / "model.npz"
     if not shapes_path.is_file() or not model_path.is_file():
-        raise FileNotFoundError(f"{shapes_path} / {model_path}: run `make model` first")
+        print(f"bench: model: no {shapes_path} / {model_path} (run `make model` first): no records")
+        return []
     d = np.load(shapes_path)
     items = [str(s) for s in d["items"]]
     model = load_model(model_path)
