@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 
 from facepipe import PROJECT_ROOT
 from facepipe.io import read_landmarks, read_mesh
-from facepipe.register import Params, load_prototype, register
+from facepipe.register import Params, RegistrationError, load_prototype, register
 from facepipe.register.registration import ScanSide, similarity
 
 PROTO = PROJECT_ROOT / "data" / "prototype"
@@ -115,6 +115,7 @@ def evaluate(build: Path, items: list[str], methods=METHODS, log=None) -> dict:
     secs = {m: [] for m in errs}
     classes = {c: [] for c in CLASSES}
     flagged = {m: 0 for m in errs}
+    failed = {m: [] for m in errs}
     for item in items:
         truth = np.load(build / "scans" / f"{item}.truth.npz")
         mesh = read_mesh(build / "clean" / f"{item}.ply")
@@ -129,7 +130,11 @@ def evaluate(build: Path, items: list[str], methods=METHODS, log=None) -> dict:
             run += ["embedding:0", "embedding:1", "embedding:2"]
         for m in run:
             t0 = time.perf_counter()
-            reg = register(mesh.vertices, mesh.faces, lm, proto, Params(method=m))
+            try:
+                reg = register(mesh.vertices, mesh.faces, lm, proto, Params(method=m))
+            except RegistrationError as e:    # e.g. an embedding whose triple lost a landmark: counted, skipped
+                failed[m].append(f"{item}: {e}")
+                continue
             secs[m].append(time.perf_counter() - t0)
             e = np.linalg.norm(reg.vertices - X, axis=1)
             errs[m][cls].append(e[seen])
@@ -144,7 +149,7 @@ def evaluate(build: Path, items: list[str], methods=METHODS, log=None) -> dict:
             errs["nicp"][cls].append(np.linalg.norm(Y - X, axis=1)[seen])
         if log:
             log(item, cls, {m: round(float(errs[m][cls][-1].mean()), 2) for m in errs if errs[m][cls]})
-    return {"errors": errs, "seconds": secs, "classes": classes, "flagged_seen": flagged}
+    return {"errors": errs, "seconds": secs, "classes": classes, "flagged_seen": flagged, "failed": failed}
 
 
 def _stats(e: list[np.ndarray]) -> tuple[float, float, float]:
@@ -236,7 +241,7 @@ def benchmarks(quick: bool = False) -> list[dict]:
     ctx = {"build": str(build), "items": len(items), "classes": res["classes"],
            "nicp": {"steps (ws, wl, wn, max_iter)": NICP_STEPS, "distance_threshold (bbox diagonals)":
                     NICP_DISTANCE_THRESHOLD, "init": "similarity from the landmarks"},
-           "flagged_seen_vertices": res["flagged_seen"], "one_core": True}
+           "flagged_seen_vertices": res["flagged_seen"], "failed": res["failed"], "one_core": True}
     return records(res, ctx)
 
 
