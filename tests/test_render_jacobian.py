@@ -1,39 +1,71 @@
-"""Analytic Jacobian (OpenCL) vs central differences, device reductions, Gauss-Newton recovery.
+"""Analytic Jacobian (OpenCL) vs central differences, its residual column, device
+reductions, Gauss-Newton recovery.
 
 The finite differences run through the float64 NumPy reference renderer, which agrees
 with the OpenCL renderer to ~3e-6 relative (test_render_shade.py): float32 renders would
 need steps ~1e3 larger to rise above their rounding noise, and then the kinks of the
 piecewise-linear interpolation dominate the difference. The comparison is per Jacobian
-column, relative L2 error over interior pixels (fd.interior_mask) whose triangle and shadow
-flag do not change within the step (those pixels are non-differentiable, as the spec says).
+column, relative L2 error over interior pixels (fd.interior_mask: away from silhouettes,
+shadow edges and the N.L = 0 terminator) whose triangle, shadow flag, side of the terminator
+and texel cell do not change within the step (where one does, the image is not
+differentiable). On those pixels the float32 kernel matches the float64 differences to
+< 1e-5 in every column of every configuration below (worst measured 8e-6; before texel
+cells and the terminator were left out, single pixels pushed columns to 2e-4), so the bound
+is BOUND = 1e-4.
+
+The configurations are chosen so that each deliberate mistake in the Jacobian code that the
+earlier tests (8 shape coefficients, square pixels, 600 mm, bound 1e-3) let through fails
+here (issue 7 §4; each was applied, seen to fail and reverted):
+  * 20 shape coefficients: G = 7 + 20 geometric parameters span two of the kernel's
+    16-parameter chunks (ignoring the chunk offset in jacobian.cl broke shape columns 9 and up);
+  * fx != fy, the principal point off the image centre, a non-square image (dividing the
+    focal-length column's y part by fy instead of fx);
+  * a close camera (300 mm) beside 600 mm, and the 1e-4 bound (dropping or flipping the
+    perspective-correction depth weight changed columns by 4e-4..9e-4 at 600 mm).
 """
 
 import numpy as np
 import pytest
-from scipy.ndimage import binary_erosion
+from scipy.ndimage import binary_dilation, binary_erosion
 
 from facepipe.fit import gauss_newton_step
 from facepipe.render import Camera, Params, Renderer, face_model_from_ict
 from facepipe.render import reference as ref
 from facepipe.render.fd import default_steps, fd_jacobian, interior_mask
 
-SIZE = 96
+W, H = 104, 88                 # non-square image
+N_SHAPE = 20                   # > 16: two 16-parameter chunks of geometric columns in the kernel
+N_TEX = 2
+BOUND = 1e-4                   # relative L2 error per column (see the module docstring)
+
+
+def camera(distance_mm: float) -> Camera:
+    """Pinhole with fy = 1.15 fx and the principal point off centre; the focal length scales
+    with the distance, so the face fills the same ~60 % of the image at 600 and 300 mm."""
+    fx = 0.5 * W / np.tan(np.radians(10.0)) * distance_mm / 600.0
+    return Camera(W, H, fx, 1.15 * fx, 0.56 * W, 0.44 * H)
 
 
 @pytest.fixture(scope="module")
 def model():
-    return face_model_from_ict(n_shape=8, max_triangles=3000, n_texture=2)
+    return face_model_from_ict(n_shape=N_SHAPE, max_triangles=3000, n_texture=N_TEX)
 
 
 @pytest.fixture(scope="module")
-def pinhole(model):
-    return Renderer(model, Camera.pinhole_fov(SIZE, SIZE, 20.0))
+def renderers(model):
+    """Pinhole renderers at 600 and 300 mm."""
+    return {d: Renderer(model, camera(d)) for d in (600.0, 300.0)}
+
+
+@pytest.fixture(scope="module")
+def pinhole(renderers):
+    return renderers[600.0]
 
 
 @pytest.fixture(scope="module")
 def weak(model):
-    cam = Camera.pinhole_fov(SIZE, SIZE, 20.0)
-    return Renderer(model, Camera.weak(SIZE, SIZE, cam.fx / 600.0))
+    cam = camera(600.0)
+    return Renderer(model, Camera.weak(W, H, cam.fx / 600.0, 0.44 * W, 0.55 * H))
 
 
 CONFIGS = {
@@ -44,18 +76,20 @@ CONFIGS = {
 }
 
 
-def make_params(renderer, config):
+def make_params(renderer, config, distance_mm: float = 600.0):
     rot, light, shape, tex = CONFIGS[config]
-    p = Params.default(renderer.camera, 8, 2)
+    p = Params.default(renderer.camera, N_SHAPE, N_TEX, distance_mm=distance_mm)
     p.pose[:3] = rot
-    p.pose[3:6] += [3.0, -4.0, 20.0]
+    p.pose[3:6] += [3.0, -4.0, 20.0 * distance_mm / 600.0]
     p.light[:] = light
-    p.shape[:] = shape * np.cos(np.arange(8))
+    p.shape[:] = shape * np.cos(np.arange(N_SHAPE))
     p.texture[:] = tex
     return p
 
 
-def check_against_fd(renderer, params):
+def column_errors(renderer, params):
+    """Relative L2 error of each analytic Jacobian column against central differences of the
+    float64 reference over the differentiable interior pixels (name -> error)."""
     ne = renderer.jacobian(params, full=True)
     J = ne[2].astype(np.float64)
     fd, stable = fd_jacobian(lambda q: ref.render(renderer.model, renderer.topology, q, renderer.camera),
@@ -66,20 +100,28 @@ def check_against_fd(renderer, params):
     errors = {}
     for i, name in enumerate(params.names()):
         m = interior & stable[..., i]
+        assert m.sum() > 0.9 * interior.sum(), name
         a, f = J[..., i][m], fd[..., i][m]
         scale = np.linalg.norm(f)
         if scale < 1e-9:   # parameter without effect (tz in weak perspective): analytic must be 0 too
             errors[name] = np.linalg.norm(a)
         else:
             errors[name] = np.linalg.norm(a - f) / scale
-    bad = {k: v for k, v in errors.items() if not v < 1e-3}
+    return errors
+
+
+def check_against_fd(renderer, params):
+    errors = column_errors(renderer, params)
+    bad = {k: f"{v:.2e}" for k, v in errors.items() if not v < BOUND}
     assert not bad, f"Jacobian columns disagree with central differences: {bad}"
     return errors
 
 
+@pytest.mark.parametrize("distance", [600.0, 300.0])
 @pytest.mark.parametrize("config", sorted(CONFIGS))
-def test_jacobian_matches_fd_pinhole(pinhole, config):
-    check_against_fd(pinhole, make_params(pinhole, config))
+def test_jacobian_matches_fd_pinhole(renderers, config, distance):
+    r = renderers[distance]
+    check_against_fd(r, make_params(r, config, distance))
 
 
 def test_jacobian_matches_fd_weak(weak):
@@ -87,6 +129,49 @@ def test_jacobian_matches_fd_weak(weak):
     p.pose[6] = weak.camera.fx
     errors = check_against_fd(weak, p)
     assert errors["tz"] < 1e-9  # depth does not move a weak-perspective image
+
+
+def test_fd_mask_leaves_out_the_terminator(pinhole):
+    """The side light puts the N.L = 0 terminator on the face: no pixel next to it is in the
+    comparison mask (the diffuse term has a kink there and the specular term a step)."""
+    p = make_params(pinhole, "turned_side_light")
+    base = ref.render(pinhole.model, pinhole.topology, p, pinhole.camera)
+    front = base.ndotl > 0
+    box = np.ones((3, 3), bool)
+    terminator = base.mask & (binary_dilation(front, box) & binary_dilation(~front & base.mask, box))
+    assert terminator.sum() > 10
+    assert not (interior_mask(base) & terminator).any()
+
+
+@pytest.mark.parametrize("kind", ["pinhole_shadow", "pinhole_grey", "weak_no_shadow"])
+def test_residual_is_render_minus_target_exactly(model, kind):
+    """The Jacobian kernel shades with the render's own functions on the render's
+    barycentrics: its residual column equals render().image - target bit for bit on the used
+    pixels; rtr (a float32 reduction on the device) equals its float64 sum of squares to 1e-6."""
+    m = face_model_from_ict(n_shape=4, max_triangles=3000, channels=1) if kind == "pinhole_grey" else model
+    cam = camera(600.0)
+    if kind.startswith("weak"):
+        cam = Camera.weak(W, H, cam.fx / 600.0)
+    r = Renderer(m, cam, shadow_size=0 if kind.endswith("no_shadow") else 256)
+    p = Params.default(cam, 4, 0)
+    p.pose[:3] = [0.1, 0.35, 0.05]
+    if kind.startswith("weak"):
+        p.pose[6] = cam.fx
+    p.light[:] = [0.9, 0.2, 0.2, 0.8, 0.3, 20.0, -0.2]
+    p.shape[:] = [0.5, -0.4, 0.3, 0.6]
+    rng = np.random.default_rng(4)
+    target = rng.random((H, W, m.channels)).astype(np.float32)
+    mask = rng.random((H, W)) < 0.8
+    res = r.render(p)
+    ne = r.jacobian(p, target, mask, full=True)
+    used = ne.used
+    assert used.sum() > 1000 and np.array_equal(used, res.mask & mask)
+    if kind == "pinhole_shadow":
+        assert (res.lit[used] == 0).sum() > 20                 # shadowed pixels are in it too
+    np.testing.assert_array_equal(ne.residual[used], (res.image - target)[used])
+    assert np.all(ne.residual[~used] == 0)
+    r64 = ne.residual[used].astype(np.float64)
+    np.testing.assert_allclose(ne.rtr, np.sum(r64 ** 2), rtol=1e-6)
 
 
 def test_shadowed_pixels_are_excluded_not_wrong(pinhole):
@@ -102,14 +187,15 @@ def test_shadowed_pixels_are_excluded_not_wrong(pinhole):
 
 
 def test_jacobian_with_fewer_shape_coefficients(pinhole):
-    """Params with K < model.n_shape (here 0 and 3) use the first K modes: the columns they
-    share with the full parameter set at equal values are the same (K = 0 used to fail)."""
+    """Params with K < model.n_shape (here 0, 3 and 17: one and two 16-parameter chunks)
+    use the first K modes: the columns they share with the full parameter set at equal values
+    are the same (K = 0 used to fail)."""
     p = make_params(pinhole, "turned_side_light")
-    for k in (0, 3):
+    for k in (0, 3, 17):
         p.shape[k:] = 0.0
         part = pinhole.jacobian(Params(p.pose, p.light, p.shape[:k].copy(), p.texture), full=True)[2]
         full = pinhole.jacobian(p, full=True)[2]
-        cols = list(range(14 + k)) + [22, 23]                      # pose, light, shape[:k], texture
+        cols = list(range(14 + k)) + list(range(14 + N_SHAPE, 14 + N_SHAPE + N_TEX))   # pose, light, shape[:k], texture
         np.testing.assert_array_equal(part, full[..., cols])
 
 
@@ -117,7 +203,7 @@ def test_device_reductions_match_full_jacobian(pinhole):
     p = make_params(pinhole, "turned_side_light")
     target = pinhole.render(make_params(pinhole, "frontal")).image
     rng = np.random.default_rng(0)
-    mask = rng.random((SIZE, SIZE)) < 0.7
+    mask = rng.random((H, W)) < 0.7
     JtJ, Jtr, J = ne = pinhole.jacobian(p, target, mask, full=True)
     res = pinhole.render(p)
     sel = mask & res.mask

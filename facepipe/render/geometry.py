@@ -35,7 +35,7 @@ def light_direction(az: float, el: float):
 
 class Topology:
     """Per-mesh constants: triangles (M,3), their transpose ``corners`` (3,M) and the
-    vertex-face incidence (N,M) sparse matrix."""
+    vertex-face incidence (N,M) sparse matrix (``incidence``; ``incidence32`` in float32)."""
 
     def __init__(self, triangles: np.ndarray, n_vertices: int):
         self.triangles = np.asarray(triangles, dtype=np.int64)
@@ -44,28 +44,21 @@ class Topology:
         rows = self.triangles.ravel()
         cols = np.repeat(np.arange(m), 3)
         self.incidence = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, m))
+        self.incidence32 = self.incidence.astype(np.float32)
         self._normal_terms: tuple | None = None
 
-    def mode_normal_terms(self, mean: np.ndarray, modes: np.ndarray):
-        """Constants of the area-weighted normal sums' derivatives, cached per (mean, modes)
-        (model constants; keyed by identity and size).
-
-        With X = mean + sum_j c_j modes_j, the face normal m_f = e1 x e2 (e1 = X1-X0, e2 = X2-X0)
-        is quadratic in c, so the vertex sums m = sum_f m_f have dm/dc_i = A_i + sum_j c_j B_ij:
-        A_i = sum_f (d1_i x e2_0 + e1_0 x d2_i), B_ij = sum_f (d1_i x d2_j + d1_j x d2_i), with d1_i,
-        d2_i the modes' edge vectors and e1_0, e2_0 the mean's. Returns A (3,K,N), B (3,K,N,K)."""
-        key = (id(mean), id(modes), mean.shape, modes.shape)
+    def mode_edges(self, modes: np.ndarray):
+        """The shape modes' triangle edge vectors d1 = modes[X1] - modes[X0], d2 = modes[X2] -
+        modes[X0], each (3,K,M) float32 (component-major), cached per modes array (a model
+        constant; keyed by identity and size). O(K M) memory: 2 x 8.9 MB at 40 modes on the
+        18k-triangle face (the earlier constant of the quadratic form, O(K^2 N), was 367 MB and
+        took 4 s to build)."""
+        key = (id(modes), modes.shape)
         if self._normal_terms is None or self._normal_terms[0] != key:
-            t, nv, K = self.triangles, mean.shape[0], modes.shape[0]
-            d1, d2 = modes[:, t[:, 1]] - modes[:, t[:, 0]], modes[:, t[:, 2]] - modes[:, t[:, 0]]  # (K,M,3)
-            e1, e2 = mean[t[:, 1]] - mean[t[:, 0]], mean[t[:, 2]] - mean[t[:, 0]]          # (M,3)
-            a = _cross(d1, e2) + _cross(e1, d2)                                            # (K,M,3)
-            c = _cross(d1[:, None], d2[None])                                              # (K,K,M,3)
-            c = c + c.transpose(1, 0, 2, 3)
-            A = (self.incidence @ a.transpose(1, 0, 2).reshape(-1, K * 3)).reshape(nv, K, 3).transpose(2, 1, 0)
-            B = (self.incidence @ c.transpose(2, 0, 1, 3).reshape(-1, K * K * 3)).reshape(nv, K, K, 3)
-            self._normal_terms = (key, np.ascontiguousarray(A), np.ascontiguousarray(B.transpose(3, 1, 0, 2)),
-                                  mean, modes)                                     # keeps the ids unique
+            P = np.take(np.ascontiguousarray(modes.transpose(2, 0, 1)), self.corners, axis=2)   # (3,K,3 corners,M)
+            d1 = (P[:, :, 1] - P[:, :, 0]).astype(np.float32)
+            d2 = (P[:, :, 2] - P[:, :, 0]).astype(np.float32)
+            self._normal_terms = (key, d1, d2, modes)                                 # keeps the id unique
         return self._normal_terms[1], self._normal_terms[2]
 
 
@@ -90,14 +83,23 @@ def vertex_normals(topo: Topology, X: np.ndarray):
     return m / norm[:, None], norm
 
 
-def normal_derivatives(topo: Topology, n: np.ndarray, length: np.ndarray, mean: np.ndarray, modes: np.ndarray,
-                       coeffs: np.ndarray, rows: np.ndarray) -> np.ndarray:
+def normal_derivatives(topo: Topology, n: np.ndarray, length: np.ndarray, X: np.ndarray, modes: np.ndarray,
+                       k: int, rows: np.ndarray) -> np.ndarray:
     """dn/dc (3,k,R) (component-major) of the unit vertex normals ``n`` (R,3) (sum lengths
-    ``length`` (R,)) of the vertices ``rows`` (R,), for the shape mean + coeffs . modes[:k]
-    (``Topology.mode_normal_terms``): dn = (dm - n (n . dm)) / |m|."""
-    A, B = topo.mode_normal_terms(mean, modes)
-    k = coeffs.size
-    dm = (A[:, :k] + B[:, :k, :, :k] @ coeffs)[:, :, rows]            # (3,k,R); B @ c on all rows is cheaper than B's rows
+    ``length`` (R,)) of the vertices ``rows`` (R,) of the shape ``X`` (N,3) = mean + c . modes[:k].
+
+    The face normal m_f = e1 x e2 (e1 = X1 - X0, e2 = X2 - X0) has dm_f/dc_i = d1_i x e2 + e1 x d2_i
+    (d1_i, d2_i: mode i's edges, ``Topology.mode_edges``); the vertex sums m = sum_f m_f and
+    dn = (dm - n (n . dm)) / |m|. O(k M) per call (M triangles); dm in float32 (the
+    derivative table is float32; 3x faster than float64 at 40 modes on the 18k-triangle face)."""
+    d1, d2 = topo.mode_edges(modes)
+    P = np.take(np.ascontiguousarray(X.T, dtype=np.float32), topo.corners, axis=1)   # (3 xyz, 3 corners, M)
+    e1, e2 = (P[:, 1] - P[:, 0])[:, None], (P[:, 2] - P[:, 0])[:, None]  # (3,1,M)
+    a, b = d1[:, :k], d2[:, :k]                                         # (3,k,M)
+    dmf = np.stack([a[1] * e2[2] - a[2] * e2[1] + e1[1] * b[2] - e1[2] * b[1],
+                    a[2] * e2[0] - a[0] * e2[2] + e1[2] * b[0] - e1[0] * b[2],
+                    a[0] * e2[1] - a[1] * e2[0] + e1[0] * b[1] - e1[1] * b[0]])   # (3,k,M)
+    dm = (topo.incidence32[rows] @ dmf.reshape(3 * k, -1).T).T.reshape(3, k, rows.size)   # (3,k,R)
     nT = n.T[:, None]                                                 # (3,1,R)
     along = nT[0] * dm[0] + nT[1] * dm[1] + nT[2] * dm[2]
     return (dm - nT * along) / length
@@ -178,8 +180,7 @@ def vertex_derivatives(model, topo: Topology, params: Params, vd: VertexData, ro
     if k:
         modes = model.shape_modes[:k, rows]                           # (k,R,3)
         dY[:, 7:] = (RF @ modes.transpose(2, 0, 1).reshape(3, -1)).reshape(3, k, nv)
-        dn_model = normal_derivatives(topo, n_model, vd.normal_len[rows], model.mean, model.shape_modes,
-                                      params.shape, rows)
+        dn_model = normal_derivatives(topo, n_model, vd.normal_len[rows], vd.X, model.shape_modes, k, rows)
         dn[:, 7:] = (RF @ dn_model.reshape(3, -1)).reshape(3, k, nv)
     if cam.is_weak:
         dqx, dqy = cam.fx * dY[0], cam.fy * dY[1]

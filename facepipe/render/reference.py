@@ -5,16 +5,31 @@ barycentrics, texture addressing, Phong model and shadow test) but are written
 independently, vectorized over (triangle, pixel) pairs or pixels. The per-vertex host step
 (``geometry.vertex_data``) is shared, as it is host code already. The reference of the
 Jacobian kernel is central differences of :func:`render` in float64
-(``fd.fd_jacobian(lambda p: render(...), ...)``), not a second analytic derivation.
+(``fd.fd_jacobian(lambda p: render(...), ...)``), not a second analytic derivation; its
+result also says where the image is smooth in the parameters (``ReferenceResult``).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from facepipe.render import geometry as geo
 from facepipe.render.camera import Camera, Params
 from facepipe.render.results import DepthIds, RenderResult
+
+
+@dataclass
+class ReferenceResult(RenderResult):
+    """A ``RenderResult`` plus the switches of the image model at each pixel, which make it
+    non-differentiable where they flip: ``ndotl`` (H,W) N.L (0 where empty; the diffuse term's
+    kink and the specular term's cut are at N.L = 0, the terminator) and ``texel`` (H,W,2) int
+    the bilinear lookup's cell (x0, y0) (-1 where empty; the texture's gradient jumps
+    between cells)."""
+
+    ndotl: np.ndarray | None = None
+    texel: np.ndarray | None = None
 
 
 def _cross2(a, b):
@@ -89,17 +104,24 @@ def interpolate(tri_id: np.ndarray, bary: np.ndarray, triangles: np.ndarray, att
     return out
 
 
+def texel_cell(s: np.ndarray, th: int, tw: int):
+    """The bilinear lookup's set-up at texture coordinates s (...,2) of a (th, tw) texture:
+    cell (x0, y0) int, fractions (fx, fy) and the not-clamped flags (inx, iny) float."""
+    x, y = s[..., 0] * tw - 0.5, (1.0 - s[..., 1]) * th - 0.5
+    inx = ((x >= 0) & (x <= tw - 1)).astype(float)
+    iny = ((y >= 0) & (y <= th - 1)).astype(float)
+    x, y = np.clip(x, 0, tw - 1), np.clip(y, 0, th - 1)
+    x0 = np.minimum(np.floor(x).astype(int), tw - 2)
+    y0 = np.minimum(np.floor(y).astype(int), th - 2)
+    return (x0, y0), (x - x0, y - y0), (inx, iny)
+
+
 def texture_lookup(s: np.ndarray, tex: np.ndarray):
     """Bilinear (clamp-to-edge) value (...,C) and gradient (...,C,2) of tex (Ht,Wt,C) at s (...,2)."""
     tex = np.asarray(tex, dtype=np.float64)
     th, tw, _ = tex.shape
-    x, y = s[..., 0] * tw - 0.5, (1.0 - s[..., 1]) * th - 0.5
-    inx = ((x >= 0) & (x <= tw - 1)).astype(float)[..., None]
-    iny = ((y >= 0) & (y <= th - 1)).astype(float)[..., None]
-    x, y = np.clip(x, 0, tw - 1), np.clip(y, 0, th - 1)
-    x0 = np.minimum(np.floor(x).astype(int), tw - 2)
-    y0 = np.minimum(np.floor(y).astype(int), th - 2)
-    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    (x0, y0), (fx, fy), (inx, iny) = texel_cell(s, th, tw)
+    fx, fy, inx, iny = fx[..., None], fy[..., None], inx[..., None], iny[..., None]
     t00, t10, t01, t11 = tex[y0, x0], tex[y0, x0 + 1], tex[y0 + 1, x0], tex[y0 + 1, x0 + 1]
     a, b = t00 + fx * (t10 - t00), t01 + fx * (t11 - t01)
     du = inx * ((1 - fy) * (t10 - t00) + fy * (t11 - t01)) * tw
@@ -135,8 +157,9 @@ def phong(N, V, light: np.ndarray, lit, channels: int):
     return light[2] + direct[:, None] * col[None], nl
 
 
-def render(model, topo: geo.Topology, params: Params, camera: Camera, shadow_size: int = 256) -> RenderResult:
-    """Reference of ``Renderer.render`` in float64 (image (H,W,C), mask, tri_id, depth, lit)."""
+def render(model, topo: geo.Topology, params: Params, camera: Camera, shadow_size: int = 256) -> ReferenceResult:
+    """Reference of ``Renderer.render`` in float64 (image (H,W,C), mask, tri_id, depth, lit;
+    and ndotl, texel)."""
     vd = geo.vertex_data(model, topo, params, camera)
     vis = rasterize(vd.q, vd.z, model.triangles, vd.camera)
     h, w, C = camera.height, camera.width, model.channels
@@ -149,7 +172,7 @@ def render(model, topo: geo.Topology, params: Params, camera: Camera, shadow_siz
         -P / np.linalg.norm(P, axis=1, keepdims=True)
     L = geo.light_direction(params.light[0], params.light[1])[0]
     lit = shadow_lit(P, N @ L, vd.Y, model.triangles, L, shadow_size) if shadow_size else np.ones(len(P), bool)
-    light, _ = phong(N, V, params.light, lit, C)
+    light, nl = phong(N, V, params.light, lit, C)
     tex = model.texture_mean.astype(np.float64)
     if params.texture.size:
         tex = tex + np.tensordot(params.texture, model.texture_modes[:params.texture.size].astype(np.float64), 1)
@@ -158,7 +181,11 @@ def render(model, topo: geo.Topology, params: Params, camera: Camera, shadow_siz
     image[mask] = light * T
     lit_img = np.full((h, w), -1, np.int32)
     lit_img[mask] = lit
-    return RenderResult(image, mask, vis.tri_id, vis.depth, lit_img)
+    ndotl = np.zeros((h, w))
+    ndotl[mask] = nl
+    texel = np.full((h, w, 2), -1)
+    texel[mask] = np.stack(texel_cell(s, *tex.shape[:2])[0], axis=-1)
+    return ReferenceResult(image, mask, vis.tri_id, vis.depth, lit_img, ndotl, texel)
 
 
 def gram(J: np.ndarray, r: np.ndarray):
