@@ -50,10 +50,14 @@ def mouth_opening(data_r: np.ndarray, lips: np.ndarray, depth_mm: float, min_hei
     enough = np.isfinite(vals).sum(0) >= 3
     if not enough.any():
         return none
-    crest = np.full(shape[1], np.nan)
+    # the lips' crest above and below every node in its column: a node inside an open
+    # mouth lies deep below both (a pit), not only below one (the chin-lip fold)
+    v = np.where(np.isfinite(vals), vals, -np.inf)
+    above = np.maximum.accumulate(v[::-1], axis=0)[::-1]
+    below = np.maximum.accumulate(v, axis=0)
+    crest = np.minimum(above, below)
     with np.errstate(invalid="ignore"):
-        crest[enough] = np.nanmax(vals[:, enough], axis=0)
-        deep = lips & np.isfinite(data_r) & (crest[None, :] - data_r > depth_mm)
+        deep = lips & np.isfinite(data_r) & (crest - data_r > depth_mm)
     lab, n = ndimage.label(deep)
     keep = [c for c in range(1, n + 1) if (lab == c).sum(0).max() >= min_height]
     if not keep:
@@ -72,19 +76,22 @@ def mouth_opening(data_r: np.ndarray, lips: np.ndarray, depth_mm: float, min_hei
 
 
 def crease_path(r: np.ndarray, lips: np.ndarray, start: tuple[float, float], end: tuple[float, float],
-                probe_nodes: int = 3, slope_cost: float = 0.3, corner_slack: int = 3) -> np.ndarray | None:
+                probe_nodes: int = 3, slope_cost: float = 0.3, outside_cost: float = 5.0,
+                chord_cost: float = 0.05) -> np.ndarray | None:
     """Rows (float) of the lip contact crease for columns ``start[1]..end[1]`` (ints), or None.
 
-    r (rows, cols) fitted radius (NaN outside the surface); lips: nodes allowed for the
-    path (the outer lip contour's inside); start/end (row, col): mouth corners 48 and 54.
-    The valley measure at a node is r minus the mean of r ``probe_nodes`` above and below
-    (negative in a crease); the path moves at most one row per column, pays
-    ``slope_cost`` (mm) per row step, and starts and ends within ``corner_slack`` rows of
-    the corners.
+    r (rows, cols) fitted radius (NaN outside the surface); lips: nodes inside the outer
+    lip contour; start/end (row, col): the mouth corners 48 and 54. The cost of a node is
+    its valley measure, r minus the mean of r ``probe_nodes`` above and below (mm, negative
+    in a crease), plus ``outside_cost`` outside the lips and ``chord_cost`` per squared node
+    away from the straight corner-to-corner line (a weak prior where the surface is flat).
+    The path moves at most two rows per column and pays ``slope_cost`` per row step; it
+    starts and ends at the corners' rows. Returns None when no node path joins the corners.
     """
     H, W = r.shape
-    c0, c1 = int(round(min(start[1], end[1]))), int(round(max(start[1], end[1])))
-    if c1 - c0 < 3:
+    (s_row, s_col), (e_row, e_col) = (start, end) if start[1] <= end[1] else (end, start)
+    c0, c1 = int(round(s_col)), int(round(e_col))
+    if c1 - c0 < 3 or c0 < 0 or c1 >= W:
         return None
     k = probe_nodes
     up = np.full_like(r, np.nan)
@@ -92,30 +99,30 @@ def crease_path(r: np.ndarray, lips: np.ndarray, start: tuple[float, float], end
     up[:-k] = r[k:]
     dn[k:] = r[:-k]
     valley = r - 0.5 * (up + dn)
-    allowed = lips.copy()
-    s_row, e_row = (start[0], end[0]) if start[1] <= end[1] else (end[0], start[0])
-    for col, row in ((c0, s_row), (c1, e_row)):
-        lo, hi = int(np.floor(row)) - corner_slack, int(np.ceil(row)) + corner_slack
-        allowed[max(lo, 0):hi + 1, col] = True
-    cost = np.where(allowed & np.isfinite(valley), valley, np.inf)
-    # endpoints: only near the corners
-    first = np.full(H, np.inf)
-    lo, hi = int(np.floor(s_row)) - corner_slack, int(np.ceil(s_row)) + corner_slack
-    first[max(lo, 0):hi + 1] = cost[max(lo, 0):hi + 1, c0]
-    acc = first
+    rows_idx = np.arange(H)[:, None]
+    cols_idx = np.arange(W)[None, :]
+    chord = s_row + (e_row - s_row) * (cols_idx - s_col) / max(e_col - s_col, 1e-9)
+    cost = valley + np.where(lips, 0.0, outside_cost) + chord_cost * (rows_idx - chord) ** 2
+    cost = np.where(np.isfinite(cost), cost, np.inf)
+    steps = (-2, -1, 0, 1, 2)
+    acc = np.full(H, np.inf)
+    r0 = int(np.clip(round(s_row), 0, H - 1))
+    acc[r0] = 0.0
     back = np.zeros((c1 - c0 + 1, H), np.int64)
     for t, col in enumerate(range(c0 + 1, c1 + 1), start=1):
-        cand = np.stack([np.r_[np.inf, acc[:-1]] + slope_cost, acc, np.r_[acc[1:], np.inf] + slope_cost])
+        cand = np.full((len(steps), H), np.inf)
+        for q, d in enumerate(steps):
+            src = np.arange(H) - d
+            ok = (src >= 0) & (src < H)
+            cand[q, ok] = acc[src[ok]] + slope_cost * abs(d)
         choice = np.argmin(cand, 0)
         acc = cand[choice, np.arange(H)] + cost[:, col]
-        back[t] = np.arange(H) + (choice - 1)
-    last = np.full(H, np.inf)
-    lo, hi = int(np.floor(e_row)) - corner_slack, int(np.ceil(e_row)) + corner_slack
-    last[max(lo, 0):hi + 1] = acc[max(lo, 0):hi + 1]
-    if not np.isfinite(last).any():
+        back[t] = np.arange(H) - np.array(steps)[choice]
+    r1 = int(np.clip(round(e_row), 0, H - 1))
+    if not np.isfinite(acc[r1]):
         return None
     rows = np.zeros(c1 - c0 + 1, np.int64)
-    rows[-1] = int(np.argmin(last))
+    rows[-1] = r1
     for t in range(c1 - c0, 0, -1):
         rows[t - 1] = back[t, rows[t]]
     return rows.astype(np.float64)

@@ -182,6 +182,11 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     mouth_open = bool(opening.any())
     mask &= ~opening
     cells = fix_pinches(mask)
+    lab, n_lab = ndimage.label(cells)            # cells joined by edges: keep the face's piece
+    if n_lab > 1:
+        score = np.bincount(lab[lm_nodes[:-1, :-1]], minlength=n_lab + 1)[1:]
+        size = np.bincount(lab.ravel(), minlength=n_lab + 1)[1:]
+        cells = lab == (int(np.argmax(score * 1e9 + size)) + 1)
     nodes = np.zeros(grid.shape, bool)
     for di in (0, 1):
         for dj in (0, 1):
@@ -201,8 +206,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         a = grid.angles(frame.landmarks["48"][None])
         b = grid.angles(frame.landmarks["54"][None])
         probe = max(int(round(p.crease_probe_mm / cell_mm)), 1)
-        band = lipmask & nodes
-        rows = lipsmod.crease_path(rfit, band, (a[0][0], a[1][0]), (b[0][0], b[1][0]), probe)
+        rows = lipsmod.crease_path(rfit, lipmask, (a[0][0], a[1][0]), (b[0][0], b[1][0]), probe)
         if rows is None:
             warnings.append("no lip crease found between the mouth corners: lips not separated")
         else:

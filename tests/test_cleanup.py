@@ -1,0 +1,264 @@
+"""The scan cleanup (issue 8): each step, the bad inputs, and a real-scan-like case built here:
+a merged multi-view mesh in metres with hair spikes, a shirt, duplicated vertices and
+non-manifold edges, fused lips."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from facepipe import DATA_DIR, PROJECT_ROOT
+from facepipe.cleanup import CleanupParams, clean_scan
+from facepipe.cleanup import lips, region, repair, surface
+from facepipe.errors import InputError
+from facepipe.geom.topology import boundary_loops, connected_components, manifoldness
+from facepipe.io import Mesh, read_landmarks, read_mesh, write_landmarks, write_mesh
+from facepipe.io.ict import load_ict
+from facepipe.synth.closure import Closure
+
+CANON = ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51", "57", "8")
+FAST = CleanupParams(grid_mm=1.5, target_vertices=4000, remesh_iterations=2)
+
+
+def grid_mesh(n=30, h=1.0):
+    """A flat n x n vertex grid (mm) in the xy plane, two triangles per cell."""
+    x, y = np.meshgrid(np.arange(n) * h, np.arange(n) * h)
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    g = np.arange(n * n).reshape(n, n)
+    a, b, c, d = g[:-1, :-1].ravel(), g[:-1, 1:].ravel(), g[1:, :-1].ravel(), g[1:, 1:].ravel()
+    return V, np.concatenate([np.c_[a, b, d], np.c_[a, d, c]]).astype(np.int32)
+
+
+# ----------------------------------------------------------------------------- a real-scan-like case
+
+
+@pytest.fixture(scope="module")
+def real_like():
+    """The ICT neutral face with eye caps and a mouth sheet fused to the lips, as two
+    overlapping "views" (duplicated vertices along the seam), hair spikes on the forehead,
+    a shirt below the chin, a few non-manifold edges, outlier specks; in metres."""
+    model = load_ict(DATA_DIR / "ict-face" / "ict_face_lite.npz")
+    closed = Closure(model).close(model.neutral)
+    V, F = closed.vertices.copy(), closed.faces.astype(np.int64)
+    keep = (closed.tri_kind > 0) | (model.region[np.minimum(F, model.n_vertices - 1)].max(1) == 0)
+    F = F[keep]
+    # a second view: the left half's faces again on duplicated vertices (merge must weld them)
+    left = F[(V[F][:, :, 0] > 0).all(1)]
+    dup_idx = np.unique(left)
+    remap = np.full(len(V), -1)
+    remap[dup_idx] = len(V) + np.arange(len(dup_idx))
+    V = np.concatenate([V, V[dup_idx]])
+    F = np.concatenate([F[~np.isin(np.arange(len(F)), np.flatnonzero((V[F][:, :, 0] > 0).all(1)))], remap[left]])
+    rng = np.random.default_rng(0)
+    lm = {n: model.neutral[model.landmarks68[int(n)]] for n in CANON}
+    top = lm["30"] + np.array([0.0, 75.0, -5.0])
+    # hair spikes: long thin triangles from forehead vertices
+    fh = np.flatnonzero((np.linalg.norm(V - top, axis=1) < 25))[:30]
+    tips = V[fh] + np.array([0.0, 40.0, 15.0]) + rng.normal(0, 3, (len(fh), 3))
+    base = len(V)
+    V = np.concatenate([V, tips])
+    F = np.concatenate([F, np.c_[fh[:-1], fh[1:], base + np.arange(len(fh) - 1)]])
+    # a shirt: a curved sheet below the chin
+    sx, sy = np.meshgrid(np.linspace(-150, 150, 40), np.linspace(-230, -140, 15))
+    S = np.c_[sx.ravel(), sy.ravel(), 60 - 0.004 * sx.ravel() ** 2]
+    g = np.arange(15 * 40).reshape(15, 40)
+    a, b, c, d = g[:-1, :-1].ravel(), g[:-1, 1:].ravel(), g[1:, :-1].ravel(), g[1:, 1:].ravel()
+    base = len(V)
+    V = np.concatenate([V, S])
+    F = np.concatenate([F, base + np.concatenate([np.c_[a, b, d], np.c_[a, d, c]])])
+    # non-manifold edges: a third triangle on some cheek edges
+    cheek = F[np.linalg.norm(V[F].mean(1) - (lm["48"] + np.array([-25.0, 10, 0])), axis=1) < 8][:5]
+    base = len(V)
+    V = np.concatenate([V, V[cheek[:, 0]] + np.array([0.0, 0.0, 4.0])])
+    F = np.concatenate([F, np.c_[cheek[:, 1], cheek[:, 2], base + np.arange(len(cheek))]])
+    # outlier specks floating in front of the face
+    base = len(V)
+    V = np.concatenate([V, lm["30"] + np.array([0, 0, 40.0]) + rng.normal(0, 1, (3, 3))])
+    F = np.concatenate([F, [[base, base + 1, base + 2]]])
+    return Mesh(V / 1000.0, F.astype(np.int32)), {k: v / 1000.0 for k, v in lm.items()}
+
+
+@pytest.fixture(scope="module")
+def real_clean(real_like):
+    mesh, lm = real_like
+    return clean_scan(mesh, lm, CleanupParams(target_vertices=6000), item="real-like")
+
+
+def test_real_like_scan_becomes_one_clean_surface_in_mm(real_like, real_clean):
+    mesh, lm = real_like
+    out = real_clean.mesh
+    rep = real_clean.report
+    assert rep["units_scale"] == 1000.0
+    n = len(out.vertices)
+    assert 4000 < n < 8000
+    comps = connected_components(out.faces, n)
+    assert len(np.unique(comps[np.unique(out.faces)])) == 1
+    assert all(v == 0 for v in manifoldness(out.faces, n).values()), manifoldness(out.faces, n)
+    loops = boundary_loops(out.faces, n)
+    assert len(loops) == 2, [len(x) for x in loops]          # the border and the lip slit
+    assert rep["mouth"] == "closed" and rep["lip_cut_length_mm"] > 30
+    # in mm, in the scan's frame: snapped landmarks lie near the raw ones
+    moved = [np.linalg.norm(p - lm[k] * 1000.0) for k, p in real_clean.landmarks.items()]
+    assert np.median(moved) < 2.0 and max(moved) < 8.0, moved
+    # spikes, shirt and specks are gone: nothing far above the forehead, below the chin, in front
+    chin, top = lm["8"][1] * 1000, lm["30"][1] * 1000 + 75
+    assert out.vertices[:, 1].min() > chin - 35 and out.vertices[:, 1].max() < top + 25
+    assert out.vertices[:, 2].max() < lm["30"][2] * 1000 + 5
+    assert rep["repaired"]["meshing_merge_close_vertices"] > 0
+    assert rep["repaired"]["spike_faces"] > 0
+
+
+def test_slit_follows_the_lip_contact(real_like, real_clean):
+    """The cut runs where the lips meet (the closure's fused mouth sheet between the lip
+    edges), not along the straight chord between the mouth corners."""
+    out = real_clean.mesh
+    n = len(out.vertices)
+    loops = boundary_loops(out.faces, n)
+    slit = min(loops, key=len)
+    model = load_ict(DATA_DIR / "ict-face" / "ict_face_lite.npz")
+    c = Closure(model)
+    contact = 0.5 * (model.neutral[c.mouth_upper].mean(0) + model.neutral[c.mouth_lower].mean(0))
+    assert np.abs(out.vertices[slit].mean(0)[1] - contact[1]) < 4.0
+
+
+# ----------------------------------------------------------------------------- steps
+
+
+def test_repair_merges_drops_and_makes_manifold():
+    V, F = grid_mesh(12)
+    V = np.concatenate([V, V[:12] + 1e-5])                          # duplicated vertices
+    F = np.concatenate([F, F[:3], [[0, 0, 1]], [[0, 1, len(V) - 1]]])  # duplicate + zero-area faces
+    F = np.concatenate([F, [[0, 1, 50]], [[1, 0, 60]]])             # a third and fourth face on edge 0-1
+    V = np.concatenate([V, [[5.0, 5.0, 500.0]]])                     # a spike
+    F = np.concatenate([F, [[70, 71, len(V) - 1]]])
+    V2, F2, _, counts = repair.repair(V, F)
+    assert counts["spike_faces"] >= 1 and V2[:, 2].max() < 1.0
+    assert counts["meshing_merge_close_vertices"] >= 12
+    assert counts["meshing_remove_duplicate_faces"] >= 3
+    assert all(v == 0 for k, v in manifoldness(F2, len(V2)).items() if k != "misoriented_edges")
+    assert len(V2) == len(np.unique(F2))                              # no unreferenced vertices
+
+
+def test_face_frame_warps_the_prototype_onto_the_landmarks():
+    proto = region.load_prototype()
+    R = np.array([[np.cos(0.3), 0, np.sin(0.3)], [0, 1, 0], [-np.sin(0.3), 0, np.cos(0.3)]])
+    lm = {n: R @ proto.vertices[proto.landmarks68[int(n)]] * 1.05 + np.array([10, -20, -600.0]) for n in CANON}
+    fr = region.face_frame(lm, proto)
+    for n in CANON:
+        assert np.linalg.norm(fr.warped[proto.landmarks68[int(n)]] - fr.landmarks[n]) < 1.5
+    assert np.allclose(fr.to_scan(fr.to_face(lm["30"][None]))[0], lm["30"])
+
+
+def test_fill_continues_the_curvature():
+    """A hole in a sphere cap filled by the faired fit lies on the sphere, not on a flat patch."""
+    g = surface.Grid(np.zeros(3), -0.5, -0.5, 0.01, (101, 101), 100.0)
+    I, J = np.mgrid[0:101, 0:101]
+    hole = (I - 50) ** 2 + (J - 50) ** 2 < 15 ** 2
+    rows, cols = I[~hole].ravel().astype(float), J[~hole].ravel().astype(float)
+    r = np.full(len(rows), 100.0)
+    mask = np.ones((101, 101), bool)
+    fit, _ = surface.fair_fit(g, mask, rows, cols, r, np.ones(len(r)), 0.3, 1.0)
+    assert np.abs(fit[hole] - 100.0).max() < 0.05
+
+
+def test_surface_mask_bridges_gaps_fills_holes_and_keeps_the_landmark_piece():
+    support = np.zeros((60, 60), bool)
+    support[5:55, 5:28] = True
+    support[5:55, 31:55] = True          # a 3-node gap between two halves
+    support[15:25, 10:20] = False        # a hole (wider than the gap closing)
+    support[57:60, 0:3] = True           # a speck
+    region_ = np.ones_like(support)
+    keep = np.zeros_like(support)
+    keep[30, 40] = True
+    mask, holes = surface.surface_mask(support, region_, 2, 100, keep)
+    assert mask[30, 29] and mask[20, 15] and not mask[58, 1]
+    assert holes and max(holes) <= 100
+
+
+def test_mouth_opening_tells_a_pit_from_a_crease():
+    H, W = 40, 60
+    I, J = np.mgrid[0:H, 0:W]
+    lipmask = ((I - 20) / 12.0) ** 2 + ((J - 30) / 25.0) ** 2 < 1
+    lips_r = 100 + 6 * np.exp(-((np.abs(I - 20) - 5) / 3.0) ** 2)       # two lips, a crease between
+    crease = lips_r.copy()
+    assert not lips.mouth_opening(crease, lipmask, 9.0, 3).any()
+    pit = lips_r.copy()
+    pit[(np.abs(I - 20) < 3) & (np.abs(J - 30) < 15)] = 85.0            # the inside of an open mouth
+    op = lips.mouth_opening(pit, lipmask, 9.0, 3)
+    assert op[20, 30] and not op[20, 5]
+    dark = lips_r.copy()
+    dark[19:22, 10:50] = np.nan                                          # a dropout is no opening
+    assert not lips.mouth_opening(dark, lipmask, 9.0, 3).any()
+
+
+def test_crease_path_follows_the_valley_not_the_chord():
+    H, W = 40, 60
+    I, J = np.mgrid[0:H, 0:W]
+    valley_row = 20 + 4 * np.sin(np.pi * (J - 5) / 50.0)
+    r = 100 - 3 * np.exp(-((I - valley_row) / 1.5) ** 2)
+    rows = lips.crease_path(r, np.ones((H, W), bool), (20, 5), (20, 55))
+    assert np.abs(rows - valley_row[0, 5:56]).max() <= 1.0
+
+
+def test_cut_mesh_makes_a_slit_loop():
+    V, F = grid_mesh(20)
+    path = np.arange(5, 15) + 10 * 20                   # a row of interior vertices
+    V2, F2, orig = lips.cut_mesh(V, F, path, np.array([0.0, 1.0, 0.0]))
+    assert len(orig) == len(path) - 2
+    assert len(boundary_loops(F2, len(V2))) == 2
+    assert all(v == 0 for v in manifoldness(F2, len(V2)).values())
+
+
+# ----------------------------------------------------------------------------- bad inputs
+
+
+@pytest.fixture(scope="module")
+def small_scan(real_like):
+    mesh, lm = real_like
+    return Mesh(mesh.vertices * 1000.0, mesh.faces), {k: v * 1000.0 for k, v in lm.items()}
+
+
+def expect(mesh, lm, *words):
+    with pytest.raises(InputError) as e:
+        clean_scan(mesh, lm, FAST, path="scan.ply", item="x")
+    msg = str(e.value)
+    assert "scan.ply" in msg, msg
+    for w in words:
+        assert w in msg, msg
+
+
+def test_bad_inputs_are_clear_errors(small_scan):
+    mesh, lm = small_scan
+    expect(Mesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32)), lm, "no vertices")
+    expect(Mesh(np.full((10, 3), np.nan), np.array([[0, 1, 2]] * 200, np.int32)), lm, "NaN")
+    expect(Mesh(mesh.vertices, np.zeros((0, 3), np.int32)), lm, "point cloud")
+    expect(Mesh(mesh.vertices / 1000.0, mesh.faces), lm, "another unit")              # mesh m, landmarks mm
+    far = {k: v + np.array([0, 0, 200.0]) for k, v in lm.items()}
+    expect(mesh, far, "no surface near")
+    swapped = dict(lm)
+    for a, b in (("36", "45"), ("39", "42"), ("31", "35"), ("48", "54")):
+        swapped[a], swapped[b] = lm[b], lm[a]
+    expect(mesh, swapped, "left/right swapped")
+    off = dict(lm)
+    off["48"] = lm["48"] + np.array([0, 0, 30.0])
+    expect(mesh, off, "mouth-corner landmark 48")
+
+
+def test_cli_cleans_one_file_and_refuses_overwriting_the_input(tmp_path, small_scan):
+    mesh, lm = small_scan
+    raw, pp = tmp_path / "raw.ply", tmp_path / "raw.pp"
+    write_mesh(raw, Mesh(mesh.vertices / 1000.0, mesh.faces))
+    write_landmarks(pp, {k: v / 1000.0 for k, v in lm.items()})
+    out = tmp_path / "clean.ply"
+    cmd = [sys.executable, "-m", "facepipe", "cleanup", str(raw), "--landmarks", str(pp), "--units", "m",
+           "--out", str(out)]
+    p = subprocess.run(cmd, cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    clean = read_mesh(out)
+    assert len(read_landmarks(out.with_suffix(".pp"))) == len(CANON)
+    assert out.with_suffix(".json").is_file() and np.ptp(clean.vertices[:, 0]) > 80      # mm
+    bad = subprocess.run(cmd[:-1] + [str(raw)], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=60)
+    assert bad.returncode != 0 and "Traceback" not in bad.stderr
