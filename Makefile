@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 FACEPIPE := $(BIN)/facepipe
 RUN := $(FACEPIPE) run -j $(JOBS)
 
-.PHONY: all pipeline test bench clean synth import fit register cleanup model report status info
+.PHONY: all pipeline test bench clean synth import fit register cleanup model cleanup report status info
 
 all: pipeline
 
@@ -44,6 +44,9 @@ register: $(INSTALLED)
 
 model: $(INSTALLED)
 	$(RUN) pdm model
+
+cleanup: $(INSTALLED)
+	$(RUN) cleanup
 
 report: $(INSTALLED)
 	$(RUN) report

@@ -178,6 +178,26 @@ def cmd_register(args) -> int:
     return 0
 
 
+def cmd_cleanup(args) -> int:
+    """One file: a raw scan + landmarks -> ``--out CLEAN.ply`` (mm, the scan's frame), ``CLEAN.pp``, ``CLEAN.json``."""
+    from facepipe.atomic import atomic_paths
+    from facepipe.cleanup import CleanupParams, clean_scan
+    from facepipe.io import read_landmarks, read_mesh, side_paths, write_json, write_landmarks, write_mesh
+
+    side = side_paths(args.out)
+    check_outputs([args.raw, args.landmarks], [args.out, side.landmarks, side.json])
+    result = clean_scan(read_mesh(args.raw), read_landmarks(args.landmarks), CleanupParams(units=args.units),
+                        path=args.raw)
+    with atomic_paths(args.out, side.landmarks, side.json) as (mesh_tmp, lm_tmp, json_tmp):   # all or nothing
+        write_mesh(mesh_tmp, result.mesh)
+        write_landmarks(lm_tmp, result.landmarks, mesh_name=Path(args.out).name)
+        write_json(json_tmp, {"command": "cleanup", "source": str(args.raw), **result.report})
+    for w in result.report["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"wrote {args.out}, {side.landmarks}, {side.json}")
+    return 0
+
+
 def cmd_stage(args) -> int:
     runner = _runner(args)
     return runner.run([args.stage_name], force=args.force, dry_run=args.dry_run)

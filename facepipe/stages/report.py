@@ -119,8 +119,37 @@ def _register_section(path) -> Section | None:
                     "extreme p95", "s / scan"], rows)
 
 
+def _cleanup_section(ctx) -> Section:
+    """Scan cleanup (issue 8): real scans before/after, and the numbers every cleaned scan's record holds."""
+    figures, rows = [], []
+    for item, path in sorted(ctx.inputs["real_meshes"].items()):
+        if item not in ctx.inputs["clean_meshes"]:
+            continue
+        raw, clean = read_mesh(path), read_mesh(ctx.inputs["clean_meshes"][item])
+        centre = np.median(clean.vertices, axis=0)
+        span = 1.4 * float(np.ptp(clean.vertices[:, 1]))
+        views = [render_scan(m.vertices, m.faces, m.colors, yaw_deg=25, pitch_deg=-5, size=256, centre=centre,
+                             span_mm=span) for m in (raw, clean)]
+        figures.append((f"{item}: raw | cleaned", _png(np.concatenate(views, axis=1))))
+    for item, path in sorted(ctx.inputs["clean_records"].items()):
+        r = read_json(path)
+        before = np.median(list(r["landmark_distance_before_mm"].values()))
+        after = np.median(list(r["landmark_distance_after_mm"].values()))
+        rows.append([item, r["vertices_in"], r["vertices_out"], r["pieces"], r["components"], r["boundary_loops"],
+                     r["mouth"], r["lip_cut_length_mm"], r["filled_area_mm2"], before, after, r["seconds"]])
+    return Section("Scan cleanup (paper section 2)",
+                   "Face region from the landmarks (the prototype warped onto them), repaired, holes and shadow gaps "
+                   "filled by a faired fit, lips cut apart along their crease, remeshed. Landmark distances: median "
+                   "distance (mm) of the landmarks to the raw and to the cleaned surface (after snapping). The "
+                   "numbers against the truth are in the benchmarks (cleanup_*).", figures,
+                   ["scan", "vertices in", "vertices out", "pieces in", "components", "boundary loops", "mouth",
+                    "lip cut (mm)", "filled (mm²)", "landmarks raw (mm)", "landmarks clean (mm)", "seconds"], rows)
+
+
 def run(ctx):
     sections = [_scans_section(ctx), _images_section(ctx), _real_scans_section(ctx), _photos_section(ctx)]
+    if ctx.inputs.get("clean_records"):
+        sections.append(_cleanup_section(ctx))
     if ctx.inputs.get("bench") is not None:
         reg = _register_section(ctx.inputs["bench"])
         if reg is not None:
