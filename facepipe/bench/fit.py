@@ -127,10 +127,10 @@ def real_nme(fm, build: Path, cfg, landmark_only: bool):
         img = read_image(pts.with_suffix(".png"))
         lm = read_landmarks(pts)
         P = np.array([lm[str(i)] for i in range(68)])
-        c = replace(cfg, levels=1, schedule=("pose",), iterations=(0,)) if landmark_only else cfg
+        c = replace(cfg, levels=1, schedule=("pose",), iterations=(0,), pose_rounds=0) if landmark_only else cfg
         if landmark_only:
             res = fit_image(img, fm, replace(c, light_search=False), lm, SUBSET5)
-            q = res.init_landmark_points if hasattr(res, "init_landmark_points") else res.landmarks2d
+            q = res.landmarks2d                                        # the pose from the 5 points alone
         else:
             res = fit_image(img, fm, cfg, lm, SUBSET5)
             q = res.landmarks2d
@@ -138,6 +138,40 @@ def real_nme(fm, build: Path, cfg, landmark_only: bool):
         err = np.linalg.norm(q[others] - 0.5 - P[others], axis=1).mean()
         out[pts.stem] = float(100 * err / np.linalg.norm(P[36] - P[45]))
     return out
+
+
+def full_jacobian_speedup(fm, build: Path, item: str, repeats: int = 5) -> dict:
+    """One evaluation of the objective with all columns (pose, light, shape, texture) at
+    256², analytic vs central differences through the same renderer (median ms)."""
+    from facepipe.fit import FitConfig
+    from facepipe.fit.crop import Crop, resample
+    from facepipe.fit.fit import _Renderers, build_levels, original_camera
+    from facepipe.fit.objective import Objective
+    from facepipe.io import read_image
+    from facepipe.render import Params
+
+    d = build / "synth_images"
+    truth = json.loads((d / f"{item}.json").read_text())
+    img = read_image(d / f"{item}.jpg")
+    cam0 = original_camera(img.shape[1], img.shape[0], FitConfig().focal_factor)
+    crop = Crop(0.0, 0.0, float(img.shape[1]), img.shape[1])
+    ccam = crop.camera(cam0)
+    r = _Renderers.get(fm, ccam)
+    levels = build_levels(r, *resample(img, crop), ccam, 1, ("R", "G", "B"))
+    p = Params(truth["pose"], truth["light"], truth["shape"], truth["texture"][:fm.render.n_texture])
+    times = {}
+    for mode in ("analytic", "numeric"):
+        obj = Objective(r, levels, ("R", "G", "B"), ccam, fm, jacobian=mode)
+        obj.set_level(0, p)
+        obj.evaluate(p)
+        ts = []
+        for _ in range(repeats if mode == "analytic" else 2):
+            t0 = time.perf_counter()
+            obj.evaluate(p)
+            ts.append(time.perf_counter() - t0)
+        times[mode] = 1e3 * float(np.median(ts))
+    return rec("fit_speedup_full_jacobian_256", times["numeric"] / times["analytic"], "x", "higher",
+               analytic_ms=times["analytic"], numeric_ms=times["numeric"], columns=p.to_vector().size, item=item)
 
 
 def rec(name, value, unit, better, **context):
@@ -175,6 +209,7 @@ def benchmarks(quick: bool = False) -> list[dict]:
     ra, rn = finest_iteration_ms(a["result"]), finest_iteration_ms(n["result"])
     recs.append(rec("fit_speedup_analytic_vs_numeric", rn / ra, "x", "higher", analytic_ms=ra, numeric_ms=rn,
                     analytic_rot_err=a["rot_deg"], numeric_rot_err=n["rot_deg"], item=items[0], levels=1))
+    recs.append(full_jacobian_speedup(fm, build, items[0]))
     # success from perturbed starts, no landmarks
     rng = np.random.default_rng(11)
     starts = [(np.radians(rng.uniform(-20, 20)), rng.uniform(-30, 30), rng.uniform(-30, 30)) for _ in items]
@@ -184,6 +219,11 @@ def benchmarks(quick: bool = False) -> list[dict]:
                     starts="truth + yaw U(-20,20) deg, tx, ty U(-30,30) mm, default light, no landmarks",
                     success="rotation error < 3 deg and mean landmark error < 3 px",
                     mean_rot_err=float(np.mean([e["rot_deg"] for e in pert]))))
+    band = run_synth(fm, build, items, replace(cfg, support="band", support_px=3), start_offsets=starts)
+    recs.append(rec("fit_synth_success_pct_band_support", 100 * np.mean(
+        [e["rot_deg"] < 3 and e["landmark_px"] < 3 for e in band]), "%", "higher", images=len(items),
+        support="silhouette dilated by 3 px, background colour off the face",
+        mean_rot_err=float(np.mean([e["rot_deg"] for e in band]))))
     # nlopt alternative
     nl = run_synth(fm, build, items[:3], replace(cfg, optimizer="nlopt"))
     recs.append(rec("fit_nlopt_s_256", np.mean([e["seconds"] for e in nl]), "s", "lower", images=len(nl)))

@@ -67,7 +67,7 @@ class FitConfig:
     lm_rtol: float = 1e-3
     max_reject: int = 3
     pose_rounds: int = 4
-    start_search: bool = True
+    start_search: str = "cost"
     fine_sweeps: int = 1
 
     def __post_init__(self):
@@ -384,7 +384,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     if cfg.light_search:
         p, _, _ = finit.search_light(obj, p, cfg.optimizer == "nlopt")
     if start is not None and cfg.start_search:
-        p, _ = finit.local_search(obj, p)
+        p, _ = finit.ncc_search(obj, p) if cfg.start_search == "ncc" else finit.local_search(obj, p)
         if cfg.light_search:
             obj.choose_support(p)
             p, _, _ = finit.search_light(obj, p, cfg.optimizer == "nlopt")

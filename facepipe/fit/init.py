@@ -183,6 +183,42 @@ def coarse_search(obj: Objective, base: Params, camera: Camera, face_width_mm: f
     return best
 
 
+def ncc_score(obj: Objective, params: Params, min_pixels: int = 30) -> float:
+    """Normalised cross-correlation (all channels together) between the model and the sample
+    over the model's silhouette eroded by 1 px, inside the photo; -1 when it covers fewer
+    than ``min_pixels``. Invariant to the light's gain and offset."""
+    from scipy.ndimage import binary_erosion as erode
+
+    lev = obj.levels[obj.level]
+    obj.r.camera = lev.camera
+    out = obj.r.render(obj.level_params(params))
+    obj.calls["render"] += 1
+    S = erode(out.mask, np.ones((3, 3), bool)) & lev.valid
+    if S.sum() < min_pixels:
+        return -1.0
+    m, t = out.image[S].astype(np.float64).ravel(), lev.target[S].astype(np.float64).ravel()
+    m, t = m - m.mean(), t - t.mean()
+    den = np.sqrt((m @ m) * (t @ t))
+    return float(m @ t / den) if den > 0 else -1.0
+
+
+def ncc_search(obj: Objective, params: Params, yaw_deg=(-20, -10, 0, 10, 20), shift_mm=(-30, -15, 0, 15, 30)):
+    """Best pose on a grid around ``params`` (yaw, tx, ty) by ``ncc_score``: (Params, score)."""
+    best = None
+    for yaw in np.radians(yaw_deg):
+        for dy in shift_mm:
+            for dx in shift_mm:
+                x = params.to_vector()
+                x[1] += yaw
+                x[3] += dx
+                x[4] += dy
+                p = params.from_vector(x)
+                c = ncc_score(obj, p)
+                if best is None or c > best[1]:
+                    best = (p, c)
+    return best
+
+
 def local_search(obj: Objective, params: Params, yaw_deg=(-20, -10, 0, 10, 20), shift_mm=(-30, -15, 0, 15, 30)):
     """Best pose on a grid around ``params`` (yaw, tx, ty) at the current level, for a start
     that is only roughly right: the support is the start's silhouette dilated by the largest
