@@ -50,7 +50,18 @@ def _runner(args):
     from facepipe.runner import Runner
 
     pipeline = load_pipeline(find_pipeline(args.pipeline), args.build_dir, parse_overrides(args.set or []))
-    return Runner(pipeline, jobs=getattr(args, "jobs", 1))
+    jobs = getattr(args, "jobs", 1)
+    executor, scheduler = getattr(args, "executor", None), getattr(args, "scheduler", None)
+    if scheduler and executor == "processes":
+        raise FacepipeError("--scheduler needs --executor dask (or leave --executor out)")
+    if getattr(args, "workers", None):
+        if executor != "dask" and not (executor is None and pipeline.executor == "dask"):
+            raise FacepipeError("--workers N starts a local Dask cluster: use it with --executor dask "
+                                "(for worker processes without Dask: -j N)")
+        if scheduler:
+            raise FacepipeError("--workers N starts a local cluster; with --scheduler the workers are the scheduler's")
+        jobs = args.workers
+    return Runner(pipeline, jobs=jobs, executor=executor, scheduler=scheduler)
 
 
 def cmd_run(args) -> int:
@@ -214,6 +225,10 @@ def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
 
     def runlike(p):
         p.add_argument("-j", "--jobs", type=int, default=1, help="parallel jobs (processes)")
+        p.add_argument("--executor", choices=["processes", "dask"],
+                       help="where items run (default: [pipeline] executor, else processes)")
+        p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="run the items on this Dask scheduler's workers")
+        p.add_argument("--workers", type=int, metavar="N", help="--executor dask: start a local cluster of N worker processes")
         p.add_argument("--force", action="store_true", help="rerun the named stages even when up to date")
         p.add_argument("--dry-run", action="store_true", help="only say what would run, and why")
 

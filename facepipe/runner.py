@@ -59,6 +59,7 @@ from facepipe.atomic import TMP_PREFIX, write_text
 from facepipe.codehash import data_files, entry_roots, module_closure
 from facepipe.config import ITEM_ID, Pipeline, StageSpec
 from facepipe.errors import ConfigError, FacepipeError, RunStopped, Terminated
+from facepipe.workers import pocl_threads_per_worker
 
 ALL = "_all"  # the item name of a per = "all" stage's single job
 EXIT_FAILED_ITEMS = 3
@@ -346,7 +347,8 @@ def fatal_reason(exc: BaseException, job: Job) -> str | None:
     path = str(err.filename) if err.filename else None
     in_build = path is not None and os.path.abspath(path).startswith(str(job.build.root) + os.sep)
     if err.errno in FATAL_ERRNOS or (err.errno in FATAL_IN_BUILD_ERRNOS and in_build):
-        shown = path or str(job.build.root)
+        # an error without a file name (a plain write()) is most likely the stage's own output
+        shown = path or str(next(iter(job.final_outputs.values())).parent)
         for name, tmp in job.tmp_outputs.items():  # say the file the user knows, not the temporary
             if shown == str(tmp):
                 shown = str(job.final_outputs[name])
@@ -459,8 +461,12 @@ def _signal_exit(signum, frame) -> None:
     os._exit(128 + signum)
 
 
-def _worker_init() -> None:
-    """Workers die with the runner (Linux); SIGINT/SIGTERM end them once their item is cleaned up."""
+def _worker_init(pocl_threads: int | None = None) -> None:
+    """Workers die with the runner (Linux); SIGINT/SIGTERM end them once their item is cleaned up.
+
+    ``pocl_threads``: PoCL kernel threads for this worker (:mod:`facepipe.workers`), so that the
+    pool's workers together start about one per core.
+    """
     global _IN_WORKER
     _IN_WORKER = True
     with contextlib.suppress(Exception):
@@ -469,6 +475,10 @@ def _worker_init() -> None:
         ctypes.CDLL("libc.so.6").prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     signal.signal(signal.SIGTERM, _signal_exit)
     signal.signal(signal.SIGINT, _signal_exit)
+    if pocl_threads:
+        from facepipe.workers import limit_pocl_threads
+
+        limit_pocl_threads(pocl_threads)
 
 
 def execute_in_worker(job: Job) -> JobResult:
@@ -557,7 +567,8 @@ class Runner:
         self.hashes = HashCache(self.build.state / "hashes.json")
         self._code: dict[str, tuple[str, dict[str, str]]] = {}
         self._plans: dict[str, list[ItemPlan]] = {}  # unforced plans, dropped when a stage runs
-        self._dask = None  # facepipe.dask_executor.DaskExecutor, opened by run()
+        self._dask = None  # facepipe.dask_executor.DaskExecutor, opened for the first stage with work
+        self.submitted = 0  # items handed to an executor in this runner's runs (0: a no-op rerun)
 
     # -- resolution
 
@@ -737,12 +748,11 @@ class Runner:
                     failures += self._run_stage(stage, stage in forced, dry_run)
                 clean = True
             except KeyboardInterrupt:
+                self._close_dask()  # a local cluster's workers stop first: then no temporary is being written
                 self.clean_temporaries()
                 raise
             finally:
-                if self._dask is not None:
-                    self._dask.close()
-                    self._dask = None
+                self._close_dask()
                 self.hashes.save(strict=clean)
         if failures:
             print(f"{failures} item(s) failed and are quarantined; see `facepipe status` and build/logs/",
@@ -803,6 +813,7 @@ class Runner:
         def stop_requested() -> bool:
             return bool(fatal)
 
+        self.submitted += len(jobs)
         try:
             if self.executor == "dask":
                 self._dask_executor().run(jobs, finished, stop_requested)
@@ -820,6 +831,11 @@ class Runner:
             raise RunStopped(f"{fatal[0]}; the run stopped (completed items are kept: free space or "
                              "fix the permissions, then rerun)")
         return results
+
+    def _close_dask(self) -> None:
+        if self._dask is not None:
+            self._dask.close()
+            self._dask = None
 
     def _dask_executor(self):
         if self._dask is None:
@@ -844,7 +860,8 @@ class Runner:
             job.mark_running = True
         while pending and not stop_requested():
             n_workers = min(self.jobs, len(pending))
-            pool = cf.ProcessPoolExecutor(n_workers, mp_context=mp, initializer=_worker_init)
+            pool = cf.ProcessPoolExecutor(n_workers, mp_context=mp, initializer=_worker_init,
+                                          initargs=(pocl_threads_per_worker(self.jobs),))
             procs = getattr(pool, "_processes", None)  # pid -> Process (filled as workers start): exit codes
             if procs is None:
                 procs = {}

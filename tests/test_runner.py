@@ -81,6 +81,10 @@ def mortal(ctx):
     time.sleep(ctx.params["delay"])
     ctx.outputs["out"].write_text(text.upper())
 
+def pocl_env(ctx):
+    _record(ctx)
+    ctx.outputs["out"].write_text(os.environ.get("POCL_MAX_PTHREAD_COUNT", "unset"))
+
 def disk_full(ctx):
     import errno
     _record(ctx)
@@ -646,3 +650,15 @@ def test_file_inputs_under_build_are_in_the_build_directory(tmp_path):
     runner = Runner(load_pipeline(tmp_path / "pipeline.toml", build_dir=elsewhere))
     job = runner.plan_stage("upper")[0].job
     assert job.inputs["extra"] == elsewhere / "extra.txt"
+
+
+def test_pool_workers_share_the_cores_among_their_pocl_threads(tmp_path, monkeypatch):
+    from facepipe.workers import usable_cores
+
+    monkeypatch.delenv("POCL_MAX_PTHREAD_COUNT", raising=False)
+    monkeypatch.delenv("POCL_CPU_MAX_CU_NUM", raising=False)
+    make_project(tmp_path, stages=("env",))
+    stage_like_upper(tmp_path, "env", "pocl_env")
+    assert run(tmp_path, jobs=2) == 0
+    seen = {p.read_text() for p in (tmp_path / "build/env").glob("*.txt")}
+    assert seen == {str(max(1, usable_cores() // 2))}
