@@ -73,9 +73,10 @@ def test_recovers_pose_from_perturbed_start_without_landmarks(fm, dyaw, dtx, dty
     start.pose[3] += dtx
     start.pose[4] += dty
     res = fit_image(img, fm, CFG, start=start)
-    assert rot_err_deg(res.params, truth) < 3.0                   # 128 px: 1 px ~ 2 mm at 600 mm
-    assert np.abs(res.params.pose[3:5] - truth.pose[3:5]).max() < 4.0
-    assert landmark_err(res, pts) < 1.5
+    # at 128 px (1 px ~ 2 mm at 600 mm) ty trades against the pitch: the image-space error is the sharp test
+    assert landmark_err(res, pts) < 1.0
+    assert rot_err_deg(res.params, truth) < 3.0
+    assert np.abs(res.params.pose[3:5] - truth.pose[3:5]).max() < 5.0
     assert not res.flags
 
 

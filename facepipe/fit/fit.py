@@ -57,6 +57,7 @@ class FitConfig:
     crop_margin: float = 1.3
     support_px: int = 2
     support: str = "eroded"
+    trim: float = 3.0
     photo_weight: float = 1000.0
     sigma_image: float = 0.05
     landmark_weight: float = 1.0
@@ -328,7 +329,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         levels = build_levels(r, cimg, valid, ccam, cfg.levels, bands)
         pts = None if lm_pts is None or not with_landmarks else crop.to_crop(lm_pts)
         return Objective(r, levels, bands, ccam, fm, pts, lm_idx if with_landmarks else None, weights,
-                         cfg.jacobian, cfg.support_px, cfg.support), ccam
+                         cfg.jacobian, cfg.support_px, cfg.support, cfg.trim), ccam
 
     def to_crop(p: Params, crop: Crop) -> Params:
         q = Params(p.pose.copy(), p.light.copy(), p.shape.copy(), p.texture.copy())
@@ -343,6 +344,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     # ---- initialisation -------------------------------------------------------------------
     t0 = time.perf_counter()
     init_lm_cost = None
+    candidates = []
     if start is not None:
         p0 = Params(start.pose.copy(), start.light.copy(), start.shape.copy(), start.texture.copy())
         init_how = "given start"
@@ -350,7 +352,8 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         whole = Crop(0.0, 0.0, float(max(W, H)), max(W, H))          # scale 1: original pixels
         lobj = Objective(None, [], bands, cam0, fm, lm_pts, lm_idx, weights)
         lobj.use_photo = False
-        p0, init_lm_cost = finit.from_landmarks(lobj, base)
+        candidates = finit.from_landmarks(lobj, base)
+        p0, init_lm_cost = candidates[0]
         init_how = f"pose from {lm_idx.size} landmarks"
         del whole
     else:
@@ -383,6 +386,20 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         raise InputError(where, "no face where the landmarks say: the initial model covers no photo pixels")
     if cfg.light_search:
         p, _, _ = finit.search_light(obj, p, cfg.optimizer == "nlopt")
+    if start is None and lm_pts is not None and len(candidates) > 1 and cfg.light_search:
+        # mirror-ambiguous landmark poses: the one the photo explains best (after its own light search)
+        scored = []
+        for k, (pk, _) in enumerate(candidates):
+            if k == 0:
+                pk = p
+            else:
+                pk = to_crop(pk, crop)
+                obj.choose_support(pk)
+                pk, _, _ = finit.search_light(obj, pk, cfg.optimizer == "nlopt")
+            obj.choose_support(pk)
+            scored.append((obj.evaluate(pk, np.zeros(0, np.int64), jac=False).parts["photo"], k, pk))
+        _, k, p = min(scored, key=lambda t: t[0])
+        init_how += f" (landmark solution {k + 1} of {len(candidates)}, by the photometric cost)"
     if start is not None and cfg.start_search:
         p, _ = finit.ncc_search(obj, p) if cfg.start_search == "ncc" else finit.local_search(obj, p)
         if cfg.light_search:

@@ -53,9 +53,13 @@ def frontal_guess(fm, obs: np.ndarray, idx: np.ndarray, camera: Camera, base: Pa
     return Params(pose, base.light.copy(), np.zeros_like(base.shape), np.zeros_like(base.texture))
 
 
-def from_landmarks(obj: Objective, base: Params, fit_identity: bool | None = None, iterations: int = 30):
+def from_landmarks(obj: Objective, base: Params, fit_identity: bool | None = None, iterations: int = 30,
+                   ambiguity: float = 3.0):
     """Pose (and identity when ``fit_identity``, default: 30 or more points) from ``obj``'s
-    landmark term alone. Returns (Params, landmark-only cost)."""
+    landmark term alone, from yaw starts -35°, 0°, +35°. Returns a list of (Params,
+    landmark-only cost), best first: the distinct solutions (yaw 5° or more apart) whose cost
+    is within ``ambiguity`` x the best's plus 1 (a few nearly coplanar points leave the sign
+    of a turn ambiguous; the photometric cost decides between them)."""
     fm, obs, idx = obj.fm, obj.lm_obs, obj.lm_idx
     if idx is None or idx.size < 4:
         raise InputError(None, f"pose from landmarks needs at least 4 points, got {0 if idx is None else idx.size}",
@@ -65,21 +69,25 @@ def from_landmarks(obj: Objective, base: Params, fit_identity: bool | None = Non
     try:
         start = frontal_guess(fm, obs, idx, obj.fine_camera, base)
         lo, hi = bounds(start, 3)
-        best = None
+        found = []
         for yaw in (-0.6, 0.0, 0.6):
             p = Params(start.pose.copy(), start.light, start.shape, start.texture)
             p.pose[1] = yaw
             p, ev, _ = levenberg_marquardt(obj.evaluate, p, POSE_COLS, typical_scales(p), lo, hi, iterations,
                                            rtol=1e-7)
-            if best is None or ev.cost < best[1].cost:
-                best = (p, ev)
-        p, ev = best
-        if fit_identity if fit_identity is not None else idx.size >= 30:
-            cols = np.concatenate([POSE_COLS, 14 + np.arange(fm.n_identity)])
-            p, ev, _ = levenberg_marquardt(obj.evaluate, p, cols, typical_scales(p), lo, hi, iterations, rtol=1e-7)
+            if fit_identity if fit_identity is not None else idx.size >= 30:
+                cols = np.concatenate([POSE_COLS, 14 + np.arange(fm.n_identity)])
+                p, ev, _ = levenberg_marquardt(obj.evaluate, p, cols, typical_scales(p), lo, hi, iterations,
+                                               rtol=1e-7)
+            found.append((p, ev.cost))
     finally:
         obj.use_photo = use_photo
-    return p, ev.cost
+    found.sort(key=lambda pc: pc[1])
+    out = []
+    for p, c in found:
+        if c <= ambiguity * found[0][1] + 1.0 and all(abs(p.pose[1] - q.pose[1]) > np.radians(5) for q, _ in out):
+            out.append((p, c))
+    return out
 
 
 def solve_intensities(obj: Objective, params: Params):

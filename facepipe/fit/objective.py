@@ -116,13 +116,15 @@ class Objective:
 
     def __init__(self, renderer: Renderer, levels: list[Level], bands: tuple[str, ...], fine_camera: Camera,
                  fit_model, landmarks=None, landmark_index=None, weights: Weights | None = None,
-                 jacobian: str = "analytic", support_px: int = 2, support_kind: str = "band"):
+                 jacobian: str = "analytic", support_px: int = 2, support_kind: str = "eroded",
+                 trim: float = 0.0):
         self.r, self.levels, self.bands, self.fine_camera = renderer, levels, bands, fine_camera
         self.fm = fit_model
         self.w = weights or Weights()
         self.jacobian_mode = jacobian
         self.support_px = support_px
         self.support_kind = support_kind
+        self.trim, self.trimmed = trim, 0
         self.background = None
         self.level = len(levels) - 1
         self.support = None
@@ -153,7 +155,8 @@ class Objective:
         by ``support_px``, b = 0. Inside the photo only."""
         lev = self.levels[self.level]
         self.r.camera = lev.camera
-        mask = self.r.render(self.level_params(params)).mask
+        out = self.r.render(self.level_params(params))
+        mask, self._last_image = out.mask, out.image
         self.calls["render"] += 1
         box = np.ones((3, 3), bool)
         k = self.support_px
@@ -165,7 +168,19 @@ class Objective:
         else:
             S = binary_erosion(mask, box, iterations=k) if k > 0 else mask.copy()
             self.background = np.zeros(lev.target.shape[2], np.float32)
-        self.support = S & lev.valid
+        S &= lev.valid
+        if self.trim > 0 and S.sum() > 50:
+            # outliers (hair, glasses, occluders, specular spots the model lacks): pixels whose
+            # residual exceeds trim x its robust scale (median |r| / 0.6745) leave the support
+            img = np.where(mask[..., None], self._last_image, self.background)
+            e = np.sqrt(((img[S] - lev.target[S]) ** 2).mean(axis=1))
+            scale = float(np.median(e)) / 0.6745
+            if scale > 0:
+                keep = np.zeros_like(S)
+                keep[S] = e <= self.trim * scale
+                self.trimmed = int(S.sum() - keep.sum())
+                S = keep
+        self.support = S
         self.set_background(self.background)
         return self.support
 
