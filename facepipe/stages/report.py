@@ -93,6 +93,21 @@ def _crop_around(image: np.ndarray, points: np.ndarray, margin: float = 0.6) -> 
     return image[y0:y1, x0:x1], np.array([x0, y0], float)
 
 
+def _fit_section(ctx, params_key: str, overlays_key: str, title: str, text: str) -> Section:
+    """The fits (stage fit / fit_photos): sample | model | model over sample, and a table."""
+    figures, rows = [], []
+    for item, path in sorted(ctx.inputs.get(params_key, {}).items()):
+        d = read_json(path)
+        figures.append((item, ctx.inputs[overlays_key][item]))
+        rx, ry, rz = np.degrees(d["pose"][:3])
+        rows.append([item, d["init"], rx, ry, rz, d["pose"][5], d["cost"], d["iterations"], d["seconds"]["total"],
+                     d["bands"], d["ambient_ratio"], "yes" if d["texture_solved"] else "no",
+                     "; ".join(d["flags"]) or "-"])
+    return Section(title, text, figures, ["image", "initialisation", "rot x (deg)", "rot y (deg)", "rot z (deg)",
+                                          "t z (mm)", "cost", "iterations", "seconds", "bands", "ambient ratio",
+                                          "texture solved", "flags"], rows)
+
+
 def _bench_section(path) -> Section:
     records = json.loads(path.read_text())
     rows = [[r["name"], r["value"], r["unit"], r["better"]] for r in records]
@@ -150,6 +165,13 @@ def run(ctx):
     sections = [_scans_section(ctx), _images_section(ctx), _real_scans_section(ctx), _photos_section(ctx)]
     if ctx.inputs.get("clean_records"):
         sections.append(_cleanup_section(ctx))
+    if ctx.inputs.get("fit_params"):
+        sections.append(_fit_section(ctx, "fit_params", "fit_overlays", "Fits to the synthetic photographs",
+                                     "Stage fit (paper 3.3, Figs. 5-6): sample | model | model over the sample, "
+                                     "model landmarks in green; pose from 5 landmarks, then the staged fit."))
+    if ctx.inputs.get("photo_fit_params"):
+        sections.append(_fit_section(ctx, "photo_fit_params", "photo_fit_overlays", "Fits to the real photographs",
+                                     "Stage fit_photos: the same fit from the 5 landmarks 36, 45, 30, 48, 54."))
     if ctx.inputs.get("bench") is not None:
         reg = _register_section(ctx.inputs["bench"])
         if reg is not None:
