@@ -122,7 +122,7 @@ def gauss_newton_step(renderer, params: Params, target: np.ndarray, mask: np.nda
     shrinking the face off the target does not lower the cost)."""
     JtJ, Jtr, _ = ne = renderer.jacobian(params, target, mask)
     outside = ~ne.used if mask is None else np.asarray(mask, bool) & ~ne.used
-    cost = ne.rtr + float(np.sum(np.asarray(target, np.float64)[outside] ** 2))
+    cost = ne.rtr + float(np.square(np.asarray(target)[outside], dtype=np.float64).sum())   # only those pixels in float64
     if not (np.isfinite(cost) and np.isfinite(JtJ).all()):   # e.g. a wild step put vertices behind the camera
         return params, np.inf
     idx = np.arange(Jtr.size) if active is None else np.asarray(active)

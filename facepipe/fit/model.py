@@ -8,9 +8,10 @@ landmarks are their own linear model (``landmarks_mean`` (68,3) mm, ``landmarks_
 (K,68,3) mm per unit coefficient, the same coefficients as the mesh), so a landmark may
 lie outside the rendered region (the jaw line is outside the ICT ``narrow`` face).
 
-``load_fit_model(path)`` picks the builder from the arrays in the file: today the
-ICT-FaceKit layout (``data/ict-face/ict_face_lite.npz``, with the ``synth_albedo`` texture
-when given); a file of another layout is an ``InputError`` naming what it lacks.
+``load_fit_model(path)`` picks the builder from the arrays in the file: the ICT-FaceKit
+layout (``data/ict-face/ict_face_lite.npz``, with the ``synth_albedo`` texture when given)
+or the trained model of ``facepipe.pdm`` (through ``facepipe.pdm.model.to_render_model``);
+a file of neither layout is an ``InputError``.
 """
 
 from __future__ import annotations
@@ -153,8 +154,48 @@ def read_texture(path) -> tuple[np.ndarray, np.ndarray]:
     return mean, modes
 
 
+def fit_model_from_trained(path, n_identity: int | None = None, n_expression: int | None = None,
+                           n_texture: int | None = None) -> FitModel:
+    """The trained model (``facepipe.pdm``: ``build/model/model.npz`` or its statismo HDF5) as a
+    FitModel, through the pdm package's converter ``to_render_model`` (modes scaled to unit
+    variance); its 68 landmarks are its ``landmarks68`` vertices, moving with the same modes."""
+    from facepipe.pdm.model import to_render_model
+    from facepipe.pdm.modelfile import load_model
+
+    m = load_model(path)
+    rm = to_render_model(m, n_identity, n_expression, n_texture)
+    lm = np.asarray(m.landmarks68, np.int64)
+    if lm.shape != (68,) or lm.min() < 0 or lm.max() >= rm.mean.shape[0]:
+        raise InputError(path, "the model needs 68 landmark vertex indices", "landmarks68")
+    ki = m.identity.n_modes if n_identity is None else min(n_identity, m.identity.n_modes)
+    return FitModel(rm, rm.mean[lm], rm.shape_modes[:, lm], ki, np.ones(rm.n_shape), np.ones(rm.n_texture),
+                    f"trained model {Path(path).name}: {ki} identity + {rm.n_shape - ki} expression modes, "
+                    f"{rm.n_texture} texture modes, {rm.triangles.shape[0]} triangles")
+
+
+def _is_ict(path: Path) -> bool:
+    if path.suffix != ".npz" or not path.is_file():
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            return all(k in d.files for k in ICT_KEYS)
+    except Exception:
+        return False
+
+
 def load_fit_model(path, texture_path=None, n_identity: int = 8, n_expression: int = 0,
                    n_texture: int | None = None, max_triangles: int | None = None) -> FitModel:
-    """A FitModel from a model file, the builder chosen by its layout (see module docstring)."""
-    texture = read_texture(texture_path) if texture_path else None
-    return fit_model_from_ict(path, texture, n_identity, n_expression, n_texture, max_triangles)
+    """A FitModel from a model file, the builder chosen by its layout: the ICT-FaceKit arrays
+    (with the texture of ``texture_path``, e.g. ``synth_albedo``'s), else the trained model of
+    ``facepipe.pdm`` (its own texture PCA; ``texture_path`` and ``max_triangles`` unused)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "model file not found")
+    if _is_ict(path):
+        texture = read_texture(texture_path) if texture_path else None
+        return fit_model_from_ict(path, texture, n_identity, n_expression, n_texture, max_triangles)
+    try:
+        return fit_model_from_trained(path, n_identity, n_expression, n_texture)
+    except InputError as e:
+        raise InputError(path, f"not a model of a known layout (neither the ICT-FaceKit arrays {list(ICT_KEYS)} "
+                               f"nor a trained facepipe model: {e})") from None
