@@ -59,14 +59,28 @@ def test_self_registration_under_known_deformation_recovers_it(proto, deformed_s
     V, F, lm, truth = deformed_scan
     reg = register(V, F, lm, proto, Params(method="geodesic"))
     err = np.linalg.norm(reg.vertices - truth, axis=1)
-    eu = register(V, F, lm, proto, Params(method="euclidean"))
-    err_eu = np.linalg.norm(eu.vertices - truth, axis=1)
     assert reg.vertices.shape == proto.vertices.shape
-    # measured: geodesic 0.97 / 4.1 mm (mean / p95), Euclidean-only 0.87 / 3.5 mm
-    assert err.mean() < 1.3 and np.percentile(err, 95) < 5.0, (err.mean(), np.percentile(err, 95))
-    assert err.mean() <= 1.3 * err_eu.mean()
+    # the same surface, smoothly deformed, exact landmarks: recovered to about the scan's
+    # resolution (edges ~2.5 mm; measured 0.97 / 3.7 mm mean / p95, the largest errors where
+    # the lower face slides 12 mm along itself between the landmarks)
+    assert err.mean() < 1.2 and np.percentile(err, 95) < 4.5, (err.mean(), np.percentile(err, 95))
     assert reg.used == list(CANON) and reg.missing == []
     assert (reg.flags & FLAG_MISSING).sum() < 0.02 * len(err)      # the whole prototype is under the scan
+
+
+def test_refinement_beats_the_landmark_warp_under_landmark_noise(proto, deformed_scan):
+    """With annotation-like noise on the landmarks (1.5 mm RMS, as the simulated scans) the dense
+    refinement must do better than the Euclidean TPS + closest point (which follows every
+    landmark's error), and the paper's plain combination must not beat the project's method."""
+    V, F, lm, truth = deformed_scan
+    rng = np.random.default_rng(0)
+    noisy = {n: p + rng.normal(0.0, 1.5 / np.sqrt(3), 3) for n, p in lm.items()}
+    err = {m: np.linalg.norm(register(V, F, noisy, proto, Params(method=m)).vertices - truth, axis=1)
+           for m in ("geodesic", "euclidean", "paper")}
+    # measured: geodesic 1.34 mm, euclidean 1.58 mm, paper 1.96 mm (mean)
+    assert err["geodesic"].mean() < 0.92 * err["euclidean"].mean(), {m: e.mean() for m, e in err.items()}
+    assert err["geodesic"].mean() < err["paper"].mean()
+    assert err["geodesic"].mean() < 1.6
 
 
 def test_single_embeddings_and_paper_run_and_land_on_the_scan(proto, deformed_scan):
@@ -116,6 +130,8 @@ def test_missing_landmarks_are_reported_and_too_few_refused(proto, deformed_scan
     partial = {k: v for k, v in lm.items() if k not in ("8", "48")}
     reg = register(V, F, partial, proto, Params())
     assert set(reg.missing) == {"8", "48"} and len(reg.used) == 11
+    assert np.linalg.norm(reg.vertices - truth, axis=1).mean() < 2.0
+    reg = register(V, F, partial, proto, Params(embeddings=True))
     assert any("36/45/8" in n for n in reg.notes)                 # the triple with the chin is skipped
     assert np.linalg.norm(reg.vertices - truth, axis=1).mean() < 2.0
     with pytest.raises(RegistrationError, match="need at least 8"):
@@ -128,6 +144,11 @@ def test_swapped_and_off_surface_landmarks_are_dropped(proto, deformed_scan):
     bad["36"], bad["45"] = lm["45"], lm["36"]
     reg = register(V, F, bad, proto, Params())
     assert {"36", "45"} <= set(reg.missing) and any("swapped" in n for n in reg.notes)
+    same = dict(lm)
+    same["51"] = lm["33"] + np.array([0.0, 0.0, 0.1])            # two landmarks at one point
+    reg = register(V, F, same, proto, Params())
+    assert {"33", "51"} <= set(reg.missing) and any("coincide" in n for n in reg.notes)
+    assert np.linalg.norm(reg.vertices - truth, axis=1).mean() < 2.0
     far = dict(lm)
     far["30"] = lm["30"] + np.array([0.0, 0.0, 40.0])
     reg = register(V, F, far, proto, Params())
@@ -174,3 +195,22 @@ def test_register_scan_writes_confidence_and_record(tmp_path, proto, deformed_sc
     write_landmarks(lmp, {k: lm[k] for k in CANON[:3]})
     with pytest.raises(InputError, match="s.ply"):
         register_scan(scan, lmp, proto, Params())
+
+
+def test_arap_refinement_pulls_a_perturbed_start_back_onto_the_surface(proto):
+    """Known answer: the scan is the prototype under a rigid motion, the start is that motion
+    plus a smooth 4 mm bump; the refinement removes the bump (normal and tangential)."""
+    from facepipe.register.refine import RefineParams, arap_refine
+    from facepipe.register.registration import ScanSide
+    ang = np.radians(20.0)
+    R = np.array([[1, 0, 0], [0, np.cos(ang), -np.sin(ang)], [0, np.sin(ang), np.cos(ang)]])
+    truth = proto.vertices @ R.T + np.array([1.0, 2.0, 3.0])
+    scan = ScanSide(truth, proto.faces, Params())
+    bump = 4.0 * np.exp(-((proto.vertices[:, 0] - 20.0) ** 2 + proto.vertices[:, 1] ** 2) / 800.0)
+    start = truth + bump[:, None] * np.array([0.6, 0.0, 0.8])
+    li = np.array([proto.landmarks[n] for n in CANON])
+    Y, w, C, _ = arap_refine(scan.query, scan.face_normals(), scan.border_face, truth, proto.faces, start, li,
+                             truth[li], RefineParams(prior_weight=0.0))
+    err0 = np.linalg.norm(start - truth, axis=1)
+    err = np.linalg.norm(Y - truth, axis=1)
+    assert err0.max() > 3.9 and err.max() < 0.3 and err.mean() < 0.05, (err.mean(), err.max())

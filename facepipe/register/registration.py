@@ -12,7 +12,17 @@ resistant mean of the 4 candidates per prototype vertex.
 - ``"embedding:K"``: the K-th geodesic embedding alone.
 - ``"paper"``: the paper's combination exactly: 4 candidates, geometric median (Weiszfeld),
   then the closest scan point.
-- ``"geodesic"``: the project's method (the stage's default), the paper's made to work:
+- ``"geodesic"``: the project's method (the stage's default), the paper's made to work.
+  Measured on the sample scans, the geodesic embeddings make the start of the refinement
+  worse, not better (extreme class 4.1 vs 3.7 mm mean on 5 scans), so by default
+  (``embeddings = False``) the refinement starts from the Euclidean candidate alone and
+  steps 1-2 reduce to it; ``embeddings = True`` restores them:
+  0. dense refinement (``refine = "arap"``, :mod:`facepipe.register.refine`): an
+     as-rigid-as-possible deformation of the similarity-aligned prototype alternated with
+     point-to-plane closest points (robust and normal-compatibility weights), landmarks
+     as soft constraints, stiffness coarse to fine, from the result of steps 1-3; every
+     vertex with the scan under it is then snapped onto the scan, the others (step 4)
+     are placed by the deformation alone;
   1. each embedding's candidate is weighted by how well conditioned the embedding is at
      that point on *both* meshes (the second singular value of the three unit geodesic
      gradients: 1 where they spread, 0 where they are parallel and the embedded surface
@@ -74,9 +84,16 @@ class Params:
     missing_mm: a vertex farther than this from the scan after the warp is flagged missing.
     refine_rounds / refine_anchors: dense re-warp rounds and anchors per round.
     landmark_tolerance_mm: a landmark farther than this from the scan surface, or from the
-    similarity-aligned prototype landmark by more than ``outlier_landmark_mm``, is dropped.
+    similarity-aligned prototype landmark by more than ``outlier_landmark_mm``, is dropped;
+    two landmarks closer than ``coincide_mm`` to each other are both dropped.
     heat_t_mm2: the heat method's time step t (mm²), the same on both meshes.
     proto_geodesics: "heat" (on the prototype upsampled once, errs like the scan's) or "exact".
+    refine: "arap" (method ``geodesic``: the dense ARAP non-rigid refinement of
+    :mod:`facepipe.register.refine` from the combined candidates) or "none".
+    embeddings: False: ``geodesic`` without the geodesic embeddings (the Euclidean candidate
+    alone starts the refinement; for the ablation). arap_*: :class:`RefineParams` (schedule
+    of stiffnesses, alternations per stiffness, landmark weight, pull towards the start,
+    robust scale in mm).
     """
 
     method: str = "geodesic"
@@ -95,8 +112,16 @@ class Params:
     refine_anchors: int = 300
     landmark_tolerance_mm: float = 10.0
     outlier_landmark_mm: float = 45.0
+    coincide_mm: float = 1.0
     heat_t_mm2: float = 4.0
     proto_geodesics: str = "heat"
+    refine: str = "arap"
+    embeddings: bool = False
+    arap_schedule: tuple[float, ...] = (30.0, 10.0, 4.0, 2.0, 1.0)
+    arap_iterations: int = 3
+    arap_landmark_weight: float = 5.0
+    arap_prior_weight: float = 0.2
+    arap_robust_mm: float = 10.0
 
 
 @dataclass
@@ -116,6 +141,7 @@ class Prototype:
     _domain: tuple[np.ndarray, np.ndarray] | None = None
     _cond: dict[tuple, np.ndarray] = field(default_factory=dict)
     _heat: HeatGeodesics | None = None
+    _arap: object = None
 
     def domain(self) -> tuple[np.ndarray, np.ndarray]:
         if self._domain is None:
@@ -124,6 +150,14 @@ class Prototype:
                 corners = self.vertices[[self.landmarks["48"], self.landmarks["54"]]]
             self._domain = geodesic_domain(self.vertices, self.faces, self.max_loop_mm, corners)
         return self._domain
+
+    def arap_solver(self, rest: np.ndarray):
+        """An :class:`~facepipe.register.refine.ArapSolver` on ``rest`` (the edge structure
+        is the prototype's; built once, the rest shape replaced per scan)."""
+        from facepipe.register.refine import ArapSolver
+        if self._arap is None:
+            self._arap = ArapSolver(rest, self.faces)
+        return self._arap.with_rest(rest)
 
     def distances(self, name: str, solver: str = "exact", t_mm2: float = 4.0) -> np.ndarray:
         """Geodesic distances (P,) mm from landmark ``name`` (cached): ``solver`` "exact", or
@@ -264,6 +298,7 @@ class ScanSide:
         self._heat: HeatGeodesics | None = None
         self.mouth_corners: np.ndarray | None = None    # (2,3): set from landmarks 48, 54 when given
         self._domain = None
+        self._fn: np.ndarray | None = None
         bnd = igl.is_border_vertex(self.F) if hasattr(igl, "is_border_vertex") else None
         if bnd is None:
             edges = igl.boundary_facets(self.F)
@@ -273,6 +308,15 @@ class ScanSide:
         self.border_face = self.border_vertex[self.F].any(1)
         self.components = np.asarray(igl.vertex_components(self.F), np.int64) if hasattr(igl, "vertex_components") \
             else _components(self.F, len(self.V))
+
+    def face_normals(self) -> np.ndarray:
+        """Unit face normals (M,3) of the scan (cached)."""
+        if self._fn is None:
+            e1 = self.V[self.F[:, 1]] - self.V[self.F[:, 0]]
+            e2 = self.V[self.F[:, 2]] - self.V[self.F[:, 0]]
+            n = np.cross(e1, e2)
+            self._fn = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        return self._fn
 
     def heat(self) -> HeatGeodesics:
         if self._heat is None:
@@ -328,6 +372,17 @@ def select_landmarks(scan: ScanSide, scan_lm: dict[str, np.ndarray], proto: Prot
             else:
                 keep.append(n)
         used = keep
+    if len(used) >= 2:
+        # two landmarks at (nearly) the same point (a landmarker or snapping slip): which one is
+        # right is unknown, both dropped
+        P = np.array([scan_lm[n] for n in used])
+        dd = np.linalg.norm(P[:, None] - P[None], axis=2) + np.eye(len(used)) * 1e9
+        bad = set()
+        for i, j in zip(*np.nonzero(np.triu(dd < params.coincide_mm))):
+            bad |= {used[i], used[j]}
+            notes.append(f"landmarks {used[i]} and {used[j]} coincide ({dd[i, j]:.2f} mm apart), both dropped")
+        missing.extend(n for n in used if n in bad)
+        used = [n for n in used if n not in bad]
     if len(used) >= 4:
         # two landmarks swapped (left/right mix-up): exchanging them fits a similarity far better
         src = proto.vertices[[proto.landmarks[n] for n in used]]
@@ -485,7 +540,10 @@ def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: 
         spread = np.sqrt((np.linalg.norm(C - M[:, None], axis=2) ** 2).mean(1))
         flags = _missing_flags(scan, d2e, trie, params)
     elif method == "geodesic":
-        X, spread, flags, W = _geodesic(scan, proto, used, scan_landmarks, params, W, Ce, cands, cache, triples())
+        trs = triples() if params.embeddings else []
+        X, spread, flags, W = _geodesic(scan, proto, used, scan_landmarks, params, W, Ce, cands, cache, trs)
+        if params.refine == "arap":
+            X, flags = _arap(scan, proto, used, scan_landmarks, params, X, flags)
         d2 = np.zeros(P)
     elif method == "rigid_icp":
         src = proto.vertices[[proto.landmarks[n] for n in used]]
@@ -525,6 +583,29 @@ def _confidence(flags: np.ndarray, spread: np.ndarray, params: Params) -> np.nda
     s = np.nan_to_num(spread, nan=0.0)
     c = np.exp(-(s / params.agree_mm) ** 2)
     return np.where(flags > 0, 0.0, c).astype(np.float32)
+
+
+def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start: np.ndarray, flags: np.ndarray):
+    """Dense ARAP refinement (:func:`facepipe.register.refine.arap_refine`) from ``start``
+    (P,3), the rest shape the prototype similarity-aligned to the landmarks; then every
+    vertex with the scan under it snapped onto the scan surface, the others (FLAG_MISSING:
+    farther than ``missing_mm`` from the scan, or off its border) placed by the deformation
+    alone. Returns (X (P,3), flags (P,) with FLAG_MISSING recomputed, FLAG_DISAGREE kept)."""
+    from facepipe.register.refine import RefineParams, arap_refine
+    li = np.array([proto.landmarks[n] for n in used])
+    lp = np.array([scan_lm[n] for n in used])
+    s, R, t = similarity(proto.vertices[li], lp)
+    rest = proto.vertices @ R.T * s + t
+    rp = RefineParams(schedule=tuple(params.arap_schedule), iterations=params.arap_iterations,
+                      landmark_weight=params.arap_landmark_weight, prior_weight=params.arap_prior_weight,
+                      robust_mm=params.arap_robust_mm)
+    Y, _, C, tri = arap_refine(scan.query, scan.face_normals(), scan.border_face, rest, proto.faces, start, li, lp,
+                               rp, solver=proto.arap_solver(rest))
+    d2 = ((Y - C) ** 2).sum(1)
+    miss = _missing_flags(scan, d2, tri, params)
+    flags = (flags & FLAG_DISAGREE) | miss
+    X = np.where(flags[:, None] > 0, Y, C)
+    return X, flags
 
 
 def _geodesic(scan, proto, used, scan_lm, params: Params, W, Ce, cands, cache, triples):

@@ -1,0 +1,187 @@
+"""Dense non-rigid refinement of a registration (the project's addition to paper §3.1, step 1).
+
+:func:`arap_refine` deforms the prototype onto the scan from an initial placement (the
+landmark TPS warp, or the combined candidates): an as-rigid-as-possible (ARAP) deformation
+of the prototype surface, alternated with closest surface points, in a coarse-to-fine
+stiffness schedule. Energy (all lengths mm) over the deformed prototype vertices Y (P,3):
+
+    E(Y, R) = Σ_i ρ_i [ (n_i·(y_i − c_i))² + ε |y_i − c_i|² ]            closest points c_i
+            + λ Σ_(i,j) |(y_i − y_j) − ½(R_i + R_j)(x_i − x_j)|²          ARAP on the rest shape x
+            + μ Σ_l |y_l − L_l|²                                           landmarks, soft
+
+n_i: the scan's normal at c_i (point-to-plane: the surface may slide tangentially under the
+prototype, the prior decides where), ε: a small point-to-point share. ρ_i: robust weights
+(Tukey biweight of |y_i − c_i| with scale ``robust_mm``, times 0 where the normals are
+incompatible, where c_i is on the scan's border with y_i off it, or where the prototype
+vertex is excluded from the data term, e.g. the prototype's inward-rolled inner lips). x:
+the prototype similarity-aligned to the landmarks (scale included, so an identity of a
+different size is not a stretch). The local step (R_i per vertex, SVD of the one-ring's
+covariance) and the global step (one sparse 3P×3P solve, SuperLU) alternate; λ falls
+through ``schedule``. Vertices with no data (no scan under them) are placed by the
+deformation alone: ARAP carries them along with their registered neighbours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from facepipe.register.surface import SurfaceQuery, on_surface
+
+
+@dataclass
+class RefineParams:
+    """schedule: ARAP stiffnesses λ, coarse to fine (per edge, relative to a data vertex's weight 1);
+    iterations: alternations per stiffness. landmark_weight: μ. robust_mm: Tukey scale of
+    the closest-point distance. max_angle_deg: normal compatibility. point_weight: ε."""
+
+    schedule: tuple[float, ...] = (30.0, 10.0, 4.0, 2.0, 1.0)
+    iterations: int = 3
+    landmark_weight: float = 5.0
+    robust_mm: float = 10.0
+    max_angle_deg: float = 60.0
+    point_weight: float = 0.1
+    prior_weight: float = 0.05
+
+
+def edges_of(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges (E,2) of a triangle mesh (faces (T,3))."""
+    F = np.asarray(faces, np.int64)
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    e = np.sort(e, 1)
+    return np.unique(e, axis=0)
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (N,3)."""
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n = np.zeros_like(V)
+    for k in range(3):
+        np.add.at(n, F[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+class ArapSolver:
+    """ARAP of a fixed mesh (rest vertices (P,3) mm, faces (T,3)): the edge structure and
+    the graph Laplacian built once; :meth:`solve` does the global step for given data
+    weights/targets/normals, :meth:`rotations` the local step."""
+
+    def __init__(self, rest: np.ndarray, faces: np.ndarray):
+        self.X = np.asarray(rest, np.float64)
+        self.F = np.asarray(faces, np.int64)
+        self.P = len(self.X)
+        self.E = edges_of(self.F)
+        i, j = self.E[:, 0], self.E[:, 1]
+        P = self.P
+        w = np.ones(len(self.E))
+        A = sp.coo_matrix((w, (i, j)), shape=(P, P))
+        A = (A + A.T).tocsr()
+        self.L = (sp.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()      # graph Laplacian (P,P)
+        self.L3 = sp.kron(self.L, sp.identity(3), format="csr")             # interleaved x,y,z
+        self.e = self.X[i] - self.X[j]                                       # rest edges (E,3)
+        # incidence (E,P): +1 at i, -1 at j
+        self.B = sp.coo_matrix((np.concatenate([np.ones(len(i)), -np.ones(len(i))]),
+                                (np.tile(np.arange(len(i)), 2), np.concatenate([i, j]))),
+                               shape=(len(i), P)).tocsr()
+
+    def with_rest(self, rest: np.ndarray) -> "ArapSolver":
+        """A copy sharing the edge structure and Laplacian, with rest vertices ``rest`` (P,3)."""
+        other = object.__new__(ArapSolver)
+        other.__dict__.update(self.__dict__)
+        other.X = np.asarray(rest, np.float64)
+        other.e = other.X[self.E[:, 0]] - other.X[self.E[:, 1]]
+        return other
+
+    def rotations(self, Y: np.ndarray) -> np.ndarray:
+        """Local step: per-vertex best rotations (P,3,3) mapping rest one-ring edges onto Y's."""
+        i, j = self.E[:, 0], self.E[:, 1]
+        d = Y[i] - Y[j]
+        C = np.einsum("ea,eb->eab", d, self.e)                               # (E,3,3): d e^T
+        S = np.zeros((self.P, 3, 3))
+        np.add.at(S, i, C)
+        np.add.at(S, j, C)
+        U, _, Vt = np.linalg.svd(S)
+        R = U @ Vt
+        neg = np.linalg.det(R) < 0
+        if neg.any():
+            U[neg, :, -1] *= -1
+            R[neg] = U[neg] @ Vt[neg]
+        return R
+
+    def solve(self, R: np.ndarray, stiffness: float, data_w: np.ndarray, targets: np.ndarray,
+              normals: np.ndarray, point_weight: float, lm_idx: np.ndarray, lm_pos: np.ndarray,
+              lm_weight: float, prior: np.ndarray | None = None, prior_weight: float = 0.0,
+              x0: np.ndarray | None = None) -> np.ndarray:
+        """Global step: the Y (P,3) minimising the energy for fixed rotations R (P,3,3);
+        ``prior`` (P,3) pulled towards with ``prior_weight``; ``x0`` (P,3): start of the
+        iterative solve (None: a direct sparse solve)."""
+        i, j = self.E[:, 0], self.E[:, 1]
+        re = 0.5 * np.einsum("eab,eb->ea", R[i] + R[j], self.e)              # (E,3) rotated rest edges
+        b = self.B.T @ re                                                    # (P,3)
+        # data blocks ρ (n nᵀ + ε I) per vertex, interleaved
+        N = normals
+        blk = data_w[:, None, None] * (np.einsum("pa,pb->pab", N, N) + point_weight * np.eye(3)[None])
+        rhs_d = np.einsum("pab,pb->pa", blk, targets)
+        if prior is not None and prior_weight > 0:
+            blk += prior_weight * np.eye(3)[None]
+            rhs_d += prior_weight * prior
+        blk[lm_idx] += lm_weight * np.eye(3)[None]
+        rhs_d[lm_idx] += lm_weight * lm_pos
+        rows = (3 * np.arange(self.P)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, 2)
+        cols = (3 * np.arange(self.P)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, 1)
+        D = sp.coo_matrix((blk.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * self.P, 3 * self.P))
+        A = (stiffness * self.L3 + D + 1e-9 * sp.identity(3 * self.P)).tocsr()
+        rhs = (stiffness * b + rhs_d).ravel()
+        if x0 is None:
+            return spla.spsolve(A.tocsc(), rhs).reshape(self.P, 3)
+        # symmetric positive definite: conjugate gradients from the current shape (Jacobi
+        # preconditioner), far cheaper than a fresh factorisation per alternation
+        Minv = sp.diags(1.0 / A.diagonal())
+        y, info = spla.cg(A, rhs, x0=np.asarray(x0, np.float64).ravel(), rtol=1e-8, maxiter=2000, M=Minv)
+        if info != 0:
+            y = spla.spsolve(A.tocsc(), rhs)
+        return y.reshape(self.P, 3)
+
+
+def tukey(r: np.ndarray, c: float) -> np.ndarray:
+    """Tukey biweight (1 − (r/c)²)² for |r| < c, else 0."""
+    return np.clip(1.0 - (r / c) ** 2, 0.0, None) ** 2
+
+
+def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_border_face: np.ndarray,
+                rest: np.ndarray, faces: np.ndarray, Y0: np.ndarray, lm_idx: np.ndarray, lm_pos: np.ndarray,
+                params: RefineParams, exclude: np.ndarray | None = None, solver: ArapSolver | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Deform the prototype (rest (P,3) mm, faces (T,3)) from ``Y0`` (P,3) onto the scan.
+
+    scan_query: the scan's surface queries; scan_face_normals (M,3) unit; scan_border_face
+    (M,) bool. lm_idx (K,) prototype vertices with scan positions lm_pos (K,3) (soft).
+    exclude (P,) bool: vertices never given a data term. Returns (Y (P,3) the deformed
+    prototype (not snapped), final data weights (P,), closest points (P,3), their
+    triangles (P,)).
+    """
+    S = solver or ArapSolver(rest, faces)
+    Y = np.asarray(Y0, np.float64).copy()
+    cos_max = np.cos(np.radians(params.max_angle_deg))
+    excl = np.zeros(len(Y), bool) if exclude is None else np.asarray(exclude, bool)
+    w = np.zeros(len(Y))
+    for lam in params.schedule:
+        for _ in range(params.iterations):
+            d2, tri, bary = scan_query.query(Y)
+            C = on_surface(scan_query.V, scan_query.F, tri, bary)
+            n_s = scan_face_normals[tri]
+            n_p = vertex_normals(Y, S.F)
+            d = np.sqrt(d2)
+            w = tukey(d, params.robust_mm)
+            w[(n_s * n_p).sum(1) < cos_max] = 0.0
+            w[scan_border_face[tri] & (d > 1.0)] = 0.0
+            w[excl] = 0.0
+            R = S.rotations(Y)
+            Y = S.solve(R, lam, w, C, n_s, params.point_weight, lm_idx, lm_pos, params.landmark_weight,
+                        Y0, params.prior_weight, x0=Y)
+    d2, tri, bary = scan_query.query(Y)
+    C = on_surface(scan_query.V, scan_query.F, tri, bary)
+    return Y, w, C, tri
