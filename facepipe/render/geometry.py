@@ -35,7 +35,8 @@ def light_direction(az: float, el: float):
 
 class Topology:
     """Per-mesh constants: triangles (M,3), their transpose ``corners`` (3,M) and the
-    vertex-face incidence (N,M) sparse matrix (``incidence``; ``incidence32`` in float32)."""
+    vertex-face incidence (N,M) sparse matrix (``incidence``; ``incidence32_t``: its
+    transpose in float32)."""
 
     def __init__(self, triangles: np.ndarray, n_vertices: int):
         self.triangles = np.asarray(triangles, dtype=np.int64)
@@ -44,7 +45,7 @@ class Topology:
         rows = self.triangles.ravel()
         cols = np.repeat(np.arange(m), 3)
         self.incidence = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_vertices, m))
-        self.incidence32 = self.incidence.astype(np.float32)
+        self.incidence32_t = sp.csr_matrix(self.incidence.T, dtype=np.float32)   # (M,N)
         self._normal_terms: tuple | None = None
 
     def mode_edges(self, modes: np.ndarray):
@@ -92,14 +93,19 @@ def normal_derivatives(topo: Topology, n: np.ndarray, length: np.ndarray, X: np.
     (d1_i, d2_i: mode i's edges, ``Topology.mode_edges``); the vertex sums m = sum_f m_f and
     dn = (dm - n (n . dm)) / |m|. O(k M) per call (M triangles); dm in float32 (the
     derivative table is float32; 3x faster than float64 at 40 modes on the 18k-triangle face)."""
-    d1, d2 = topo.mode_edges(modes)
+    d1, d2 = topo.mode_edges(modes)                                     # (3,K,M)
     P = np.take(np.ascontiguousarray(X.T, dtype=np.float32), topo.corners, axis=1)   # (3 xyz, 3 corners, M)
     e1, e2 = (P[:, 1] - P[:, 0])[:, None], (P[:, 2] - P[:, 0])[:, None]  # (3,1,M)
     a, b = d1[:, :k], d2[:, :k]                                         # (3,k,M)
-    dmf = np.stack([a[1] * e2[2] - a[2] * e2[1] + e1[1] * b[2] - e1[2] * b[1],
-                    a[2] * e2[0] - a[0] * e2[2] + e1[2] * b[0] - e1[0] * b[2],
-                    a[0] * e2[1] - a[1] * e2[0] + e1[0] * b[1] - e1[1] * b[0]])   # (3,k,M)
-    dm = (topo.incidence32[rows] @ dmf.reshape(3 * k, -1).T).T.reshape(3, k, rows.size)   # (3,k,R)
+    dmf = np.empty((3, k, a.shape[-1]), np.float32)                     # dm_f/dc (3,k,M)
+    tmp = np.empty(a.shape[1:], np.float32)
+    for c in range(3):                                                  # a x e2 + e1 x b, in place
+        c1, c2, o = (c + 1) % 3, (c + 2) % 3, dmf[c]
+        np.multiply(a[c1], e2[c2], out=o)
+        o -= np.multiply(a[c2], e2[c1], out=tmp)
+        o += np.multiply(e1[c1], b[c2], out=tmp)
+        o -= np.multiply(e1[c2], b[c1], out=tmp)
+    dm = (dmf.reshape(3 * k, -1) @ topo.incidence32_t).reshape(3, k, -1)[:, :, rows]   # (3,k,R)
     nT = n.T[:, None]                                                 # (3,1,R)
     along = nT[0] * dm[0] + nT[1] * dm[1] + nT[2] * dm[2]
     return (dm - nT * along) / length
