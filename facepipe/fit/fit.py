@@ -176,11 +176,13 @@ class _Renderers:
 
     @classmethod
     def get(cls, fm: FitModel, camera: Camera) -> Renderer:
-        key = (id(fm.render), fm.render.channels)
+        key = id(fm.render)
         r = cls.cache.get(key)
         if r is None or r.model is not fm.render:
             r = Renderer(fm.render, camera)
-            cls.cache = {k: v for k, v in cls.cache.items() if v.model is not fm.render} | {key: r}
+            if len(cls.cache) >= 4:                      # a few models per process (colour, grey, ...)
+                cls.cache.pop(next(iter(cls.cache)))
+            cls.cache[key] = r
         r.camera = camera
         return r
 

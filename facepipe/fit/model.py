@@ -72,10 +72,12 @@ class FitModel:
         m = self.render
         if m.channels == 1:
             return self
-        rm = RenderModel(m.mean, m.shape_modes, m.triangles, m.uv, m.texture_mean.mean(axis=2, keepdims=True),
-                         m.texture_modes.mean(axis=3, keepdims=True))
-        return FitModel(rm, self.landmarks_mean, self.landmarks_modes, self.n_identity, self.shape_var,
-                        self.texture_var, self.source + " (grey)")
+        if getattr(self, "_grey", None) is None:           # one grey model (and so one Renderer) per model
+            rm = RenderModel(m.mean, m.shape_modes, m.triangles, m.uv, m.texture_mean.mean(axis=2, keepdims=True),
+                             m.texture_modes.mean(axis=3, keepdims=True))
+            self._grey = FitModel(rm, self.landmarks_mean, self.landmarks_modes, self.n_identity, self.shape_var,
+                                  self.texture_var, self.source + " (grey)")
+        return self._grey
 
 
 def _expression_basis(deltas: np.ndarray, n: int):

@@ -19,7 +19,6 @@ from facepipe.atomic import atomic_path, write_text
 from facepipe.fit.crop import resample
 from facepipe.fit.fit import FitResult
 from facepipe.io import write_exr, write_image, write_landmarks
-from facepipe.render import Renderer
 
 
 def _num(v):
@@ -57,7 +56,9 @@ def params_dict(res: FitResult, extra: dict | None = None) -> dict:
 
 def render_original(res: FitResult, fm, image: np.ndarray):
     """(render (H,W,C), mask (H,W)) of the fitted model at the original resolution."""
-    r = Renderer(fm.render if image.shape[2] == fm.render.channels else fm.grey().render, res.camera)
+    from facepipe.fit.fit import _Renderers
+
+    r = _Renderers.get(fm if image.shape[2] == fm.render.channels else fm.grey(), res.camera)
     out = r.render(res.params)
     return out.image, out.mask
 
