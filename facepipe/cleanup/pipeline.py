@@ -52,7 +52,7 @@ class CleanupParams:
     region_margin_mm: float = 0.0       # grow (+) or shrink (-) the prototype's outline
     forehead_margin_mm: float = 0.0     # extra growth above the brows
     surface_tolerance_mm: float = 25.0  # data farther than this from the warped prototype is dropped
-    grid_mm: float = 1.0                # spacing of the radial fit's grid
+    grid_mm: float = 1.5                # spacing of the radial fit's grid
     smoothness: float = 0.3             # fairing weight (relative to the data weight per node)
     huber_mm: float = 0.8               # robust fit: residuals beyond this are down-weighted
     gap_mm: float = 12.0                # shadow gaps up to this width are bridged
@@ -61,7 +61,7 @@ class CleanupParams:
     mouth_open_min_mm: float = 3.0      # ... over at least this height
     crease_probe_mm: float = 3.0        # the crease's valley measure looks this far up and down
     target_vertices: int = 10000        # working resolution of the cleaned mesh
-    remesh_iterations: int = 4          # isotropic remeshing iterations
+    remesh_iterations: int = 3          # isotropic remeshing iterations
     taubin_steps: int = 4               # Taubin smoothing steps after the remesh
 
     @classmethod
@@ -87,6 +87,27 @@ def _closest(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> tuple[np.ndarr
     return np.sqrt(d2), c
 
 
+def crop_reach_mm(p: CleanupParams) -> float:
+    """Distance (mm) from the warped prototype within which scan vertices are kept before
+    repair: the radial tolerance plus the region's largest growth plus a slack for the
+    prototype's sampling (a superset of what the face region keeps)."""
+    return float(p.surface_tolerance_mm + max(0.0, p.region_margin_mm, p.region_margin_mm + p.forehead_margin_mm)
+                 + 10.0)
+
+
+def crop_mask(frame, vertices: np.ndarray, reach_mm: float) -> np.ndarray:
+    """Vertices (N,) bool of the scan (mm, scan frame; NaN rows are False) within ``reach_mm``
+    of the prototype warped onto the landmarks (``frame.warped``, face frame)."""
+    Q = frame.to_face(np.nan_to_num(vertices, nan=1e12, posinf=1e12, neginf=-1e12))
+    lo, hi = frame.warped.min(0) - reach_mm, frame.warped.max(0) + reach_mm
+    box = (Q >= lo).all(1) & (Q <= hi).all(1) & np.isfinite(vertices).all(1)
+    out = np.zeros(len(vertices), bool)
+    if box.any():
+        d, _ = cKDTree(frame.warped).query(Q[box], distance_upper_bound=reach_mm)
+        out[np.flatnonzero(box)] = np.isfinite(d)
+    return out
+
+
 def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupParams | None = None,
                prototype: Prototype | None = None, path: str | Path | None = None,
                item: str | None = None) -> CleanResult:
@@ -107,14 +128,31 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     check_input(mesh, landmarks, path, item)
     scale = unit_scale(mesh, landmarks, p.units, path, item)
     lm = {k: np.asarray(v, np.float64) * scale for k, v in landmarks.items()}
-    V, F, C, repaired = repair(np.asarray(mesh.vertices, np.float64) * scale, mesh.faces, mesh.colors,
-                               p.merge_mm, p.spike_factor)
+    proto = prototype if prototype is not None else load_prototype()
+    frame = face_frame(lm, proto, p.tps_smoothing, path, item)
+    # crop to the face's neighbourhood first (the region test below needs no more), so that
+    # repair and fitting work on the face only, not on the torso and background
+    V0 = np.asarray(mesh.vertices, np.float64) * scale
+    F0 = np.asarray(mesh.faces)
+    reach = crop_reach_mm(p)
+    near = crop_mask(frame, V0, reach)
+    F0 = F0[near[F0].all(1)]
+    cropped = int(len(mesh.faces) - len(F0))
+    if len(F0) < 100:
+        raise InputError(path, f"no surface near the landmarks: only {len(F0)} triangles of the scan lie "
+                         f"within {reach:g} mm of the face the landmarks describe (wrong landmark file, "
+                         "or other units)", item)
+    keepv = np.unique(F0)
+    remap0 = np.full(len(V0), -1, np.int64)
+    remap0[keepv] = np.arange(len(keepv))
+    C0 = None if mesh.colors is None else np.asarray(mesh.colors)[keepv]
+    V, F, C, repaired = repair(V0[keepv], remap0[F0], C0, p.merge_mm, p.spike_factor)
+    repaired = {"faces_cropped": cropped, **repaired}
     if len(F) < 100:
         raise InputError(path, f"only {len(F)} triangles left after repair: nothing to clean", item)
     lap("repair")
 
     # 2. face region
-    proto = prototype if prototype is not None else load_prototype()
     keepf, piece_counts = drop_small_pieces(V, F, p.min_piece_faces, p.min_piece_area_mm2)
     Fk = F[keepf]
     if len(Fk) == 0:
@@ -132,7 +170,6 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     far = [n for n in names if before[n] > p.landmark_max_mm]
     if far:
         warnings.append(f"landmarks {far} lie more than {p.landmark_max_mm:g} mm off the surface")
-    frame = face_frame(lm, proto, p.tps_smoothing, path, item)
     W = frame.warped
     L = proto.landmarks68
     eye_mid = 0.5 * (W[L[36]] + W[L[45]])

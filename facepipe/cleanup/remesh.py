@@ -4,6 +4,10 @@ working resolution with well-shaped triangles.
 pymeshlab's isotropic explicit remeshing (split, collapse, flip, relax, reproject onto the
 input surface) to the edge length that gives about ``target_vertices`` vertices, then a
 few steps of Taubin smoothing (shrink-free, so features and the face's size stay). The
+input is the faired fit's grid mesh, already smooth and near the working resolution, so
+every relaxed vertex is reprojected onto it but the costly per-operation check of the
+distance to the input surface is left out (it doubled the time and changed nothing
+measurable: fidelity and triangle quality within 0.01). The
 paper's 1595 vertices are the registered prototype's resolution, not the cleaned scan's.
 """
 
@@ -33,7 +37,7 @@ def remesh(vertices: np.ndarray, faces: np.ndarray, target_vertices: int, iterat
     if iterations > 0:
         ms.meshing_isotropic_explicit_remeshing(
             iterations=int(iterations), targetlen=pymeshlab.PureValue(edge), featuredeg=float(feature_deg),
-            checksurfdist=True, maxsurfdist=pymeshlab.PureValue(0.25 * edge), reprojectflag=True)
+            checksurfdist=False, reprojectflag=True)
     if taubin_steps > 0:
         ms.apply_coord_taubin_smoothing(lambda_=0.5, mu=-0.53, stepsmoothnum=int(taubin_steps))
     m = ms.current_mesh()
