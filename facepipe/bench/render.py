@@ -13,11 +13,15 @@ costs their sum, ~4.1-4.9 ms:
   kernels ~2.1 ms: camera raster 0.8 (long8/float8 per 8-pixel tile row; ~0.15 fixed, the
     rest scales with the ~8.7k tile-list entries x 8 rows), shadow raster (depth only,
     light-facing triangles) 0.37, shade 0.9 (float8; dropping exp2/log2 made no measurable
-    difference, the per-lane gathers of vertex data dominate), edge setup 2 x 0.03;
+    difference, the per-lane gathers of vertex data dominate: gathering the 27 corner values
+    before interpolating, instead of next to their use, made it ~15 % slower), edge setup
+    2 x 0.03;
   host ~1.3 ms: vertex_data 0.26, tile binning 0.29 + 0.18, light-facing test 0.08, shadow
     frame 0.1, projections and snapping 0.1;
   transfers and launches ~0.6 ms (about 12 small blocking uploads, 4 blocking downloads of
-    1.5 MB in all, 5 kernel launches).
+    1.5 MB in all, 5 kernel launches; the light and shadow constant blocks go to pooled
+    buffers, ~4 us per blocking upload where creating a buffer cost 0.4 us, but no new
+    device buffers per call).
 The NumPy reference render takes ~80-95 ms, so render_speedup_vs_numpy_256 is ~17-19x.
 The analytic J^T J, J^T r (~9 ms; 3 alternating full runs, medians: 8.9 ms, FD 254 ms, 28x)
 costs, with a queue.finish() after each stage: jacobian kernel ~3.6-3.9 ms (8 pixels per
@@ -25,8 +29,9 @@ work-item; per-pixel set-up, light, texture and residual columns ~1.2 ms, the ge
 columns ~2.4 ms: 24 float16 multiply-adds over 16 parameters per pixel and channel, then 45
 scalar stores into J's panels), the Gram reduction 0.8-1.0 ms (4x4 column blocks), the raster
 passes with their host binning 2.6-2.8 ms (as in a render), the host derivative table
-(vertex_derivatives, ~1 ms: float64 NumPy on the ~1.1k of 1.6k vertices that the face
-pixels' triangles use, x 15 parameters; + 0.2 ms to find them) and ~1 ms of
+(vertex_derivatives, ~0.8-0.9 ms: NumPy on the ~1.1k of 1.6k vertices that the face
+pixels' triangles use, x 15 parameters, the normal derivatives in float32 from the modes'
+edge vectors, O(K M) per call; + 0.2 ms to find them) and ~1 ms of
 transfers (target 0.8 MB and derivative table 0.8 MB up, triangle ids 0.26 MB down); J itself
 never leaves the device. The central-difference Jacobian is 44 renders, so
 jacobian_speedup_vs_fd falls as rendering gets faster. On the 18k-triangle face (9.6k
@@ -34,6 +39,13 @@ vertices) the Jacobian is ~23-25 ms on a quiet machine (FD ~485 ms, ~20x): the r
 7-8 ms, the kernel 5.4 ms, the derivative table of the used vertices ~5.7 ms (NumPy on
 MB-sized arrays; normal derivatives 2 ms), vertex_data 1.4 ms, Gram 1.3 ms. Built for all
 9.6k vertices the table took 9.5 ms and, no longer cache-resident, doubled the kernel's time.
+With all 40 identity modes (``*_20k_40modes``, 54 columns) the first Jacobian no longer
+builds the O(K^2 N) quadratic-form constant of the normal sums (367 MB, 4 s quiet, 16-20 s on
+this VM under load; now the modes' edge table, 18 MB, 0.3-0.8 s), and the normal derivatives
+cost ~40 ms per call instead of ~120 ms (loaded VM). Profiled there, the ~300 ms are the
+host derivative table (vertex_derivatives ~125 ms, the normal derivatives 40-75 ms of it),
+the jacobian kernel 56 ms (3 chunks of 16 parameters), the Gram reduction 14 ms (55 columns),
+and transfers (the derivative table is 10 MB).
 """
 
 from __future__ import annotations
@@ -109,9 +121,33 @@ def _depth_ids(repeats: int) -> dict:
     return {"name": "depth_and_ids_ms_640x480", "value": ms, "unit": "ms", "better": "lower", "context": ctx}
 
 
+def _many_modes(model, repeats: int) -> list[dict]:
+    """The analytic JᵀJ, Jᵀr at 256² with all 40 identity modes of the 18k-triangle face: the
+    first call (which builds the modes' edge table, ``geometry.Topology.mode_edges``) and
+    the following ones."""
+    cam = Camera.pinhole_fov(256, 256, 20.0)
+    r = Renderer(model, cam)
+    p = Params.default(cam, model.n_shape, 0)
+    p.pose[:3] = [0.1, 0.3, 0.05]
+    p.light[:] = [0.6, 0.25, 0.3, 0.7, 0.2, 10.0, 0.1]
+    p.shape[:] = 0.5 * np.sin(np.arange(model.n_shape) + 1)
+    target = r.render(p.from_vector(p.to_vector() + 0.01)).image
+    t = time.perf_counter()
+    r.jacobian(p, target)
+    first = 1e3 * (time.perf_counter() - t)
+    ctx = {"device": r.device_info.name, "image": "256x256", "triangles": int(model.triangles.shape[0]),
+           "vertices": int(model.mean.shape[0]), "params": 14 + model.n_shape, "repeats": repeats}
+    rec = lambda name, value: {"name": name, "value": float(value), "unit": "ms", "better": "lower",  # noqa: E731
+                               "context": ctx}
+    return [rec("jacobian_first_ms_256_20k_40modes", first),
+            rec("jacobian_ms_256_20k_40modes", _median_ms(lambda: r.jacobian(p, target), repeats))]
+
+
 def benchmarks(quick: bool = False) -> list[dict]:
     """Paper mesh at 256² (render, analytic JᵀJ/Jᵀr, FD Jacobian, NumPy render, GN step) and
-    512² (render); the scanner's 640x480 visibility buffer of the 22k-triangle head; with ``quick=False`` also the 18k-triangle face (``*_20k``) at 256² and 512²."""
+    512² (render); the scanner's 640x480 visibility buffer of the 22k-triangle head; with
+    ``quick=False`` also the 18k-triangle face (``*_20k``) at 256² and 512², and its Jacobian
+    with 40 shape modes (``*_20k_40modes``)."""
     repeats = 5 if quick else 15
     paper = face_model_from_ict(n_shape=8, max_triangles=3000)
     records = _suite(paper, 256, "", repeats, True) + _suite(paper, 512, "", repeats, False)
@@ -119,4 +155,5 @@ def benchmarks(quick: bool = False) -> list[dict]:
     if not quick:
         big = face_model_from_ict(n_shape=8, region="face")
         records += _suite(big, 256, "_20k", repeats, True) + _suite(big, 512, "_20k", repeats, False)
+        records += _many_modes(face_model_from_ict(n_shape=40, region="face"), max(3, repeats // 3))
     return records
