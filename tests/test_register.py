@@ -134,8 +134,12 @@ def test_missing_landmarks_are_reported_and_too_few_refused(proto, deformed_scan
     reg = register(V, F, partial, proto, Params(embeddings=True))
     assert any("36/45/8" in n for n in reg.notes)                 # the triple with the chin is skipped
     assert np.linalg.norm(reg.vertices - truth, axis=1).mean() < 2.0
+    few = register(V, F, {k: lm[k] for k in CANON[:7]}, proto, Params())     # 7: registered, with a note
+    assert any("only 7 landmarks" in n for n in few.notes)
+    with pytest.raises(RegistrationError, match="need at least 5"):
+        register(V, F, {k: lm[k] for k in CANON[:4]}, proto, Params())
     with pytest.raises(RegistrationError, match="need at least 8"):
-        register(V, F, {k: lm[k] for k in CANON[:7]}, proto, Params())
+        register(V, F, {k: lm[k] for k in CANON[:7]}, proto, Params(min_landmarks=8))
 
 
 def test_swapped_and_off_surface_landmarks_are_dropped(proto, deformed_scan):

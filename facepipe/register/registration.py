@@ -99,7 +99,7 @@ class Params:
     method: str = "geodesic"
     landmarks: tuple[str, ...] = ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51", "57", "8")
     triples: tuple[tuple[str, str, str], ...] = (("36", "45", "8"), ("39", "42", "51"), ("48", "54", "30"))
-    min_landmarks: int = 8
+    min_landmarks: int = 5
     smoothing: float = 1.0
     refine_smoothing: float = 10.0
     max_loop_mm: float = 200.0
@@ -418,6 +418,9 @@ def select_landmarks(scan: ScanSide, scan_lm: dict[str, np.ndarray], proto: Prot
         notes.append(f"landmark {used[worst]}: {res[worst]:.1f} mm from the similarity-aligned prototype's "
                      "(contradicts the others), dropped")
         missing.append(used.pop(worst))
+    if params.min_landmarks <= len(used) < 8:
+        notes.append(f"registered from only {len(used)} landmarks: the landmark warp is weakly constrained, "
+                     "the dense refinement does the rest; check the result")
     if len(used) < params.min_landmarks:
         raise RegistrationError(f"only {len(used)} usable landmarks ({', '.join(used) or 'none'}), "
                                 f"need at least {params.min_landmarks}; " + "; ".join(notes))
