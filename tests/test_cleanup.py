@@ -164,6 +164,32 @@ def test_fill_continues_the_curvature():
     assert np.abs(fit[hole] - 100.0).max() < 0.05
 
 
+def test_region_drops_points_beyond_the_prototype_border():
+    """Points straight over the prototype's inside are kept whatever their height; points
+    beside its border (the neck below the chin) are measured by how far beyond they lie."""
+    from facepipe.cleanup.pipeline import beyond_border_mm
+
+    V, F = grid_mesh(11, 2.0)                                     # a 20 x 20 mm patch
+    pts = np.array([[10.0, 10.0, 15.0], [10.0, 10.0, -3.0], [10.0, -6.0, 0.0], [26.0, 10.0, -4.0]])
+    d = beyond_border_mm(pts, V, F)
+    assert np.allclose(d, [0.0, 0.0, 6.0, 6.0], atol=1e-6)
+
+
+def test_crop_keeps_the_face_and_drops_what_is_far():
+    from facepipe.cleanup.pipeline import CleanupParams as P, crop_mask, crop_reach_mm
+
+    proto = region.load_prototype()
+    lm = {n: proto.vertices[proto.landmarks68[int(n)]] for n in CANON}
+    fr = region.face_frame(lm, proto)
+    reach = crop_reach_mm(P())
+    near = fr.warped + np.array([0.0, 0.0, reach - 5.0])          # in front of the face, within reach
+    away = fr.warped[:1] + np.array([0.0, -400.0, 0.0])           # the torso far below
+    keep = crop_mask(fr, fr.to_scan(np.concatenate([fr.warped, near, away])), reach)
+    assert keep[:2 * len(fr.warped)].all() and not keep[-1]
+    assert crop_reach_mm(P(region_margin_mm=5.0)) == reach + 5.0
+    assert not crop_mask(fr, np.array([[np.nan, 0.0, 0.0]]), reach).any()
+
+
 def test_surface_mask_bridges_gaps_fills_holes_and_keeps_the_landmark_piece():
     support = np.zeros((60, 60), bool)
     support[5:55, 5:28] = True
@@ -192,6 +218,16 @@ def test_mouth_opening_tells_a_pit_from_a_crease():
     dark = lips_r.copy()
     dark[19:22, 10:50] = np.nan                                          # a dropout is no opening
     assert not lips.mouth_opening(dark, lipmask, 9.0, 3).any()
+    assert not lips.mouth_opening(dark, lipmask, 9.0, 3, gap_height=7).any()   # nor a low gap at the crease
+    wide = lips_r.copy()
+    wide[14:27, 12:48] = np.nan                          # nothing seen inside a wide-open mouth, lips around
+    assert not lips.mouth_opening(wide, lipmask, 9.0, 3).any()
+    op = lips.mouth_opening(wide, lipmask, 9.0, 3, gap_height=7)
+    assert op[20, 30] and op[15, 20] and not op[10, 30] and not op[20, 5]
+    two = pit.copy()
+    two[(np.abs(I - 20) < 3) & (np.abs(J - 8) < 2)] = 85.0               # a second, separate pit
+    op = lips.mouth_opening(two, lipmask, 9.0, 3)
+    assert op[20, 30] and not op[20, 8]                                  # one opening: the largest
 
 
 def test_crease_path_follows_the_valley_not_the_chord():

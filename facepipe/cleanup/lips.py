@@ -30,19 +30,26 @@ def lip_polygon_mask(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray)
     return PolyPath(np.c_[cols, rows]).contains_points(np.c_[J.ravel(), I.ravel()]).reshape(shape)
 
 
-def mouth_opening(data_r: np.ndarray, lips: np.ndarray, depth_mm: float, min_height: int) -> np.ndarray:
+def mouth_opening(data_r: np.ndarray, lips: np.ndarray, depth_mm: float, min_height: int,
+                  gap_height: int | None = None, min_width: int = 3) -> np.ndarray:
     """Nodes of an open mouth's opening (rows, cols) bool, empty when the mouth is closed.
 
     data_r (rows, cols): mean radius (mm) of the scan's samples at each node, NaN where
-    none; lips: nodes inside the outer lip contour. A node is deep when it lies more than
-    ``depth_mm`` below the lips' crest in its column (the largest radius of the lip nodes
-    there): the scanner sees teeth, tongue or the mouth's inside, not the contact crease of
-    closed lips, which is shallower and only a node or two high. The mouth is open when a
-    connected set of deep nodes is at least ``min_height`` rows high in some column; the
-    opening is those sets plus, in their columns, the nodes without data between the upper
-    and the lower lip's crest (the steep inner lip walls and the shadowed part of the mouth
-    that the scanner misses). Missing data alone (dark lips, a dropout) is no evidence of
-    an opening.
+    none; lips: nodes inside the outer lip contour. Two kinds of evidence:
+
+    * deep nodes: more than ``depth_mm`` below the lips' crest both above and below them in
+      their column (a pit: the scanner sees teeth, tongue or the mouth's inside, not the
+      contact crease of closed lips, which is shallower and only a node or two high), a
+      connected set of them at least ``min_height`` rows high in some column;
+    * a tall gap: in at least ``min_width`` columns, a run of nodes without data at least
+      ``gap_height`` rows high (None: not used) with lip data above and below it in the
+      lips' contour (the scanner sees nothing inside a wide-open mouth). Closed lips leave
+      at most a low gap at the crease; a dark-lip dropout alone is no evidence either.
+
+    The opening is the connected set of those nodes plus, in their columns, the nodes
+    without data between the upper and the lower lip's crest (the steep inner lip walls
+    and the shadowed part of the mouth that the scanner misses); a mouth has one opening,
+    so only the largest connected set is kept, with its small enclosed islands of data.
     """
     shape = data_r.shape
     none = np.zeros(shape, bool)
@@ -60,19 +67,37 @@ def mouth_opening(data_r: np.ndarray, lips: np.ndarray, depth_mm: float, min_hei
         deep = lips & np.isfinite(data_r) & (crest - data_r > depth_mm)
     lab, n = ndimage.label(deep)
     keep = [c for c in range(1, n + 1) if (lab == c).sum(0).max() >= min_height]
-    if not keep:
-        return none
-    opening = np.isin(lab, keep)
+    seeds = np.isin(lab, keep) if keep else np.zeros(shape, bool)
     missing = lips & ~np.isfinite(data_r)
+    if gap_height is not None and gap_height > 0:
+        has = np.isfinite(vals)
+        data_above = np.cumsum(has[::-1], axis=0)[::-1] > 0     # lip data somewhere above (same column)
+        data_below = np.cumsum(has, axis=0) > 0
+        inner = missing & data_above & data_below
+        gl, gn = ndimage.label(inner, structure=np.array([[0, 1, 0], [0, 1, 0], [0, 1, 0]]))  # vertical runs
+        runs = np.bincount(gl.ravel(), minlength=gn + 1)
+        tall = (runs >= gap_height)[gl] & (gl > 0)
+        tl, tn = ndimage.label(tall)
+        for c in range(1, tn + 1):
+            if (tl == c).any(0).sum() >= min_width:
+                seeds |= tl == c
+    if not seeds.any():
+        return none
+    opening = seeds.copy()
     for j in np.flatnonzero(opening.any(0)):
         col = vals[:, j]
         rows = np.flatnonzero(opening[:, j])
-        below, above = col[:rows.min()], col[rows.max() + 1:]
-        lo = int(np.nanargmax(below)) if np.isfinite(below).any() else 0
-        hi = rows.max() + 1 + int(np.nanargmax(above)) if np.isfinite(above).any() else shape[0] - 1
+        below_, above_ = col[:rows.min()], col[rows.max() + 1:]
+        lo = int(np.nanargmax(below_)) if np.isfinite(below_).any() else 0
+        hi = rows.max() + 1 + int(np.nanargmax(above_)) if np.isfinite(above_).any() else shape[0] - 1
         opening[lo + 1:hi, j] |= missing[lo + 1:hi, j]
-    lab2, _ = ndimage.label(opening)
-    return np.isin(lab2, np.unique(lab2[np.isin(lab, keep)]))
+    # one opening: the pieces joined over small bridges, the largest kept, its islands filled
+    opening = ndimage.binary_closing(np.pad(opening, 3), iterations=2)[3:-3, 3:-3] & lips | opening
+    lab2, n2 = ndimage.label(opening)
+    if n2 > 1:
+        sizes = np.bincount(lab2.ravel(), minlength=n2 + 1)[1:]
+        opening = lab2 == int(np.argmax(sizes)) + 1
+    return ndimage.binary_fill_holes(opening)
 
 
 def crease_path(r: np.ndarray, lips: np.ndarray, start: tuple[float, float], end: tuple[float, float],
@@ -86,7 +111,9 @@ def crease_path(r: np.ndarray, lips: np.ndarray, start: tuple[float, float], end
     in a crease), plus ``outside_cost`` outside the lips and ``chord_cost`` per squared node
     away from the straight corner-to-corner line (a weak prior where the surface is flat).
     The path moves at most two rows per column and pays ``slope_cost`` per row step; it
-    starts and ends at the corners' rows. Returns None when no node path joins the corners.
+    starts and ends at the corners' rows; each row is then refined below the node spacing
+    (a parabola through the valley measure at the node and its neighbours). Returns None
+    when no node path joins the corners.
     """
     H, W = r.shape
     (s_row, s_col), (e_row, e_col) = (start, end) if start[1] <= end[1] else (end, start)
@@ -125,7 +152,19 @@ def crease_path(r: np.ndarray, lips: np.ndarray, start: tuple[float, float], end
     rows[-1] = r1
     for t in range(c1 - c0, 0, -1):
         rows[t - 1] = back[t, rows[t]]
-    return rows.astype(np.float64)
+    # below the node spacing: the valley's bottom by a parabola through the chosen node and
+    # its two neighbours in the column (ends stay at the corners)
+    out = rows.astype(np.float64)
+    cols = np.arange(c0, c1 + 1)
+    inner = (rows > 0) & (rows < H - 1)
+    inner[[0, -1]] = False
+    rr, cc = rows[inner], cols[inner]
+    vm, v0, vp = valley[rr - 1, cc], valley[rr, cc], valley[rr + 1, cc]
+    curv = vm - 2.0 * v0 + vp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        shift = np.where(np.isfinite(curv) & (curv > 1e-9), 0.5 * (vm - vp) / curv, 0.0)
+    out[inner] += np.clip(np.nan_to_num(shift), -0.5, 0.5)
+    return out
 
 
 def _edge_graph(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, sparse.csr_matrix]:

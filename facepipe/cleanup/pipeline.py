@@ -52,14 +52,18 @@ class CleanupParams:
     region_margin_mm: float = 0.0       # grow (+) or shrink (-) the prototype's outline
     forehead_margin_mm: float = 0.0     # extra growth above the brows
     surface_tolerance_mm: float = 25.0  # data farther than this from the warped prototype is dropped
+    border_slack_mm: float = 3.0        # data sideways beyond the warped prototype's border by more is dropped
     grid_mm: float = 1.5                # spacing of the radial fit's grid
+    centre_drop: float = 0.5            # the rays' centre: from eye level (0) toward the mouth (1)
     smoothness: float = 0.3             # fairing weight (relative to the data weight per node)
     huber_mm: float = 0.8               # robust fit: residuals beyond this are down-weighted
     gap_mm: float = 12.0                # shadow gaps up to this width are bridged
     max_hole_mm2: float = 3000.0        # holes up to this area are filled
     mouth_open_depth_mm: float = 9.0    # deeper than this below the lips' crest = inside an open mouth
     mouth_open_min_mm: float = 3.0      # ... over at least this height
+    mouth_open_gap_mm: float = 10.0     # or no data over this height between the lips: open
     crease_probe_mm: float = 3.0        # the crease's valley measure looks this far up and down
+    mouth_margin_mm: float = 4.0        # the lips and this margin around them always carry surface
     target_vertices: int = 10000        # working resolution of the cleaned mesh
     remesh_iterations: int = 3          # isotropic remeshing iterations
     taubin_steps: int = 4               # Taubin smoothing steps after the remesh
@@ -85,6 +89,23 @@ def _closest(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> tuple[np.ndarr
 
     d2, _, c = igl.point_mesh_squared_distance(np.asarray(points, np.float64), V, F.astype(np.int64))
     return np.sqrt(d2), c
+
+
+def beyond_border_mm(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Sideways distance (N,) mm of face-frame points (N,3) beyond the border of the surface
+    (vertices (P,3), faces (T,3)): the part of each point's offset from its closest surface
+    point that lies in that triangle's plane (zero for a point straight over the inside)."""
+    import igl
+
+    q = np.asarray(points, np.float64)
+    if not len(q):
+        return np.zeros(0)
+    _, tri, c = igl.point_mesh_squared_distance(q, np.asarray(vertices, np.float64), faces.astype(np.int64))
+    T = vertices[faces[tri]]
+    n = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    off = q - c
+    return np.linalg.norm(off - (off * n).sum(1, keepdims=True) * n, axis=1)
 
 
 def crop_reach_mm(p: CleanupParams) -> float:
@@ -174,7 +195,8 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     L = proto.landmarks68
     eye_mid = 0.5 * (W[L[36]] + W[L[45]])
     eye_width = float(np.linalg.norm(W[L[36]] - W[L[45]]))
-    grid = make_grid(W, eye_mid, eye_width, p.grid_mm)
+    mouth_mid = 0.5 * (W[L[48]] + W[L[54]])
+    grid = make_grid(W, eye_mid + p.centre_drop * (mouth_mid - eye_mid), eye_width, p.grid_mm)
     brow_row = grid.angles(0.5 * (W[L[19]] + W[L[24]])[None])[0][0]
     region = region_mask(grid, W, proto.border, p.region_margin_mm, p.forehead_margin_mm, brow_row)
     rproto = prototype_radius(grid, W)
@@ -184,6 +206,10 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     vi, vj = np.clip(np.rint(vr).astype(int), 0, H - 1), np.clip(np.rint(vc).astype(int), 0, Wd - 1)
     inb = (vr > -0.5) & (vr < H - 0.5) & (vc > -0.5) & (vc < Wd - 0.5)
     vin = inb & region[vi, vj] & (np.abs(vrad - rproto[vi, vj]) < p.surface_tolerance_mm)
+    # ... and over the warped prototype in 3D: a point whose closest prototype point lies on
+    # its border, sideways of it by more than the margin, is beyond the face (the neck below
+    # a dropped jaw lies on the rays through the prototype's chin, within the radial band)
+    vin[vin] = beyond_border_mm(Q[vin], W, proto.faces) <= max(p.region_margin_mm, 0.0) + p.border_slack_mm
     # outward-facing only: the rays leave the face through its outside
     Fr = Fk[vin[Fk].all(1)]
     if len(Fr) < 100:
@@ -204,10 +230,25 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     ok = (lr >= 0) & (lr < H) & (lc >= 0) & (lc < Wd)
     lm_nodes[np.rint(lr[ok]).astype(int).clip(0, H - 1), np.rint(lc[ok]).astype(int).clip(0, Wd - 1)] = True
     gap_nodes = max(int(round(0.5 * p.gap_mm / cell_mm)), 1)
-    mask, holes = surface_mask(support, region, gap_nodes, int(p.max_hole_mm2 / cell_mm ** 2), lm_nodes)
-    # mouth: open (keep the opening) or closed (cut later)
     lip_r, lip_c, _ = grid.angles(W[L[lipsmod.OUTER_LIP]])
     lipmask = lipsmod.lip_polygon_mask(grid.shape, lip_r, lip_c)
+    # the mouth and a margin around it always carry surface (filled where the scanner missed
+    # it, e.g. a dropout reaching the border over a mouth corner), so that the lips can be cut
+    mouth_nodes = lipmask.copy()
+    for n in ("48", "54"):
+        if n in frame.landmarks:
+            cr, cc, _ = grid.angles(frame.landmarks[n][None])
+            mouth_nodes[int(np.clip(round(cr[0]), 0, H - 1)), int(np.clip(round(cc[0]), 0, Wd - 1))] = True
+    margin_nodes = max(int(round(p.mouth_margin_mm / cell_mm)), 0)
+    if margin_nodes:
+        mouth_nodes = ndimage.binary_dilation(mouth_nodes, iterations=margin_nodes)
+    mask, holes = surface_mask(support, region, gap_nodes, int(p.max_hole_mm2 / cell_mm ** 2), lm_nodes,
+                               force=mouth_nodes)
+    mouth_filled = mouth_nodes & region & ~ndimage.binary_dilation(support)
+    if mouth_filled.any():
+        warnings.append(f"no scan data over {mouth_filled.sum() * cell_mm ** 2:.0f} mm² around the mouth: "
+                        "filled by fairing")
+    # mouth: open (keep the opening) or closed (cut later)
     si, sj = np.rint(sr).astype(int), np.rint(sc).astype(int)
     okn = (si >= 0) & (si < H) & (sj >= 0) & (sj < Wd)
     flat = si[okn] * Wd + sj[okn]
@@ -215,7 +256,8 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     data_r = (np.bincount(flat, srad[okn], minlength=H * Wd) / np.maximum(cnt, 1)).reshape(grid.shape)
     data_r[cnt.reshape(grid.shape) == 0] = np.nan
     opening = lipsmod.mouth_opening(data_r, lipmask, p.mouth_open_depth_mm,
-                                    max(int(round(p.mouth_open_min_mm / cell_mm)), 1))
+                                    max(int(round(p.mouth_open_min_mm / cell_mm)), 1),
+                                    gap_height=max(int(round(p.mouth_open_gap_mm / cell_mm)), 2))
     mouth_open = bool(opening.any())
     mask &= ~opening
     cells = fix_pinches(mask)
@@ -249,7 +291,10 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         else:
             c0 = int(round(min(a[1][0], b[1][0])))
             cols = np.arange(c0, c0 + len(rows))
-            rr = rfit[rows.astype(int), cols]
+            lo = np.clip(np.floor(rows).astype(int), 0, H - 2)
+            fr = rows - lo
+            rr = (1.0 - fr) * rfit[lo, cols] + fr * rfit[lo + 1, cols]
+            rr = np.where(np.isfinite(rr), rr, rfit[np.clip(np.rint(rows).astype(int), 0, H - 1), cols])
             good = np.isfinite(rr)
             polyline = grid.points(rows[good], cols[good], rr[good])
 
@@ -289,6 +334,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         "faces_in_region": int(len(Fr)),
         "holes_filled_mm2": [round(h * cell_mm ** 2, 1) for h in holes],
         "filled_area_mm2": round(float(filled_nodes.sum()) * cell_mm ** 2, 1),
+        "mouth_area_filled_mm2": round(float(mouth_filled.sum()) * cell_mm ** 2, 1),
         "mouth": "open" if mouth_open else "closed",
         "lip_cut_length_mm": round(cut_len, 2),
         "components": summary["components"], "boundary_loops": summary["boundary_loops"],

@@ -146,10 +146,13 @@ def support_mask(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> 
 
 
 def surface_mask(support: np.ndarray, region: np.ndarray, gap_nodes: int, max_hole_nodes: int,
-                 keep: np.ndarray | None = None) -> tuple[np.ndarray, list[int]]:
+                 keep: np.ndarray | None = None, force: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, list[int]]:
     """Nodes that carry the cleaned surface: the data support within the region, closed
-    over gaps (``gap_nodes`` radius), holes of at most ``max_hole_nodes`` filled, and the one
-    connected piece that holds the most ``keep`` nodes (landmark nodes) or else the largest.
+    over gaps (``gap_nodes`` radius), the ``force`` nodes (e.g. the mouth, which must carry
+    surface for the lips to be cut even where the scanner missed it), holes of at most
+    ``max_hole_nodes`` filled, and the one connected piece that holds the most ``keep``
+    nodes (landmark nodes) or else the largest. All masks (rows, cols) bool.
     Returns (mask, sizes in nodes of the holes that were filled)."""
     s = support & region
     st = ndimage.generate_binary_structure(2, 1)
@@ -157,6 +160,8 @@ def surface_mask(support: np.ndarray, region: np.ndarray, gap_nodes: int, max_ho
         gap_nodes + 1:-gap_nodes - 1, gap_nodes + 1:-gap_nodes - 1]
     closed &= region
     closed |= s
+    if force is not None:
+        closed |= force & region
     lab, n = ndimage.label(closed, st)
     if n == 0:
         return closed, []
