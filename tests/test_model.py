@@ -67,10 +67,10 @@ def test_expression_model_spans_the_true_offsets(ict, small_model):
     B = model.expression.basis[on]
     resid = true - B @ np.linalg.lstsq(B, true, rcond=None)[0]
     rms = np.sqrt((resid ** 2).reshape(-1, 3, true.shape[1]).sum(1).mean(0))      # per offset, mm per vertex
-    # the robust rigid alignment onto the neutral leaves a small rigid part in the largest
-    # offset (jawOpen, ~1 mm RMS); the others are spanned to < 0.1 mm
-    assert rms[0] < 1.2 and rms[1:].max() < 0.1, rms
-    assert np.degrees(principal_angles(B, true)).max() < 6.0
+    # with only 4 expressions the shared rigid region is loosely determined: a small rigid
+    # part stays in the largest offsets (jawOpen ~0.6 mm RMS, the smile ~0.4 mm)
+    assert rms.max() < 0.8 and np.sort(rms)[:2].max() < 0.15, rms
+    assert np.degrees(principal_angles(B, true)).max() < 9.0
     assert model.expression.cumulative_fraction()[-1] == pytest.approx(1.0)
     np.testing.assert_allclose(model.shape(), model.identity.mean.reshape(-1, 3))
 
@@ -197,3 +197,38 @@ def test_registered_reader_bad_inputs(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps({"spread_mm": [0.1] * N}))
     with pytest.raises(InputError, match=r"c.json.*flags"):
         read_registered(["a"], {"a": good}, {"a": tmp_path / "c.json"}, N)
+
+
+def test_expression_offsets_shared_rigid_region_beats_per_scan_fit(ict):
+    """Eight ICT expressions of one person, each moved by a known rigid motion (a head pose):
+    the offsets from the shared rigid region come back close to the true blend-shape offsets,
+    far closer than each scan aligned on its own (a wide or sideways jaw tilts that fit)."""
+    rng = np.random.default_rng(11)
+    ident = rng.standard_normal(8)
+    neutral = proto_shape(ict, ident)
+    combos = [{"jawOpen": 1.0}, {"jawOpen": 0.8, "jawLeft": 0.6, "mouthLeft": 1.0}, {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0},
+              {"eyeBlink_L": 1.0, "eyeBlink_R": 1.0}, {"browInnerUp_L": 1.0, "browInnerUp_R": 1.0},
+              {"cheekPuff_L": 1.0, "cheekPuff_R": 1.0}, {"mouthPucker": 1.0}, {"jawForward": 1.0, "jawOpen": 0.3}]
+    true, posed = [], []
+    for c in combos:
+        w = np.zeros(53)
+        for k, v in c.items():
+            w[ict.expression_index(k)] = v
+        x = proto_shape(ict, ident, w)
+        true.append(x - neutral)
+        a = rng.uniform(-0.2, 0.2, 3)
+        R = np.linalg.qr(np.eye(3) + np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]]))[0]
+        R *= np.sign(np.diag(R))
+        posed.append(x @ R.T + rng.normal(0, 30, 3))
+    true, posed = np.array(true), np.array(posed)
+    on = PROTO["ict_tri"] >= 0
+
+    def rms(off):
+        return np.sqrt((np.linalg.norm(off - true, axis=2)[:, on] ** 2).mean(1))
+
+    shared = rms(expression_offsets(neutral, posed))
+    alone = rms(expression_offsets(neutral, posed, rigid_fraction=None))
+    assert shared.max() < 0.6, shared
+    assert alone.max() > 2 * shared.max(), (alone, shared)
+    with pytest.raises(InputError, match="rigid_fraction"):
+        expression_offsets(neutral, posed, rigid_fraction=1.5)

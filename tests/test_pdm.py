@@ -9,7 +9,8 @@ from facepipe import DATA_DIR
 from facepipe.errors import InputError
 from facepipe.geom.frames import head_pose_rotation
 from facepipe.io.ict import load_ict
-from facepipe.pdm.iterate import PDMParams, Scan, extend_residual, graph_laplacian, iterate_pdm
+from facepipe.pdm.iterate import (PDMParams, Scan, extend_residual, fit_to_shape, graph_laplacian, iterate_pdm,
+                                  placement_trusted)
 from facepipe.pdm.pca import fit_pca, generalisation, n_modes_for_fraction, principal_angles, specificity
 from facepipe.pdm.procrustes import fit_similarity, generalized_procrustes, robust_similarity
 
@@ -197,7 +198,8 @@ def test_iterated_pdm_fills_missing_vertices(ict):
     err_before = np.linalg.norm(shapes[5:, hidden] - np.array(truth)[5:, hidden], axis=2).mean()
     err_after = np.linalg.norm(r.shapes[5:, hidden] - np.array(truth)[5:, hidden], axis=2).mean()
     assert err_before > 10 and err_after < 2.0, (err_before, err_after)
-    assert not r.observed[5:, hidden].any() and r.observed[:5].mean() > 0.95
+    # (the prototype's border ring lies on the scan's rim: not trusted, filled)
+    assert not r.observed[5:, hidden].any() and r.observed[:5].mean() > 0.85
     assert r.changes[-1] < r.changes[0]
     assert r.accepted.all() and list(r.subset) == [0, 1, 2, 3, 4]
 
@@ -213,3 +215,82 @@ def test_iterated_pdm_bad_input():
     x3[1, 5] = np.nan
     with pytest.raises(InputError, match="non-finite"):
         iterate_pdm(x3, np.ones((3, n), bool), np.zeros(3), [scan] * 3, faces)
+
+
+def _cut_scan(ict, ident, keep):
+    """An ICT face (narrow face) cut to the triangles whose vertices satisfy keep(vertices)."""
+    v = ict.shape(ident)
+    f = ict.faces[ict.narrow_face[ict.faces].all(1)]
+    f = f[keep(v)[f].all(1)]
+    return v, f
+
+
+def test_placement_trusted_rejects_the_dragged_rim_and_squeezed_triangles(ict):
+    """The prototype registered onto a scan without its lower face: the vertices below the cut
+    pile up on the scan's rim (closest points) and are rejected; the rest are trusted."""
+    P = PROTO["vertices"]
+    v, f = _cut_scan(ict, None, lambda x: x[:, 1] > -30)
+    scan = Scan(v, f)
+    c, _, _ = scan.closest(P)
+    below = P[:, 1] < -40
+    ok = placement_trusted(c, scan, PROTO["faces"], None, 1.0, 0.0)
+    assert not ok[below].any() and ok[P[:, 1] > -20].mean() > 0.8      # (the eye openings are rims too)
+    # the squeezed-triangle test alone (no rim test) catches them as well: they collapse onto the rim
+    from facepipe.pdm.iterate import _vertex_area
+    ok_area = placement_trusted(c, scan, PROTO["faces"], _vertex_area(P, PROTO["faces"]), -1.0, 0.3)
+    assert (~ok_area[below]).mean() > 0.8 and ok_area[(P[:, 1] > -20) & (PROTO["kind"] == 0)].mean() > 0.9
+
+
+def test_robust_fit_ignores_slid_vertices(ict):
+    """A model shape with 5 % of its vertices slid 15 mm: the robust fit gives them no weight
+    and recovers b; the plain fit is pulled off."""
+    rng = np.random.default_rng(12)
+    shapes = np.array([proto_shape(ict, rng.standard_normal(6)) for _ in range(12)])
+    model = fit_pca(shapes.reshape(12, -1))
+    b_true = model.project(shapes[3].reshape(-1))
+    x = shapes[3].copy()
+    bad = rng.choice(len(x), len(x) // 20, replace=False)
+    x[bad] += [15.0, 0.0, 0.0]
+    obs = np.ones(len(x), bool)
+    m_r, b_r, _, w = fit_to_shape(model, x, obs, robust=4.0, rounds=5)
+    m_p, b_p, _, _ = fit_to_shape(model, x, obs, robust=0.0, rounds=5)
+    assert (w[bad] == 0).all() and (w > 0).mean() > 0.9
+    err_r = np.linalg.norm(m_r - shapes[3], axis=1).mean()
+    err_p = np.linalg.norm(m_p - shapes[3], axis=1).mean()
+    assert err_r < 0.1 < err_p, (err_r, err_p)
+
+
+def test_iterated_pdm_fills_the_dragged_region_from_the_prototype_and_the_model(ict):
+    """Ten people; half the scans lack the lower face and their registration dragged those
+    vertices onto the scan's rim without flagging them. With the prototype as reference the
+    PDM distrusts them and fills them (prototype, then the model of the scans that see the
+    region): far closer to the truth than the dragged placement."""
+    rng = np.random.default_rng(13)
+    P = PROTO["vertices"]
+    S = 10
+    low = P[:, 1] < -40
+    shapes, obs, scans, truth = [], [], [], []
+    for s in range(S):
+        ident = rng.standard_normal(6)
+        x = proto_shape(ict, ident)
+        cut = s % 2 == 1
+        v, f = _cut_scan(ict, ident, (lambda y: y[:, 1] > -30) if cut else (lambda y: np.ones(len(y), bool)))
+        scan = Scan(v, f)
+        reg = scan.closest(x)[0] if cut else x.copy()
+        shapes.append(reg)
+        obs.append(np.ones(len(P), bool))               # the registration flagged nothing
+        scans.append(scan)
+        truth.append(x)
+    shapes, obs, truth = np.array(shapes), np.array(obs), np.array(truth)
+    params = PDMParams(subset_fraction=0.5, variance_fraction=0.999, model_weight=1.0, max_iterations=3, tol_mm=0.01)
+    r = iterate_pdm(shapes, obs, np.arange(S, dtype=float), scans, PROTO["faces"], params, reference=P)
+    odd = np.arange(1, S, 2)
+    before = np.linalg.norm(shapes[odd][:, low] - truth[odd][:, low], axis=2).mean()
+    after = np.linalg.norm(r.shapes[odd][:, low] - truth[odd][:, low], axis=2).mean()
+    assert before > 8 and after < 0.4 * before, (before, after)
+    assert not r.observed[odd][:, low].any()
+    # where every registration was exact, the pull towards the (leave-one-out) model costs
+    # some exactness: measured 0.72 mm mean here; on the sample's real registrations the
+    # same iterations lower the error (bench: model_pdm_iterations)
+    seen = P[:, 1] > -20
+    assert np.linalg.norm(r.shapes[:, seen] - truth[:, seen], axis=2).mean() < 1.0

@@ -4,6 +4,16 @@ Input: every scan registered onto the prototype (same N vertices, in the scan's 
 with a per-vertex mask of the vertices the registration trusts (``observed``: a scan
 surface under them and the candidates agreed) and a per-scan registration quality.
 
+0. **Trust**: a registered vertex counts as observed only when the registration did not
+   flag it *and* :func:`placement_trusted` accepts it: not within ``rim_mm`` of the scan's
+   rim and its triangles not squeezed below ``min_area_ratio`` of the prototype's (a part
+   of the prototype with no scan under it is dragged onto the scan's border and piles up
+   there; measured on the sample: such placements are 12–17 mm wrong against 2.5–3 mm for
+   the rest, and the registration leaves most of them unflagged). Every untrusted vertex
+   then starts from the **prototype** (rigidly fitted to the trusted vertices), bent by the
+   harmonic extension of the trusted vertices' residual, not from where the registration
+   put it — so parts that no scan sees (under the chin, behind the jaw) inherit the
+   prototype's face shape instead of the registrations' common drag.
 1. **Crude PDM** from the ``subset_fraction`` of scans whose registration is best (lowest
    quality score): generalised Procrustes (rigid, :mod:`facepipe.pdm.procrustes`), then PCA
    (:mod:`facepipe.pdm.pca`) keeping ``variance_fraction`` of the variance. Vertices a
@@ -13,14 +23,16 @@ surface under them and the candidates agreed) and a per-scan registration qualit
    the PCA of the other members, so a scan's fill is predicted, not copied from itself):
    rigid pose on the observed vertices (Kabsch), then
    ``b = (ΦᵀΦ)⁻¹Φᵀ(x − x̄)`` over the observed coordinates, optionally with a Tikhonov prior
-   ``prior`` (mm²) on b/√λ; pose and b alternate ``fit_rounds`` times.
+   ``prior`` (mm²) on b/√λ; pose and b alternate ``fit_rounds`` times (``robust`` > 0:
+   Tukey re-weighting of the vertices by their distance to the fit).
 3. **Re-register** each scan by closest surface points starting from the model, with the
    PDM constraining the result: the new position of an observed vertex is the scan surface
    point closest to ``(x + μ·m)/(1 + μ)`` — the registered position x pulled towards the
    fitted model shape m by ``model_weight`` μ (μ = 0: the registration alone; μ → ∞:
-   the model alone) — accepted when within ``max_distance_mm`` of the surface and not on the
-   scan's rim. Vertices without a scan under them (flagged, or rejected here) are **filled
-   from the model**: m plus the harmonic extension (over the prototype mesh) of the
+   the model alone) — accepted when within ``max_distance_mm`` of the surface, not on the
+   scan's rim, trusted by :func:`placement_trusted` and (``keep_flags``) not flagged by the
+   registration; an untrusted vertex's target is m itself. Vertices without a scan under
+   them (flagged, or rejected here) are **filled from the model**: m plus the harmonic extension (over the prototype mesh) of the
    residual between the placed vertices and m, so the fill meets the scan without a step.
 4. Repeat 1–3 with the PDM of all scans until the mean vertex change between two
    iterations is below ``tol_mm``. A scan whose trusted vertices stay further than
@@ -37,10 +49,13 @@ import igl
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
 
 from facepipe.errors import InputError
 from facepipe.pdm.pca import PCAModel, fit_pca
 from facepipe.pdm.procrustes import check_shapes, fit_similarity, generalized_procrustes
+
+RIM_STEP_MM = 0.25
 
 
 @dataclass
@@ -58,6 +73,10 @@ class PDMParams:
     em_rounds: int = 3
     fit_rounds: int = 3
     leave_one_out: bool = True
+    robust: float = 0.0
+    rim_mm: float = 1.0
+    min_area_ratio: float = 0.3
+    keep_flags: bool = True
 
 
 @dataclass
@@ -81,6 +100,20 @@ class Scan:
         self.rim[b % n] = True
         self._tree = igl.AABB()          # built once, queried every iteration
         self._tree.init(self.vertices, self.faces)
+        # the rim's edges sampled every RIM_STEP_MM (distances to the rim within that step)
+        a, c = self.vertices[b // n], self.vertices[b % n]
+        k = np.maximum(np.ceil(np.linalg.norm(c - a, axis=1) / RIM_STEP_MM).astype(int), 1)
+        t = np.concatenate([np.arange(m) / m for m in k]) if len(k) else np.zeros(0)
+        rep = np.repeat(np.arange(len(b)), k)
+        pts = a[rep] + t[:, None] * (c[rep] - a[rep])
+        self._rim_tree = cKDTree(pts) if len(pts) else None
+
+    def rim_distance(self, points: np.ndarray) -> np.ndarray:
+        """(P,) mm: distance of each point to the scan's rim (its boundary edges, to within
+        RIM_STEP_MM); inf for a closed scan."""
+        if self._rim_tree is None:
+            return np.full(len(points), np.inf)
+        return self._rim_tree.query(np.asarray(points, np.float64))[0]
 
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(closest surface points (P,3), distance (P,) mm, on_rim (P,) bool: the hit triangle touches the rim)."""
@@ -136,26 +169,65 @@ def _em_pca(aligned: np.ndarray, observed: np.ndarray, fraction: float, rounds: 
 
 
 def fit_to_shape(model: PCAModel, shape: np.ndarray, observed: np.ndarray, prior: float = 0.0,
-                 rounds: int = 3) -> tuple[np.ndarray, np.ndarray, float]:
+                 rounds: int = 3, robust: float = 0.0) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
     """Fit pose and b of ``model`` (frame of its mean) to ``shape`` (N,3) in its own frame.
 
     Returns (model shape m (N,3) in the shape's frame, b (K,), RMS distance (mm) over the
-    observed vertices). The pose is rigid (Kabsch on the observed vertices).
+    observed vertices, weights (N,) in [0, 1] the fit used). The pose is rigid (Kabsch).
+    ``robust`` > 0: after each round every observed vertex is re-weighted by a Tukey
+    biweight of its distance to m with cut-off ``robust`` × 1.4826 × the median distance
+    (at least 2 mm), so vertices the registration slid far along the surface (or placed on
+    a surface that is not the face's) neither pull the pose nor b; 0: weights = observed.
+    The RMS is over the observed vertices with positive final weight.
     """
     N = shape.shape[0]
-    w = observed.astype(np.float64)
-    W = np.repeat(w, 3)
+    w0 = observed.astype(np.float64)
+    w = w0.copy()
     m_model = model.mean.reshape(N, 3)
     b = np.zeros(model.n_modes)
-    for _ in range(rounds):
+    for r in range(rounds):
         T = fit_similarity(m_model, shape, w)          # model frame -> shape frame
         local = T.inverse().apply(shape)
-        b = model.fit(local.reshape(-1), W, prior)
+        b = model.fit(local.reshape(-1), np.repeat(w, 3), prior)
         m_model = model.reconstruct(b).reshape(N, 3)
+        if robust > 0 and r < rounds - 1:
+            d = np.linalg.norm(T.apply(m_model) - shape, axis=1)
+            c = max(robust * 1.4826 * float(np.median(d[w0 > 0])), 2.0)
+            w_new = w0 * (1 - np.clip(d / c, 0, 1) ** 2) ** 2
+            if (w_new > 0).sum() >= max(3, model.n_modes):
+                w = w_new
     T = fit_similarity(m_model, shape, w)
     m = T.apply(m_model)
-    rms = float(np.sqrt((((m - shape) ** 2).sum(1) * w).sum() / max(w.sum(), 1)))
-    return m, b, rms
+    used = w > 0
+    rms = float(np.sqrt((((m - shape) ** 2).sum(1) * used).sum() / max(used.sum(), 1)))
+    return m, b, rms, w
+
+
+def _vertex_area(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,) mm²: the summed area of each vertex's incident triangles."""
+    f = np.asarray(faces, np.int64)
+    a = 0.5 * np.linalg.norm(np.cross(vertices[f[:, 1]] - vertices[f[:, 0]], vertices[f[:, 2]] - vertices[f[:, 0]]), axis=1)
+    out = np.zeros(len(vertices))
+    for k in range(3):
+        np.add.at(out, f[:, k], a)
+    return out
+
+
+def placement_trusted(shape: np.ndarray, scan: Scan, faces: np.ndarray, reference_area: np.ndarray | None,
+                      rim_mm: float, min_area_ratio: float) -> np.ndarray:
+    """(N,) bool: the vertices of ``shape`` (N,3) placed on ``scan`` that look genuinely placed.
+
+    Untrusted: a vertex within ``rim_mm`` of the scan's rim (a prototype part with no scan
+    under it gets dragged onto the scan's border, where it piles up), or whose incident
+    triangles shrank below ``min_area_ratio`` of the reference's (``reference_area`` (N,),
+    the prototype's; the ratio relative to the shape's median ratio, so a face's size does
+    not count) — a region squeezed onto a thin strip of the scan. Everything else True.
+    """
+    ok = scan.rim_distance(shape) > rim_mm
+    if reference_area is not None and min_area_ratio > 0:
+        ratio = _vertex_area(shape, faces) / np.maximum(reference_area, 1e-12)
+        ok &= ratio > min_area_ratio * np.median(ratio)
+    return ok
 
 
 def graph_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
@@ -188,12 +260,16 @@ def extend_residual(lap: sp.csr_matrix, residual: np.ndarray, known: np.ndarray)
 def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, scans: list[Scan],
                 faces: np.ndarray, params: PDMParams = PDMParams(), names: list[str] | None = None,
                 on_iteration: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
-                log=None) -> PDMResult:
+                log=None, reference: np.ndarray | None = None) -> PDMResult:
     """Run the iterated PDM (module docstring). shapes (S,N,3) mm in scan frames; observed
     (S,N) bool; quality (S,) lower = better registered; scans: the S surfaces; faces (T,3)
     the prototype's triangles (for the harmonic fill). names: item
     ids for messages. ``on_iteration(it, shapes, observed)`` is called with the initial
-    shapes (it = 0) and after each iteration (for measurements outside this module)."""
+    shapes (it = 0) and after each iteration (for measurements outside this module).
+    reference (N,3): the prototype's vertices, for the squeezed-triangle test of
+    :func:`placement_trusted` (None: that test is off). Before the first iteration, and at
+    every re-registration, a placement :func:`placement_trusted` rejects counts as not
+    observed (filled from the model)."""
     names = names or [f"shape {i}" for i in range(len(scans))]
     X = check_shapes(shapes, "registered shapes")
     S, N, _ = X.shape
@@ -210,6 +286,20 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
                          "iterate_pdm")
     p = params
     lap = graph_laplacian(faces, N)
+    ref_area = None if reference is None else _vertex_area(check_shapes(reference[None], "reference", N)[0], faces)
+    reg_obs = obs.copy()
+    obs = np.array([obs[s] & placement_trusted(X[s], scans[s], faces, ref_area, p.rim_mm, p.min_area_ratio)
+                    for s in range(S)])
+    few = obs.sum(1) < 3
+    if few.any():
+        raise InputError(None, f"fewer than 3 trusted vertices in {[names[i] for i in np.nonzero(few)[0]]}",
+                         "iterate_pdm")
+    if reference is not None:       # untrusted vertices start from the prototype, bent to meet the trusted ones
+        ref = np.asarray(reference, np.float64)
+        X = X.copy()
+        for s in range(S):
+            y = fit_similarity(ref, X[s], obs[s].astype(float)).apply(ref)
+            X[s] = np.where(obs[s][:, None], X[s], y + extend_residual(lap, X[s] - y, obs[s]))
     n_sub = min(S, max(3, int(round(p.subset_fraction * S))))
     subset = np.argsort(q, kind="stable")[:n_sub]
     accepted = np.ones(S, bool)
@@ -232,10 +322,17 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
             model_s = model
             if p.leave_one_out and s in row and len(members) > 3:
                 model_s = fit_pca(np.delete(flat, row[s], 0), p.variance_fraction)
-            m, _, rms[s] = fit_to_shape(model_s, cur[s], obs[s], p.prior, p.fit_rounds)
-            target = (cur[s] + p.model_weight * m) / (1.0 + p.model_weight)
+            m, _, rms[s], w = fit_to_shape(model_s, cur[s], cur_obs[s], p.prior, p.fit_rounds, p.robust)
+            # outliers of the robust fit (w -> 0) go to the model shape, inliers to the blend;
+            # vertices not placed on the scan start from the model shape
+            w = np.where(cur_obs[s], w, 0.0)
+            target = w[:, None] * (cur[s] + p.model_weight * m) / (1.0 + p.model_weight) + (1 - w[:, None]) * m
             c, d, rim = scans[s].closest(target)
-            ok = obs[s] & (d <= p.max_distance_mm) & ~(rim & (d > 0.5))
+            ok = (d <= p.max_distance_mm) & ~(rim & (d > 0.5))
+            if p.keep_flags:
+                ok &= reg_obs[s]
+            new[s] = np.where(ok[:, None], c, target)
+            ok &= placement_trusted(new[s], scans[s], faces, ref_area, p.rim_mm, p.min_area_ratio)
             new[s] = np.where(ok[:, None], c, m + extend_residual(lap, c - m, ok))
             new_obs[s] = ok
         change = float(np.linalg.norm(new - cur, axis=2).mean())
@@ -255,7 +352,7 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
     gpa = generalized_procrustes(cur, cur_obs.astype(float))
     model, _ = _em_pca(gpa.aligned, cur_obs, p.variance_fraction, p.em_rounds)
     for s in range(S):
-        rms[s] = fit_to_shape(model, cur[s], obs[s], p.prior, p.fit_rounds)[2]
+        rms[s] = fit_to_shape(model, cur[s], cur_obs[s], p.prior, p.fit_rounds, p.robust)[2]
     accepted = rms <= p.poor_rms_mm
     if accepted.sum() < 3:
         accepted = np.zeros(S, bool)

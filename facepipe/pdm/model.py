@@ -25,7 +25,7 @@ import numpy as np
 
 from facepipe.errors import InputError
 from facepipe.pdm.pca import PCAModel, fit_pca, n_modes_for_fraction, thin_svd
-from facepipe.pdm.procrustes import check_shapes, generalized_procrustes, robust_similarity
+from facepipe.pdm.procrustes import check_shapes, fit_similarity, generalized_procrustes, robust_similarity
 from facepipe.pdm.texture import TexturePCA
 from facepipe.render import RenderModel
 
@@ -75,16 +75,49 @@ def identity_model(aligned_neutrals: np.ndarray, fraction: float = 1.0, max_mode
     return fit_pca(gpa.aligned.reshape(len(X), -1), fraction, max_modes, "identity"), gpa.aligned
 
 
-def expression_offsets(neutral: np.ndarray, expressions: np.ndarray, observed: np.ndarray | None = None) -> np.ndarray:
+def expression_offsets(neutral: np.ndarray, expressions: np.ndarray, observed: np.ndarray | None = None,
+                       rigid_fraction: float | None = 0.2, rounds: int = 5) -> np.ndarray:
     """Offsets (E,N,3) mm of expression shapes (E,N,3) from the same person's ``neutral`` (N,3),
-    each expression aligned onto the neutral by a robust (Tukey-weighted) rigid fit, in the
-    neutral's frame. observed (E,N) bool restricts the alignment to placed vertices."""
+    in the neutral's frame, each expression rigidly aligned onto the neutral.
+
+    ``rigid_fraction`` (default 0.2): the alignment uses one **rigid region shared by all
+    expressions**, found from the data: align every expression on the current region, take
+    each vertex's RMS displacement over the expressions, keep the ``rigid_fraction`` of the
+    vertices that moved least (among those observed in at least half the scans) as the next
+    region, ``rounds`` times (start: all vertices). With many expressions that move
+    different parts of the face, what stays is the skull (forehead, nose bridge, temples),
+    so an open jaw or a pursed mouth does not tilt the alignment. ``None``: each expression
+    aligned on its own by a robust (Tukey-weighted) rigid fit — with a wide-open or sideways
+    jaw a large part of the face moves and that fit tilts (measured on the sample's true
+    shapes: 1.37 mm RMS offset error on average, 5.7 mm at worst, against 0.32 / 1.09 mm
+    for the shared region). observed (E,N) bool restricts the alignment to placed vertices.
+    """
     X = check_shapes(expressions, "expression shapes")
     nt = check_shapes(neutral[None], "neutral shape", X.shape[1])[0]
+    E, N, _ = X.shape
+    obs = np.ones((E, N)) if observed is None else np.asarray(observed, np.float64)
     out = np.empty_like(X)
-    for e in range(len(X)):
-        w = None if observed is None else observed[e].astype(float)
-        T, _ = robust_similarity(X[e], nt, w)
+    if rigid_fraction is None or E < 2:
+        for e in range(E):
+            T, _ = robust_similarity(X[e], nt, obs[e])
+            out[e] = T.apply(X[e]) - nt
+        return out
+    if not 0 < rigid_fraction <= 1:
+        raise InputError(None, f"rigid_fraction must be in (0, 1], got {rigid_fraction}", "expression_offsets")
+    region = np.ones(N)
+    enough = obs.sum(0) >= 0.5 * E
+    for _ in range(max(1, rounds)):
+        for e in range(E):
+            out[e] = fit_similarity(X[e], nt, region * obs[e]).apply(X[e]) - nt
+        d2 = (out ** 2).sum(2)
+        rmsd = np.sqrt((d2 * obs).sum(0) / np.maximum(obs.sum(0), 1))
+        rmsd[~enough] = np.inf
+        finite = np.isfinite(rmsd)
+        if finite.sum() < 3:
+            break
+        region = (rmsd <= np.quantile(rmsd[finite], rigid_fraction)).astype(np.float64)
+    for e in range(E):        # final: robust within the region (a scan may move part of it)
+        T, _ = robust_similarity(X[e], nt, region * obs[e])
         out[e] = T.apply(X[e]) - nt
     return out
 

@@ -2,8 +2,10 @@
 
 Reads every registered scan (``build/register/ITEM.ply`` in the prototype's topology and
 ``ITEM.json`` with the per-vertex ``flags``), the cleaned scans they lie on, runs
-:func:`facepipe.pdm.iterate.iterate_pdm` and writes the final shapes, the figures of the
-iterations and a summary. Items are named by their registration item ids.
+:func:`facepipe.pdm.iterate.iterate_pdm` and writes the final shapes, every iteration's
+shapes (``history.npz``: shapes (I+1,S,N,3) float32 mm, iteration 0 = after the trust test
+and the prototype fill, before any PCA; the registration's input beside them), the figures
+of the iterations and a summary. Items are named by their registration item ids.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ def params_of(p: dict) -> PDMParams:
     return PDMParams(subset_fraction=p["subset_fraction"], variance_fraction=p["variance_fraction"],
                      prior=p["prior_mm2"], model_weight=p["model_weight"], max_distance_mm=p["max_distance_mm"],
                      tol_mm=p["tol_mm"], max_iterations=p["max_iterations"], poor_rms_mm=p["poor_rms_mm"],
-                     leave_one_out=p["leave_one_out"])
+                     leave_one_out=p["leave_one_out"], robust=p["robust"], rim_mm=p["rim_mm"],
+                     min_area_ratio=p["min_area_ratio"], keep_flags=p["keep_flags"])
 
 
 def run(ctx):
@@ -32,8 +35,17 @@ def run(ctx):
     for it in ctx.progress(items, desc="pdm: scans"):
         m = read_mesh(ctx.inputs["scan"][it])
         scans.append(Scan(m.vertices, m.faces))
+    history, history_observed = [], []
+
+    def keep(it, shapes, observed):          # every iteration's shapes, for the bench's per-iteration error
+        history.append(shapes.astype(np.float32))
+        history_observed.append(observed)
+
     result = iterate_pdm(reg.shapes, reg.observed, reg.quality, scans, faces, params_of(ctx.params), items,
-                         log=ctx.log)
+                         on_iteration=keep, log=ctx.log, reference=proto["vertices"])
+    np.savez_compressed(ctx.outputs["history"], items=np.array(items), shapes=np.array(history),
+                        observed=np.array(history_observed), registered=reg.shapes.astype(np.float32),
+                        registered_observed=reg.observed, changes=np.array(result.changes))
     np.savez_compressed(ctx.outputs["shapes"], items=np.array(items), shapes=result.shapes,
                         observed=result.observed, registered=reg.shapes, registered_observed=reg.observed,
                         aligned=result.aligned, accepted=result.accepted, fit_rms_mm=result.fit_rms_mm,
