@@ -190,6 +190,23 @@ def test_crop_keeps_the_face_and_drops_what_is_far():
     assert not crop_mask(fr, np.array([[np.nan, 0.0, 0.0]]), reach).any()
 
 
+def test_fit_rejects_a_flap():
+    """A flap of scan points 10 mm over the surface it overlaps (a merged view's flap at an
+    eye) pulls the robust fit halfway at first; the refit without it lies on the surface."""
+    g = surface.Grid(np.zeros(3), -0.3, -0.3, 0.01, (61, 61), 100.0)
+    I, J = np.mgrid[0:61, 0:61]
+    rows, cols = I.ravel().astype(float), J.ravel().astype(float)
+    flap = (np.abs(rows - 30) < 3) & (np.abs(cols - 30) < 3)
+    R, C = np.r_[rows, rows[flap]], np.r_[cols, cols[flap]]
+    r = np.r_[np.full(len(rows), 100.0), np.full(flap.sum(), 110.0)]
+    w = np.ones(len(r))
+    mask = np.ones((61, 61), bool)
+    kept, _ = surface.fair_fit(g, mask, R, C, r, w, 0.3, 0.8, reject_mm=None)
+    fit, _ = surface.fair_fit(g, mask, R, C, r, w, 0.3, 0.8, reject_mm=4.0)
+    assert kept[30, 30] > 103.0
+    assert abs(fit[30, 30] - 100.0) < 0.1
+
+
 def test_surface_mask_bridges_gaps_fills_holes_and_keeps_the_landmark_piece():
     support = np.zeros((60, 60), bool)
     support[5:55, 5:28] = True

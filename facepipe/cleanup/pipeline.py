@@ -57,6 +57,7 @@ class CleanupParams:
     centre_drop: float = 0.5            # the rays' centre: from eye level (0) toward the mouth (1)
     smoothness: float = 0.3             # fairing weight (relative to the data weight per node)
     huber_mm: float = 0.8               # robust fit: residuals beyond this are down-weighted
+    reject_mm: float = 4.0              # ... and beyond this left out of the refit (flaps, spikes); 0: never
     gap_mm: float = 12.0                # shadow gaps up to this width are bridged
     max_hole_mm2: float = 3000.0        # holes up to this area are filled
     mouth_open_depth_mm: float = 9.0    # deeper than this below the lips' crest = inside an open mouth
@@ -270,7 +271,8 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     for di in (0, 1):
         for dj in (0, 1):
             nodes[di:H - 1 + di, dj:Wd - 1 + dj] |= cells
-    rfit, _ = fair_fit(grid, nodes, sr, sc, srad, sw, p.smoothness, p.huber_mm, iterations=2, prior=rproto)
+    rfit, _ = fair_fit(grid, nodes, sr, sc, srad, sw, p.smoothness, p.huber_mm, iterations=2, prior=rproto,
+                       reject_mm=p.reject_mm if p.reject_mm > 0 else None)
     node_index = -np.ones(grid.shape, np.int64)
     ni, nj = np.nonzero(nodes)
     node_index[ni, nj] = np.arange(len(ni))

@@ -186,12 +186,14 @@ def surface_mask(support: np.ndarray, region: np.ndarray, gap_nodes: int, max_ho
 
 def fair_fit(grid: Grid, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r: np.ndarray,
              w: np.ndarray, smoothness: float, huber_mm: float, iterations: int = 2,
-             prior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+             prior: np.ndarray | None = None, reject_mm: float | None = 4.0) -> tuple[np.ndarray, np.ndarray]:
     """Robust faired fit of r over the ``mask`` nodes (see the module doc).
 
     rows, cols (S,) fractional grid coordinates of the samples, r (S,) mm, w (S,) weights
     (mm² of surface each stands for). ``smoothness``: λ relative to the mean data weight per
-    node. ``huber_mm``: residuals beyond it are down-weighted (outliers, spikes). ``prior``
+    node. ``huber_mm``: residuals beyond it are down-weighted (outliers, spikes);
+    ``reject_mm`` (None: never): residuals beyond it get no weight in the refit (a flap or
+    spike of large triangles still pulls a Huber fit by its area). ``prior``
     (rows, cols) a radius used with a tiny weight so that every node is determined.
     Returns (r on the grid (rows, cols), NaN outside the mask; per-sample final weights).
     """
@@ -242,6 +244,8 @@ def fair_fit(grid: Grid, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r
         if it + 1 < iterations:
             res = np.abs(B @ sol - r)
             weights = w * np.where(res <= huber_mm, 1.0, huber_mm / np.maximum(res, 1e-12))
+            if reject_mm is not None:
+                weights = np.where(res <= reject_mm, weights, 0.0)
     out = np.full((H, W), np.nan)
     out.ravel()[nodes] = sol
     full_w = np.zeros(len(rows))
