@@ -109,7 +109,8 @@ class DaskExecutor:
                     self.retries = allowed
             else:
                 self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                            host="127.0.0.1", dashboard_address=None, silence_logs=logging.CRITICAL)
+                                            host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                                            silence_logs=logging.CRITICAL)
                 self.client = Client(self.cluster)
                 self.address = self.cluster.scheduler_address
             if not self.client.scheduler_info().get("workers"):

@@ -5,7 +5,8 @@ when the chain has it, ``cleanup`` (which also takes the real scans through
 ``import_scans``) — through the CLI into a fresh copy of one build directory in which
 ``synth_albedo`` (a reduce every configuration shares) is already done. The wall time
 is what a user waits: process start, planning, a Dask local cluster's start and
-shutdown included. ``scans`` counts the items of the last stage.
+shutdown included. ``scans`` counts the items of the last stage, quarantined ones too (the
+stage's work was done for them; a reduced-sample scan may fail a cleanup check).
 
 ``dask_task_overhead_ms``: the extra wall time per task of Dask (a local cluster started
 beforehand, 2 workers) over the process pool (2 jobs), from a stage whose items do no
@@ -24,7 +25,7 @@ from pathlib import Path
 from facepipe import PROJECT_ROOT
 from facepipe.bench.pipeline import REDUCED_SAMPLE, run_cli
 from facepipe.config import load_pipeline
-from facepipe.runner import Runner
+from facepipe.runner import EXIT_FAILED_ITEMS, Runner
 
 SMALL, LARGE = 20, 120  # items of the no-work stage for the per-task overhead
 REPEATS = 3  # the fastest of this many runs of each
@@ -65,11 +66,13 @@ def _throughput(tmp: Path, quick: bool) -> tuple[list[dict], dict]:
         start = time.perf_counter()
         proc = run_cli(build, "run", *stages, *extra, flags=flags)
         seconds[name] = time.perf_counter() - start
-        if proc.returncode != 0:
+        if proc.returncode not in (0, EXIT_FAILED_ITEMS):  # a quarantined scan is work done all the same
             raise RuntimeError(f"facepipe run {' '.join(stages + extra)} failed:\n{proc.stderr}")
         scans = len(list((build / ".facepipe/manifest" / stages[-1]).glob("*.json")))
-        records.append({"name": name, "value": 60.0 * scans / seconds[name], "unit": "scans/min",
-                        "better": "higher", "context": {"stages": "+".join(stages), "scans": scans,
+        failed = len(list((build / ".facepipe/failed" / stages[-1]).glob("*.json")))
+        records.append({"name": name, "value": 60.0 * (scans + failed) / seconds[name], "unit": "scans/min",
+                        "better": "higher", "context": {"stages": "+".join(stages), "scans": scans + failed,
+                                                        "quarantined": failed,
                                                         "wall_s": round(seconds[name], 2), "flags": " ".join(extra),
                                                         "sample": "reduced" if quick else "reduced, 10 simulated scans"}})
         shutil.rmtree(build)
@@ -133,7 +136,7 @@ def _overhead(tmp: Path) -> tuple[list[dict], dict]:
     pool = [min(_noop_seconds(tmp / f"p{r}", n) for r in range(REPEATS)) for n in (SMALL, LARGE)]
     slope["processes"] = (pool[1] - pool[0]) / (LARGE - SMALL)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster:
+                      dashboard_address="127.0.0.1:0") as cluster:
         dask = [min(_noop_seconds(tmp / f"d{r}", n, scheduler=cluster.scheduler_address) for r in range(REPEATS))
                 for n in (SMALL, LARGE)]
     slope["dask"] = (dask[1] - dask[0]) / (LARGE - SMALL)
