@@ -26,7 +26,7 @@ import numpy as np
 from matplotlib.path import Path as PolyPath
 from scipy import ndimage, sparse
 from scipy.interpolate import LinearNDInterpolator
-from scipy.sparse.linalg import spsolve
+from scipy.sparse.linalg import LinearOperator, cg, spsolve, splu
 
 
 @dataclass
@@ -236,11 +236,23 @@ def fair_fit(grid: Grid, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r
     eps = 1e-6 * per_node
     weights = w.copy()
     sol = prior_vec.copy()
+    lu = None
     for it in range(max(iterations, 1)):
         Wd = sparse.diags(weights)
         A = (B.T @ Wd @ B + lam * LtL + eps * sparse.eye(n)).tocsc()
         rhs = B.T @ (weights * r) + eps * prior_vec
-        sol = spsolve(A, rhs)
+        if lu is None:
+            # the first system factorised once (symmetric positive definite: a symmetric
+            # ordering, no pivoting); the reweighted refits are solved by conjugate gradients
+            # preconditioned with it, from the previous solution (a few iterations, not a
+            # new factorisation)
+            lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            sol = lu.solve(rhs)
+        else:
+            M = LinearOperator((n, n), matvec=lu.solve, dtype=np.float64)
+            sol, info = cg(A, rhs, x0=sol, M=M, rtol=1e-10, maxiter=200)
+            if info != 0:
+                sol = spsolve(A, rhs)
         if it + 1 < iterations:
             res = np.abs(B @ sol - r)
             weights = w * np.where(res <= huber_mm, 1.0, huber_mm / np.maximum(res, 1e-12))
