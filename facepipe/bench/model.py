@@ -185,7 +185,7 @@ def model_measures(build: Path, truth: dict, model, shapes_npz) -> tuple[dict, l
     for name, pca, data, centred in (("identity", model.identity, neutrals.reshape(len(neutrals), -1), True),
                                      ("expression", model.expression, offsets.reshape(len(offsets), -1), False)):
         K = pca.n_modes
-        ks = sorted(set([1, 2, 3, 5, 10, 15, 20, K]) & set(range(1, K + 1)))
+        ks = sorted(set([1, 2, 3, 5, 10, 15, 20, len(data) - 2, K]) & set(range(1, K + 1)))
         loo_ks = [k for k in ks if k <= len(data) - 2]
         gen = generalisation(data, ks=loo_ks, n_points=N) if len(data) >= 3 else {}
         spec = specificity(pca, data, ks, n_samples=SPECIFICITY_SAMPLES, n_points=N)

@@ -4,8 +4,9 @@ From the PDM's final shapes (``build/pdm/shapes.npz``): the identity model of th
 scans of the different people (the items not matching ``expression_items``, plus the
 expression person's ``neutral_item``), the expression model of that person's scans as
 offsets from the neutral, texture PCA of the lighting-normalised colours of every accepted
-scan, the model file in both formats, and the figures. Scans the PDM flagged as poorly
-registered are left out (and listed in the summary).
+scan that has per-vertex colour (scans without colour give shape only; listed), the model
+file in both formats, and the figures. Scans the PDM flagged as poorly registered are left
+out (and listed in the summary).
 """
 
 from __future__ import annotations
@@ -65,21 +66,27 @@ def run(ctx):
     ict = load_ict(ctx.inputs["ict"])
     uv = prototype_uv(ict.uv.astype(np.float64), ict.face_uv, proto["ict_tri"], proto["ict_bary"], faces)
     raster = rasterize_uv(uv, faces, p["texture_size"])
-    tex_items = [it for it in items if accepted[idx[it]]]
+    tex_items, no_colour = [], []
     cols, valid, nrms = [], [], []
-    for it in ctx.progress(tex_items, desc="model: textures"):
+    for it in ctx.progress([it for it in items if accepted[idx[it]]], desc="model: textures"):
         m = read_mesh(ctx.inputs["scan"][it])
-        if m.colors is None:
-            raise InputError(ctx.inputs["scan"][it], "the scan has no per-vertex colour for the texture model", it)
+        if m.colors is None:              # a scan without colour (meshmonk-demoface): shape only
+            no_colour.append(it)
+            ctx.log.info("%s: no per-vertex colour, left out of the texture model", it)
+            continue
         c, v, n = scan_texture(raster, shapes[idx[it]], observed[idx[it]], faces, m.vertices, m.faces, m.colors)
+        tex_items.append(it)
         cols.append(c), valid.append(v), nrms.append(n)
+    if len(tex_items) < 2:
+        raise InputError(ctx.inputs["shapes"], f"the texture model needs at least 2 scans with colour, got {tex_items}")
     albedo, light = normalise_lighting(np.array(cols), np.array(valid), np.array(nrms))
     tex = texture_pca(albedo, np.array(valid), raster.inside, p["n_texture_modes"])
     per_vertex = np.array([bilinear_uv(tex.model.reconstruct(tex.model.project(a.reshape(-1))).reshape(a.shape), uv)
                            for a in albedo])
     color = fit_pca(per_vertex.reshape(len(per_vertex), -1), 1.0, p["n_texture_modes"], "color")
     info = {"identity_items": ident_items, "expression_items": expr_items, "neutral_item": p["neutral_item"],
-            "texture_items": tex_items, "left_out_poorly_registered": [it for it in items if not accepted[idx[it]]],
+            "texture_items": tex_items, "texture_left_out_no_colour": no_colour,
+            "left_out_poorly_registered": [it for it in items if not accepted[idx[it]]],
             "left_out_upstream": list(ctx.left_out),
             "lighting": {it: dict(zip(["ambient", "azimuth_rad", "elevation_rad", "gain"], map(float, l)))
                          for it, l in zip(tex_items, light)},
