@@ -121,13 +121,18 @@ def _register_section(path) -> Section | None:
     if not records:
         return None
     rows = []
-    for m in ("paper", "geodesic", "euclidean", "single_embedding", "single_embedding_worst", "rigid_icp", "nicp"):
+    for m in ("paper", "geodesic", "euclidean", "single_embedding", "single_embedding_worst", "rigid_icp", "nicp",
+              "geodesic_embeddings", "geodesic_no_refine", "geodesic_prior02"):
         row = [m] + [records.get(f"register_{m}_{c}_{k}_mm", float("nan")) for c in ("neutral", "moderate", "extreme")
                      for k in ("mean", "p95")] + [records.get(f"register_{m}_s_per_scan", float("nan"))]
         rows.append(row)
     fig = path.parent / "register_fig1.png"
     return Section("Registration (paper 3.1 step 1)", "Correspondence error against the truth (mm) on the seen "
-                   "prototype vertices, per expression class, and seconds per scan (one core), from `make bench`.",
+                   "prototype vertices, per expression class, and seconds per scan (one core), from `make bench`. "
+                   "`geodesic` is the stage's default (code method `dense`: Euclidean TPS + closest point + TPS "
+                   "re-warp + ARAP refinement; it computes no geodesics). The geodesic-embedding candidates are "
+                   "measured and off by default: `geodesic_embeddings` is the same refinement started from them "
+                   "(conditioning-gated); `geodesic_no_refine` and `geodesic_prior02` are the other ablations.",
                    [("one extreme scan: a geodesic embedding; Euclidean-only, paper and project results by error",
                      fig)] if fig.is_file() else [],
                    ["method", "neutral mean", "neutral p95", "moderate mean", "moderate p95", "extreme mean",
@@ -161,6 +166,64 @@ def _cleanup_section(ctx) -> Section:
                     "lip cut (mm)", "filled (mm²)", "landmarks raw (mm)", "landmarks clean (mm)", "seconds"], rows)
 
 
+def _model_section(ctx) -> list[Section]:
+    """PDM and models (issue 10): the stages' figures and numbers, and the bench's truth measures when present."""
+    pdm, mod = read_json(ctx.inputs["pdm_summary"]), read_json(ctx.inputs["model_summary"])
+    bench_dir = ctx.inputs["bench"].parent if ctx.inputs.get("bench") is not None else None
+    figures = [("the 3 strongest expression modes at -2, 0, +2 sd on the mean identity (Fig. 3)", ctx.inputs["model_expression"]),
+               ("the same modes on another identity (Fig. 4)", ctx.inputs["model_transfer"]),
+               ("cumulative variance of the identity, expression and texture models", ctx.inputs["model_variance"]),
+               ("the PDM's mean vertex change per iteration", ctx.inputs["pdm_iterations"]),
+               ("final PDM shapes: filled from the model (1) or placed on the scan (0)", ctx.inputs["pdm_shapes"]),
+               ("mean texture (prototype UV layout, lighting divided out)", ctx.inputs["model_texture"])]
+    header, rows = ["iteration", "mean change (mm)"], [[str(k + 1), c] for k, c in enumerate(pdm["changes_mm"])]
+    if bench_dir is not None:
+        for name, caption in (("model_fig2.png", "final PDM shapes coloured by correspondence error against the truth (Fig. 2)"),
+                              ("model_pdm_iterations.png", "correspondence error per class and iteration (truth)"),
+                              ("model_curves.png", "compactness, generalisation, specificity, principal angles")):
+            if (bench_dir / name).is_file():
+                figures.append((caption, bench_dir / name))
+        it_path = bench_dir / "model_pdm_iterations.json"
+        if it_path.is_file():
+            header = ["iteration", "mean change (mm)"] + [f"{c} {k} (mm)" for c in ("neutral", "moderate", "extreme")
+                                                          for k in ("mean", "p95")] + ["unseen mean (mm)"]
+            rows = []
+            for r in json.loads(it_path.read_text()):
+                un = [r[f"{c}_unseen"] for c in ("neutral", "moderate", "extreme") if r[f"{c}_unseen"]["n"]]
+                un_mean = sum(u["mean"] * u["n"] for u in un) / max(sum(u["n"] for u in un), 1)
+                rows.append([r["iteration"], r["change_mm"]] + [r[f"{c}_seen"][k] for c in ("neutral", "moderate", "extreme")
+                                                                 for k in ("mean", "p95")] + [un_mean])
+    poor = ", ".join(pdm["poorly_registered"]) or "none"
+    text = (f"Stage pdm: {len(pdm['items'])} registered scans, {pdm['iterations']} iterations "
+            f"({'converged' if pdm['converged'] else 'stopped at max_iterations'}); poorly registered, left out of the "
+            f"model: {poor}; not registered upstream: {', '.join(pdm['left_out_upstream']) or 'none'}. Stage model: "
+            f"identity {mod['identity_modes']} modes from {len(mod['identity_items'])} neutral scans "
+            f"({', '.join(i for i in mod['identity_items'] if not i.startswith(('id', 'expr'))) or 'no real scans'} "
+            f"among them), expression {mod['expression_modes']} modes from {len(mod['expression_items'])} scans "
+            f"(3 modes carry {mod['expression_var3_pct']:.1f} % of the variability; paper: 84 %), texture "
+            f"{mod['texture_modes']} modes. Iteration 'registration' is the register stage's output, '0' after the "
+            "PDM's trust test and prototype fill, before any PCA. Errors against the truth on the prototype vertices "
+            "the scanner saw (the registration benchmark's definition), from `make bench`.")
+    sections = [Section("PDM and face models (paper 3.1 steps 2-3, 3.2)", text, figures, header, rows)]
+    curves_path = None if bench_dir is None else bench_dir / "model_curves.json"
+    if curves_path is not None and curves_path.is_file():
+        crow = []
+        for name, c in json.loads(curves_path.read_text()).items():
+            angles = c.get("principal_angle_deg", [float("nan")] * len(c["ks"]))
+            for k, cp, g, sp, a in zip(c["ks"], c["compactness_pct"], c["generalisation_mm"], c["specificity_mm"], angles):
+                crow.append([name, k, cp, g, sp, a])
+        sections.append(Section("Model measures (identity and expression)",
+                                "Compactness (cumulative variance), generalisation (leave-one-out reconstruction, mm "
+                                "per vertex), specificity (random samples to the nearest training shape, mm per vertex) "
+                                "and the largest principal angle between the first k learned modes and the span of "
+                                "the true shapes (identity) or the true offsets (expression): 0 = the learned modes lie "
+                                "in the true space, 90 = one of them is orthogonal to it (registration error learned as "
+                                "a mode). From `make bench` (build/bench/model_curves.json).", [],
+                                ["model", "modes k", "compactness (%)", "generalisation (mm)", "specificity (mm)",
+                                 "principal angle (deg)"], crow))
+    return sections
+
+
 def run(ctx):
     sections = [_scans_section(ctx), _images_section(ctx), _real_scans_section(ctx), _photos_section(ctx)]
     if ctx.inputs.get("clean_records"):
@@ -172,6 +235,8 @@ def run(ctx):
     if ctx.inputs.get("photo_fit_params"):
         sections.append(_fit_section(ctx, "photo_fit_params", "photo_fit_overlays", "Fits to the real photographs",
                                      "Stage fit_photos: the same fit from the 5 landmarks 36, 45, 30, 48, 54."))
+    if ctx.inputs.get("pdm_summary") and ctx.inputs.get("model_summary"):
+        sections += _model_section(ctx)
     if ctx.inputs.get("bench") is not None:
         reg = _register_section(ctx.inputs["bench"])
         if reg is not None:
