@@ -568,6 +568,7 @@ class Runner:
         self._code: dict[str, tuple[str, dict[str, str]]] = {}
         self._plans: dict[str, list[ItemPlan]] = {}  # unforced plans, dropped when a stage runs
         self._dask = None  # facepipe.dask_executor.DaskExecutor, opened for the first stage with work
+        self._pool = None  # the run's ProcessPoolExecutor (-j N), started for the first stage with work
         self.submitted = 0  # items handed to an executor in this runner's runs (0: a no-op rerun)
 
     # -- resolution
@@ -748,10 +749,12 @@ class Runner:
                     failures += self._run_stage(stage, stage in forced, dry_run)
                 clean = True
             except KeyboardInterrupt:
-                self._close_dask()  # a local cluster's workers stop first: then no temporary is being written
+                self._close_pool()  # workers stop first: then no temporary is being written
+                self._close_dask()
                 self.clean_temporaries()
                 raise
             finally:
+                self._close_pool()
                 self._close_dask()
                 self.hashes.save(strict=clean)
         if failures:
@@ -832,6 +835,12 @@ class Runner:
                              "fix the permissions, then rerun)")
         return results
 
+    def _close_pool(self, cancel: bool = False) -> None:
+        """Shut the run's worker pool down (waits for its workers to exit)."""
+        if self._pool is not None:
+            pool, self._pool = self._pool, None
+            pool.shutdown(wait=True, cancel_futures=cancel)
+
     def _close_dask(self) -> None:
         if self._dask is not None:
             self._dask.close()
@@ -859,9 +868,10 @@ class Runner:
         for job in jobs:
             job.mark_running = True
         while pending and not stop_requested():
-            n_workers = min(self.jobs, len(pending))
-            pool = cf.ProcessPoolExecutor(n_workers, mp_context=mp, initializer=_worker_init,
-                                          initargs=(pocl_threads_per_worker(self.jobs),))
+            if self._pool is None:  # one pool for the whole run: workers keep their imports and kernels
+                self._pool = cf.ProcessPoolExecutor(self.jobs, mp_context=mp, initializer=_worker_init,
+                                                    initargs=(pocl_threads_per_worker(self.jobs),))
+            pool = self._pool
             procs = getattr(pool, "_processes", None)  # pid -> Process (filled as workers start): exit codes
             if procs is None:
                 procs = {}
@@ -878,9 +888,10 @@ class Runner:
                     pending.pop(id(job))
                     finished(fut.result())
                     if stop_requested():
-                        pool.shutdown(wait=True, cancel_futures=True)
+                        self._close_pool(cancel=True)
                         break
             except BaseException:
+                self._pool = None
                 pool.shutdown(wait=False, cancel_futures=True)
                 for p in list(procs.values()):
                     with contextlib.suppress(Exception):
@@ -890,13 +901,12 @@ class Runner:
                     job.remove_temporaries()
                 raise
             if not broken:
-                pool.shutdown(wait=True)
                 for fut, job in futures.items():  # results delivered after a stop request
                     if id(job) in pending and fut.done() and not fut.cancelled() and fut.exception() is None:
                         pending.pop(id(job))
                         finished(fut.result())
                 continue
-            pool.shutdown(wait=True)
+            self._close_pool()
             for fut, job in futures.items():  # results that arrived before the break
                 if id(job) in pending and fut.done() and not fut.cancelled() and fut.exception() is None:
                     pending.pop(id(job))

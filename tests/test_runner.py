@@ -662,3 +662,19 @@ def test_pool_workers_share_the_cores_among_their_pocl_threads(tmp_path, monkeyp
     assert run(tmp_path, jobs=2) == 0
     seen = {p.read_text() for p in (tmp_path / "build/env").glob("*.txt")}
     assert seen == {str(max(1, usable_cores() // 2))}
+
+
+def test_one_worker_pool_serves_every_stage_of_a_run(tmp_path):
+    import re
+
+    make_project(tmp_path, stages=("upper", "again"))
+    (tmp_path / "stages/again.toml").write_text(UPPER_TOML.replace('"upper"', '"again"').replace(
+        'dataset = "texts"\n[inputs]\ntext = { dataset = "texts" }',
+        'stage = "upper"\n[inputs]\ntext = { stage = "upper", output = "out" }').replace("build/upper/", "build/again/"))
+    assert run(tmp_path, jobs=2) == 0
+    assert (tmp_path / "build/again/t1.txt").read_text() == "TEXT NUMBER 1!!"
+
+    def pids(stage):
+        return {re.search(r"pid (\d+)", p.read_text()).group(1) for p in (tmp_path / f"build/logs/{stage}").glob("*.log")}
+
+    assert pids("again") <= pids("upper") and str(os.getpid()) not in pids("again")
