@@ -263,7 +263,7 @@ def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
     p.add_argument("--landmarks", type=Path, required=True, help=".pp, .ljson or .csv (names = iBUG-68 indices)")
     p.add_argument("--prototype", type=Path, help="prototype mesh (default: data/prototype/prototype.ply)")
     p.add_argument("--prototype-landmarks", type=Path, help="the prototype's landmarks (vertices of it)")
-    p.add_argument("--method", default="geodesic", help="geodesic (default), paper, euclidean, rigid_icp, embedding:K")
+    p.add_argument("--method", default="dense", help="dense (default: TPS + closest point + ARAP refinement, no geodesics), geodesic (the same from the gated geodesic embeddings), paper, euclidean, rigid_icp, embedding:K")
     p.add_argument("--out", type=Path, required=True, help="REG.ply; REG.pp and REG.json are written beside it")
     p.set_defaults(func=cmd_register)
 

@@ -57,7 +57,7 @@ def deformed_scan(proto):
 
 def test_self_registration_under_known_deformation_recovers_it(proto, deformed_scan):
     V, F, lm, truth = deformed_scan
-    reg = register(V, F, lm, proto, Params(method="geodesic"))
+    reg = register(V, F, lm, proto, Params(method="dense"))
     err = np.linalg.norm(reg.vertices - truth, axis=1)
     assert reg.vertices.shape == proto.vertices.shape
     # the same surface, smoothly deformed, exact landmarks: recovered to about the scan's
@@ -76,11 +76,11 @@ def test_refinement_beats_the_landmark_warp_under_landmark_noise(proto, deformed
     rng = np.random.default_rng(0)
     noisy = {n: p + rng.normal(0.0, 1.5 / np.sqrt(3), 3) for n, p in lm.items()}
     err = {m: np.linalg.norm(register(V, F, noisy, proto, Params(method=m)).vertices - truth, axis=1)
-           for m in ("geodesic", "euclidean", "paper")}
+           for m in ("dense", "euclidean", "paper")}
     # measured: geodesic 1.34 mm, euclidean 1.58 mm, paper 1.96 mm (mean)
-    assert err["geodesic"].mean() < 0.92 * err["euclidean"].mean(), {m: e.mean() for m, e in err.items()}
-    assert err["geodesic"].mean() < err["paper"].mean()
-    assert err["geodesic"].mean() < 1.6
+    assert err["dense"].mean() < 0.92 * err["euclidean"].mean(), {m: e.mean() for m, e in err.items()}
+    assert err["dense"].mean() < err["paper"].mean()
+    assert err["dense"].mean() < 1.6
 
 
 def test_single_embeddings_and_paper_run_and_land_on_the_scan(proto, deformed_scan):
@@ -125,13 +125,30 @@ def test_geodesic_domain_bridges_the_mouth_only(proto):
     assert bridged < 0.6 * opened, (bridged, opened)     # 27 vs 50 mm: the lips roll 10 mm inwards
 
 
+def test_geodesic_embeddings_are_gated_by_conditioning(proto, deformed_scan):
+    """Method ``geodesic`` uses an embedding's candidate only where its conditioning passes
+    ``min_condition``: above every possible value (1) it reduces to ``dense`` exactly; at the
+    default gate some embedding candidates count, the result differs and stays accurate."""
+    from facepipe.register.registration import ScanSide
+
+    V, F, lm, truth = deformed_scan
+    scan = ScanSide(V, F, Params())
+    dense = register(V, F, lm, proto, Params(method="dense"), scan=scan)
+    shut = register(V, F, lm, proto, Params(method="geodesic", min_condition=1.01), scan=scan)
+    assert {"36/45/8", "39/42/51", "48/54/30"} <= set(shut.candidates)       # computed, but gated out
+    np.testing.assert_allclose(shut.vertices, dense.vertices, atol=1e-6)
+    gated = register(V, F, lm, proto, Params(method="geodesic"), scan=scan)
+    assert np.abs(gated.vertices - dense.vertices).max() > 1e-3
+    assert np.linalg.norm(gated.vertices - truth, axis=1).mean() < 1.6
+
+
 def test_missing_landmarks_are_reported_and_too_few_refused(proto, deformed_scan):
     V, F, lm, truth = deformed_scan
     partial = {k: v for k, v in lm.items() if k not in ("8", "48")}
     reg = register(V, F, partial, proto, Params())
     assert set(reg.missing) == {"8", "48"} and len(reg.used) == 11
     assert np.linalg.norm(reg.vertices - truth, axis=1).mean() < 2.0
-    reg = register(V, F, partial, proto, Params(embeddings=True))
+    reg = register(V, F, partial, proto, Params(method="geodesic"))
     assert any("36/45/8" in n for n in reg.notes)                 # the triple with the chin is skipped
     assert np.linalg.norm(reg.vertices - truth, axis=1).mean() < 2.0
     few = register(V, F, {k: lm[k] for k in CANON[:7]}, proto, Params())     # 7: registered, with a note

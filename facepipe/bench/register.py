@@ -11,11 +11,22 @@ vertex displacement on the narrow face: neutral < 3 mm (all identity scans), mod
 3–10 mm, extreme > 10 mm.
 
 Inputs: the pipeline's build directory (``clean/ITEM.ply|.pp`` and ``scans/ITEM.truth.npz``,
-as ``make register`` leaves them; ``FACEPIPE_BENCH_BUILD`` overrides the folder). Methods:
-``paper``, ``geodesic``, ``euclidean``, ``single_embedding`` (each embedding alone; the best
-and the worst reported), ``rigid_icp`` and ``nicp`` (trimesh's Amberg optimal-step NICP
-from the landmark-similarity-aligned prototype, with the same landmarks; settings in the
-record context). Times: wall seconds per scan on one core, including every per-scan
+as ``make register`` leaves them; ``FACEPIPE_BENCH_BUILD`` overrides the folder). Methods
+(the issue's record names; :func:`method_params` maps them to ``Params``):
+``paper``, ``geodesic`` = the stage's default exactly as ``stages/register.toml`` configures
+it (code method ``dense``: Euclidean TPS + closest point + TPS re-warp + ARAP refinement; it
+computes no geodesics), ``euclidean``, ``single_embedding`` (each embedding alone; the best
+and the worst reported), ``rigid_icp``, ``nicp`` (trimesh's Amberg optimal-step NICP from
+the landmark-similarity-aligned prototype, with the same landmarks; settings in the record
+context), and the ablations (:data:`ABLATIONS`): ``geodesic_embeddings`` (code method
+``geodesic``: the stage's configuration started from the conditioning-gated
+geodesic-embedding candidates), ``geodesic_no_refine`` (no ARAP refinement) and
+``geodesic_prior02`` (the refinement's earlier pull towards its start, 0.2).
+Sanity check (:func:`truth_check`): the truth itself, put through the scorer, scores ~0,
+and the true points computed here agree with the raw scan's own record of where each of
+its vertices lies on the model (so the pose, units and correspondence conventions match).
+Real scan: ``james`` registered from the canonical 13 of its landmarks (and from 12, the
+chin left out); its other 55 annotated landmarks against the registered prototype's. Times: wall seconds per scan on one core, including every per-scan
 geodesic solve (the prototype's cached distances excluded: computed once per prototype).
 """
 
@@ -38,6 +49,12 @@ PROTO = PROJECT_ROOT / "data" / "prototype"
 ICT = PROJECT_ROOT / "data" / "ict-face" / "ict_face_lite.npz"
 CLASSES = ("neutral", "moderate", "extreme")
 METHODS = ("paper", "geodesic", "euclidean", "single_embedding", "rigid_icp", "nicp")
+# ablation rows: the stage's configuration with these parameters changed
+ABLATIONS = {"geodesic_embeddings": {"method": "geodesic"},       # started from the gated embeddings
+             "geodesic_no_refine": {"refine": "none"},            # TPS + closest point + TPS re-warp only
+             "geodesic_prior02": {"arap_prior_weight": 0.2}}      # the refinement's pull to its start before
+ALL_METHODS = METHODS + tuple(ABLATIONS)
+STAGE_FILE = PROJECT_ROOT / "stages" / "register.toml"
 NICP_STEPS = [[0.02, 10, 0.5, 10], [0.007, 5, 0.5, 10], [0.002, 2.5, 0.5, 10], [0.001, 0.5, 0.5, 10]]
 NICP_DISTANCE_THRESHOLD = 0.05      # in units of the source mesh's bounding-box diagonal (≈ 12 mm here)
 
@@ -94,6 +111,88 @@ def nicp(V, F, lm, proto, used):
     return np.asarray(out)
 
 
+def stage_params(**over) -> Params:
+    """The registration parameters exactly as ``stages/register.toml`` sets them (defaults),
+    with ``over`` replacing some."""
+    import tomllib
+
+    from facepipe.register import params_from_dict
+
+    spec = tomllib.loads(STAGE_FILE.read_text())["params"]
+    return params_from_dict({**{k: v["default"] for k, v in spec.items()}, **over})
+
+
+def method_params(name: str) -> Params:
+    """Params of a benchmark method name (``geodesic`` = the stage's default, an ablation =
+    the stage's with :data:`ABLATIONS`' changes, others = that code method)."""
+    if name == "geodesic":
+        return stage_params()
+    return stage_params(**ABLATIONS[name]) if name in ABLATIONS else stage_params(method=name)
+
+
+def score(vertices: np.ndarray, X: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Correspondence errors (S,) mm of registered ``vertices`` (P,3) against the true points
+    X (P,3) over the seen vertices (P,) bool; InputError-free: a NaN position counts as NaN."""
+    return np.linalg.norm(np.asarray(vertices, np.float64)[seen] - X[seen], axis=1)
+
+
+def truth_check(build: Path, item: str) -> dict:
+    """The scorer's sanity check on one scan: (1) the true points as the registration score
+    ~0 (mean < 0.05 mm); (2) the raw scan's model-surface vertices, re-evaluated from their
+    recorded model triangle and barycentrics with the same shape and pose code as
+    :func:`true_points`, lie within the scan's noise of the raw vertices (the conventions
+    agree); (3) how far the true points lie from the cleaned surface (a floor of any
+    registration that snaps onto it). Returns the three numbers (mm)."""
+    from facepipe.register.surface import SurfaceQuery
+
+    truth = np.load(build / "scans" / f"{item}.truth.npz")
+    raw = read_mesh(build / "scans" / f"{item}.ply")
+    X = true_points(truth)
+    seen = seen_mask(raw.vertices, truth, X)
+    self_mean = float(score(X, X, seen).mean())
+    m = _ict()
+    faces = m.faces if hasattr(m, "faces") else m.triangles
+    shape = m.shape(truth["identity"], truth["expression"])
+    sel = (np.asarray(truth["kind"]) == 0) & (np.asarray(truth["model_tri"]) >= 0) & ~np.asarray(truth["outlier"], bool)
+    tri = np.asarray(truth["model_tri"])[sel]
+    P = np.einsum("pk,pkd->pd", np.asarray(truth["bary"])[sel], shape[faces[tri]])
+    P = P @ np.asarray(truth["rotation"]).T + np.asarray(truth["translation"])
+    raw_rms = float(np.sqrt(((P - raw.vertices[sel]) ** 2).sum(1).mean()))
+    clean = read_mesh(build / "clean" / f"{item}.ply")
+    d2 = SurfaceQuery(clean.vertices, clean.faces).query(X[seen])[0]
+    return {"truth_self_mean_mm": self_mean, "raw_vertex_rms_mm": raw_rms,
+            "noise_sigma_mm": float(truth["noise_sigma"]), "truth_to_clean_mean_mm": float(np.sqrt(d2).mean())}
+
+
+def james_check(build: Path) -> dict | None:
+    """The real check (issue 9): ``james`` (cleaned) registered by the stage's method from
+    the canonical 13 of its annotated landmarks, and from 12 (the chin, 8, left out); the
+    registered prototype's other 55 landmarks (``prototype.npz`` ``landmarks68``) against
+    the annotations (the imported ``real_scans/james.pp``), mm. None without the scan."""
+    from facepipe.landmarks import CANONICAL_13
+
+    paths = [build / "clean" / "james.ply", build / "clean" / "james.pp", build / "real_scans" / "james.pp"]
+    if not all(p.is_file() for p in paths):
+        return None
+    proto = load_prototype(PROTO / "prototype.ply", PROTO / "prototype.pp", PROTO / "prototype.npz")
+    mesh = read_mesh(paths[0])
+    given = read_landmarks(paths[1])
+    ann = read_landmarks(paths[2])
+    canon = [str(n) for n in CANONICAL_13]
+    others = [n for n in ann if n not in canon and n in proto.output_landmarks]
+    out = {}
+    for key, names in (("13", canon), ("12_no_chin", [n for n in canon if n != "8"])):
+        params = stage_params(landmarks=tuple(names))
+        reg = register(mesh.vertices, mesh.faces, {n: given[n] for n in names if n in given}, proto, params)
+        e = np.array([np.linalg.norm(reg.vertices[proto.output_landmarks[n]] - ann[n]) for n in others])
+        out[key] = {"others": len(others), "mean_mm": float(e.mean()), "median_mm": float(np.median(e)),
+                    "max_mm": float(e.max()), "worst": others[int(np.argmax(e))], "seconds": reg.seconds,
+                    "per_landmark_mm": {n: round(float(x), 2) for n, x in zip(others, e)},
+                    "chin_8_mm": float(np.linalg.norm(reg.vertices[proto.output_landmarks["8"]] - ann["8"])),
+                    "landmarks_used": reg.used, "notes": reg.notes}
+    return out
+
+
 def bench_build() -> Path:
     env = os.environ.get("FACEPIPE_BENCH_BUILD")
     if env:
@@ -104,10 +203,10 @@ def bench_build() -> Path:
     return load_pipeline(find_pipeline(None), None).build_dir
 
 
-def evaluate(build: Path, items: list[str], methods=METHODS, log=None) -> dict:
+def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> dict:
     """Errors per method and class: {method: {class: [errors...]}}, times, per-scan notes."""
     proto = load_prototype(PROTO / "prototype.ply", PROTO / "prototype.pp", PROTO / "prototype.npz")
-    params = Params()
+    params = stage_params()
     for tr in params.triples:                 # the prototype's distances: once per prototype, not timed
         for n in tr:
             proto.distances(n, params.proto_geodesics, params.heat_t_mm2)
@@ -126,18 +225,18 @@ def evaluate(build: Path, items: list[str], methods=METHODS, log=None) -> dict:
         cls, mx = expression_class(truth)
         classes[cls].append(f"{item} ({mx:.0f} mm)")
         run = [m for m in methods if m not in ("single_embedding", "nicp")]
+        # scan-side work (AABB tree, heat factorisation) is redone per method, inside its time
         if "single_embedding" in methods:
             run += ["embedding:0", "embedding:1", "embedding:2"]
         for m in run:
             t0 = time.perf_counter()
             try:
-                reg = register(mesh.vertices, mesh.faces, lm, proto, Params(method=m))
+                reg = register(mesh.vertices, mesh.faces, lm, proto, method_params(m))
             except RegistrationError as e:    # e.g. an embedding whose triple lost a landmark: counted, skipped
                 failed[m].append(f"{item}: {e}")
                 continue
             secs[m].append(time.perf_counter() - t0)
-            e = np.linalg.norm(reg.vertices - X, axis=1)
-            errs[m][cls].append(e[seen])
+            errs[m][cls].append(score(reg.vertices, X, seen))
             flagged[m] += int(np.count_nonzero(reg.flags[seen]))
         if "nicp" in methods:
             t0 = time.perf_counter()
@@ -146,7 +245,7 @@ def evaluate(build: Path, items: list[str], methods=METHODS, log=None) -> dict:
             used, _ = select_landmarks(scan, lm, proto, params, [])
             Y = nicp(mesh.vertices, mesh.faces, lm, proto, used)
             secs["nicp"].append(time.perf_counter() - t0)
-            errs["nicp"][cls].append(np.linalg.norm(Y - X, axis=1)[seen])
+            errs["nicp"][cls].append(score(Y, X, seen))
         if log:
             log(item, cls, {m: round(float(errs[m][cls][-1].mean()), 2) for m in errs if errs[m][cls]})
     return {"errors": errs, "seconds": secs, "classes": classes, "flagged_seen": flagged, "failed": failed}
@@ -168,7 +267,7 @@ def records(res: dict, ctx: dict) -> list[dict]:
         errs = dict(errs, single_embedding=errs[best], single_embedding_worst=errs[worst])
         secs = dict(secs, single_embedding=secs[best], single_embedding_worst=secs[worst])
         ctx = dict(ctx, single_embedding_best=best, single_embedding_worst=worst)
-    for m in list(METHODS) + (["single_embedding_worst"] if emb else []):
+    for m in list(ALL_METHODS) + (["single_embedding_worst"] if emb else []):
         if m not in secs or not secs[m]:
             continue
         for c in CLASSES:
@@ -177,6 +276,8 @@ def records(res: dict, ctx: dict) -> list[dict]:
             mean, med, p95 = _stats(errs[m][c])
             cctx = dict(ctx, scans=len(errs[m][c]), median_mm=round(med, 3))
             out.append({"name": f"register_{m}_{c}_mean_mm", "value": mean, "unit": "mm", "better": "lower",
+                        "context": cctx})
+            out.append({"name": f"register_{m}_{c}_median_mm", "value": med, "unit": "mm", "better": "lower",
                         "context": cctx})
             out.append({"name": f"register_{m}_{c}_p95_mm", "value": p95, "unit": "mm", "better": "lower",
                         "context": cctx})
@@ -210,7 +311,7 @@ def figure(build: Path, item: str, out: Path) -> None:
     ax[0].scatter(mesh.vertices[:, 0], mesh.vertices[:, 1], c=np.clip(D, 0, 1), s=0.5)
     ax[0].set_title(f"{item}: embedding {'/'.join(params.triples[0])}")
     for k, m in enumerate(("euclidean", "paper", "geodesic")):
-        reg = register(mesh.vertices, mesh.faces, lm, proto, Params(method=m))
+        reg = register(mesh.vertices, mesh.faces, lm, proto, method_params(m))
         e = np.linalg.norm(reg.vertices - X, axis=1)
         a = ax[k + 1]
         a.triplot(mesh.vertices[:, 0], mesh.vertices[:, 1], mesh.faces[::7], lw=0.1, color="0.8")
@@ -234,6 +335,11 @@ def benchmarks(quick: bool = False) -> list[dict]:
         raise FileNotFoundError(f"{build}/clean has no cleaned simulated scans: run `make register` first")
     if quick:
         items = [i for i in items if i.startswith("expr")][::4] + [i for i in items if i.startswith("id")][::6]
+    checks = {i: truth_check(build, i) for i in items}
+    worst = max(checks, key=lambda i: checks[i]["truth_self_mean_mm"])
+    if checks[worst]["truth_self_mean_mm"] >= 0.05:
+        raise AssertionError(f"register bench: the truth itself scores {checks[worst]['truth_self_mean_mm']:.3f} mm "
+                             f"on {worst} (must be ~0): the scorer is broken")
     res = evaluate(build, items)
     extreme = [i.split(" ")[0] for i in res["classes"]["extreme"]]
     if extreme:                       # the Fig. 1 figure beside results.json, shown by the report
@@ -242,7 +348,24 @@ def benchmarks(quick: bool = False) -> list[dict]:
            "nicp": {"steps (ws, wl, wn, max_iter)": NICP_STEPS, "distance_threshold (bbox diagonals)":
                     NICP_DISTANCE_THRESHOLD, "init": "similarity from the landmarks"},
            "flagged_seen_vertices": res["flagged_seen"], "failed": res["failed"], "one_core": True}
-    return records(res, ctx)
+    out = records(res, ctx)
+    rms = [c["raw_vertex_rms_mm"] for c in checks.values()]
+    out.append({"name": "register_truth_self_mean_mm", "value": max(c["truth_self_mean_mm"] for c in checks.values()),
+                "unit": "mm", "better": "lower", "context": {
+                    "what": "the true points scored as a registration (worst scan; must be < 0.05)",
+                    "raw_vertex_rms_mm (model point re-evaluated vs raw vertex, per scan max)": round(max(rms), 4),
+                    "noise_sigma_mm (max)": max(c["noise_sigma_mm"] for c in checks.values()),
+                    "truth_to_clean_mean_mm": {i: round(c["truth_to_clean_mean_mm"], 3) for i, c in checks.items()}}})
+    out.append({"name": "register_truth_to_clean_mean_mm",
+                "value": float(np.mean([c["truth_to_clean_mean_mm"] for c in checks.values()])), "unit": "mm",
+                "better": "lower", "context": {"what": "mean distance of the seen true points from the cleaned "
+                                                       "surface, over the scans (a floor for snapping onto it)"}})
+    jm = james_check(build)
+    if jm is not None:
+        for key, r in jm.items():
+            out.append({"name": f"register_james_{key}_other55_mean_mm", "value": r["mean_mm"], "unit": "mm",
+                        "better": "lower", "context": {k: v for k, v in r.items() if k != "mean_mm"}})
+    return out
 
 
 if __name__ == "__main__":      # python -m facepipe.bench.register [--quick]: the table on stdout

@@ -12,26 +12,35 @@ resistant mean of the 4 candidates per prototype vertex.
 - ``"embedding:K"``: the K-th geodesic embedding alone.
 - ``"paper"``: the paper's combination exactly: 4 candidates, geometric median (Weiszfeld),
   then the closest scan point.
-- ``"geodesic"``: the project's method (the stage's default), the paper's made to work.
-  Measured on the sample scans, the geodesic embeddings make the start of the refinement
-  worse, not better (extreme class 4.1 vs 3.7 mm mean on 5 scans), so by default
-  (``embeddings = False``) the refinement starts from the Euclidean candidate alone and
-  steps 1-2 reduce to it; ``embeddings = True`` restores them:
+- ``"dense"``: the project's method and the stage's default (reported by the benchmark as
+  the issue's ``geodesic`` row, "the project's method (the default of the stage)"). It
+  computes **no geodesics**: the Euclidean TPS candidate, a TPS re-warp and closest points
+  (steps 3-4 below with the Euclidean candidate alone), then the dense refinement (step 0).
+- ``"geodesic"``: the paper's geodesic embeddings made to work, then the same refinement:
+  steps 1-4 from the Euclidean candidate *and* the three embedding candidates, each
+  embedding used only where it is well conditioned, then step 0. Measured on the sample
+  scans it is not better than ``dense`` (the benchmark's ``geodesic_embeddings`` ablation
+  row), so it is not the default:
   0. dense refinement (``refine = "arap"``, :mod:`facepipe.register.refine`): an
      as-rigid-as-possible deformation of the similarity-aligned prototype alternated with
      point-to-plane closest points (robust and normal-compatibility weights), landmarks
      as soft constraints, stiffness coarse to fine, from the result of steps 1-3; every
      vertex with the scan under it is then snapped onto the scan, the others (step 4)
      are placed by the deformation alone;
-  1. each embedding's candidate is weighted by how well conditioned the embedding is at
-     that point on *both* meshes (the second singular value of the three unit geodesic
-     gradients: 1 where they spread, 0 where they are parallel and the embedded surface
-     degenerates towards a curve, i.e. folds), instead of a blind resistant mean;
+  1. conditioning gate: an embedding's candidate counts at a prototype vertex only where
+     the embedding is well conditioned there on *both* meshes (the second singular value
+     of the three unit geodesic gradients, normalised to 1 at its best: 1 where they
+     spread, 0 where they are parallel and the embedded surface degenerates towards a
+     curve, i.e. folds) of at least ``min_condition`` (``gate = "hard"``: weight 1 above,
+     0 below; ``gate = "soft"``: weight conditioning², the earlier variant) instead of a
+     blind resistant mean;
   2. the candidates are combined by a weighted Tukey-biweight M-estimate (scale
-     ``agree_mm``) started at the Euclidean candidate;
-  3. dense refinement: the vertices where at least two candidates agree become anchors of
+     ``agree_mm``) started at the Euclidean candidate (weight ``euclid_weight``);
+  3. a TPS re-warp: the vertices where at least two candidates agree become anchors of
      a regularised TPS re-warp of the whole prototype (R³), followed by closest points;
-     a few such rounds, the anchors taken from the previous round's agreeing points;
+     a few such rounds, the anchors taken from the previous round's agreeing points
+     (with the Euclidean candidate alone, ``dense``: the landmarks only, regularised by
+     ``refine_smoothing``);
   4. missing data: vertices whose warped position has no scan under it (too far, or the
      closest point on the scan's border) and those whose candidates disagree are flagged
      and placed by the warp alone.
@@ -60,7 +69,7 @@ from facepipe.register.tps import DegenerateLandmarks, check_landmarks, tps_warp
 
 FLAG_MISSING = 1        # no scan under the vertex: placed by the warp alone
 FLAG_DISAGREE = 2       # the candidates disagree beyond ``disagree_mm``: placed by the warp alone
-METHODS = ("geodesic", "paper", "euclidean", "rigid_icp")
+METHODS = ("dense", "geodesic", "paper", "euclidean", "rigid_icp")
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +87,8 @@ class Params:
     smoothing: TPS regulariser of the landmark warps (R³ and embeddings); refine_smoothing:
     of the dense re-warp. max_loop_mm: boundary loops shorter than this are bridged for the
     geodesics (the mouth). agree_mm: scale of the biweight (candidates farther apart count
-    as disagreeing). min_condition: embeddings below this conditioning get no weight.
+    as disagreeing). min_condition / gate: the conditioning gate of method ``geodesic``
+    (module doc, step 1).
     euclid_weight: the Euclidean candidate's weight (an embedding's is its conditioning²).
     disagree_mm: a vertex whose weighted candidate spread exceeds it is flagged.
     missing_mm: a vertex farther than this from the scan after the warp is flagged missing.
@@ -88,15 +98,13 @@ class Params:
     two landmarks closer than ``coincide_mm`` to each other are both dropped.
     heat_t_mm2: the heat method's time step t (mm²), the same on both meshes.
     proto_geodesics: "heat" (on the prototype upsampled once, errs like the scan's) or "exact".
-    refine: "arap" (method ``geodesic``: the dense ARAP non-rigid refinement of
-    :mod:`facepipe.register.refine` from the combined candidates) or "none".
-    embeddings: False: ``geodesic`` without the geodesic embeddings (the Euclidean candidate
-    alone starts the refinement; for the ablation). arap_*: :class:`RefineParams` (schedule
+    refine: "arap" (methods ``dense`` and ``geodesic``: the dense ARAP non-rigid refinement
+    of :mod:`facepipe.register.refine` from the combined candidates) or "none". arap_*: :class:`RefineParams` (schedule
     of stiffnesses, alternations per stiffness, landmark weight, pull towards the start,
     robust scale in mm).
     """
 
-    method: str = "geodesic"
+    method: str = "dense"
     landmarks: tuple[str, ...] = ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51", "57", "8")
     triples: tuple[tuple[str, str, str], ...] = (("36", "45", "8"), ("39", "42", "51"), ("48", "54", "30"))
     min_landmarks: int = 5
@@ -104,7 +112,7 @@ class Params:
     refine_smoothing: float = 10.0
     max_loop_mm: float = 200.0
     agree_mm: float = 3.0
-    min_condition: float = 0.2
+    min_condition: float = 0.85
     euclid_weight: float = 0.25
     disagree_mm: float = 6.0
     missing_mm: float = 5.0
@@ -116,11 +124,11 @@ class Params:
     heat_t_mm2: float = 4.0
     proto_geodesics: str = "heat"
     refine: str = "arap"
-    embeddings: bool = False
+    gate: str = "hard"
     arap_schedule: tuple[float, ...] = (30.0, 10.0, 4.0, 2.0, 1.0)
     arap_iterations: int = 3
     arap_landmark_weight: float = 5.0
-    arap_prior_weight: float = 0.2
+    arap_prior_weight: float = 0.05
     arap_robust_mm: float = 10.0
 
 
@@ -542,8 +550,8 @@ def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: 
         X = on_surface(scan.V, scan.F, tri, bary)
         spread = np.sqrt((np.linalg.norm(C - M[:, None], axis=2) ** 2).mean(1))
         flags = _missing_flags(scan, d2e, trie, params)
-    elif method == "geodesic":
-        trs = triples() if params.embeddings else []
+    elif method in ("dense", "geodesic"):
+        trs = triples() if method == "geodesic" else []
         X, spread, flags, W = _geodesic(scan, proto, used, scan_landmarks, params, W, Ce, cands, cache, trs)
         if params.refine == "arap":
             X, flags = _arap(scan, proto, used, scan_landmarks, params, X, flags)
@@ -612,7 +620,8 @@ def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start
 
 
 def _geodesic(scan, proto, used, scan_lm, params: Params, W, Ce, cands, cache, triples):
-    """The project's method (module doc, steps 1-4). Returns (X, spread, flags, final warp)."""
+    """Methods ``dense`` (``triples`` empty) and ``geodesic`` before the refinement (module
+    doc, steps 1-4). Returns (X, spread, flags, final warp)."""
     P = len(proto.vertices)
     C = [Ce]
     w = [np.full(P, params.euclid_weight)]
@@ -620,7 +629,10 @@ def _geodesic(scan, proto, used, scan_lm, params: Params, W, Ce, cands, cache, t
         c, cond, _ = embedding_candidate(scan, proto, tr, used, scan_lm, params, cache)
         cands["/".join(tr)] = c
         C.append(c)
-        w.append(np.where(cond >= params.min_condition, cond ** 2, 0.0))
+        if params.gate == "hard":
+            w.append(np.where(cond >= params.min_condition, 1.0, 0.0))
+        else:
+            w.append(np.where(cond >= params.min_condition, cond ** 2, 0.0))
     C = np.stack(C, 1)
     w = np.stack(w, 1)
     X, wf = biweight(C, w, Ce.copy(), params.agree_mm)
