@@ -677,4 +677,6 @@ def test_one_worker_pool_serves_every_stage_of_a_run(tmp_path):
     def pids(stage):
         return {re.search(r"pid (\d+)", p.read_text()).group(1) for p in (tmp_path / f"build/logs/{stage}").glob("*.log")}
 
-    assert pids("again") <= pids("upper") and str(os.getpid()) not in pids("again")
+    # workers start on demand, so stage one may have used one of the two; stage two reuses them
+    assert pids("again") & pids("upper") and len(pids("again") | pids("upper")) <= 2
+    assert str(os.getpid()) not in pids("again")
