@@ -203,12 +203,18 @@ def benchmarks(quick: bool = False) -> list[dict]:
         recs.append(rec(name, np.mean([e[key] for e in synth]), unit, "lower", **ctx,
                         median=float(np.median([e[key] for e in synth]))))
     # numeric vs analytic: the same fit (one level, one sweep) side by side
+    # per iteration = the schedule's seconds / its objective evaluations (normal equations or a
+    # trial), the same staged fit (one level, one sweep) from the same 5 landmarks, for both
     one = replace(cfg, levels=1, max_sweeps=1)
     a = run_synth(fm, build, items[:1], one)[0]
     n = run_synth(fm, build, items[:1], replace(one, jacobian="numeric"))[0]
     ra, rn = finest_iteration_ms(a["result"]), finest_iteration_ms(n["result"])
     recs.append(rec("fit_speedup_analytic_vs_numeric", rn / ra, "x", "higher", analytic_ms=ra, numeric_ms=rn,
-                    analytic_rot_err=a["rot_deg"], numeric_rot_err=n["rot_deg"], item=items[0], levels=1))
+                    analytic_evaluations=a["result"].evaluations, numeric_evaluations=n["result"].evaluations,
+                    analytic_s=a["seconds"], numeric_s=n["seconds"],
+                    analytic_rot_err=a["rot_deg"], numeric_rot_err=n["rot_deg"], item=items[0], levels=1,
+                    note="numeric differentiates only each step's active columns (6-8 in the pose and light "
+                         "steps); the analytic Jacobian skips shape/texture columns a step does not use"))
     recs.append(full_jacobian_speedup(fm, build, items[0]))
     # success from perturbed starts, no landmarks
     rng = np.random.default_rng(11)
@@ -216,6 +222,7 @@ def benchmarks(quick: bool = False) -> list[dict]:
     pert = run_synth(fm, build, items, cfg, start_offsets=starts)
     ok = [e["rot_deg"] < 3 and e["landmark_px"] < 3 for e in pert]
     recs.append(rec("fit_synth_success_pct", 100 * np.mean(ok), "%", "higher", images=len(items),
+                    search=cfg.start_search, seconds=float(np.mean([e["seconds"] for e in pert])),
                     starts="truth + yaw U(-20,20) deg, tx, ty U(-30,30) mm, default light, no landmarks",
                     success="rotation error < 3 deg and mean landmark error < 3 px",
                     mean_rot_err=float(np.mean([e["rot_deg"] for e in pert]))))

@@ -68,7 +68,8 @@ class FitConfig:
     lm_rtol: float = 1e-3
     max_reject: int = 3
     pose_rounds: int = 4
-    start_search: str = "cost"
+    start_search: str = "global"
+    search_margin: float = 1.8
     fine_sweeps: int = 1
 
     def __post_init__(self):
@@ -350,6 +351,20 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     if start is not None:
         p0 = Params(start.pose.copy(), start.light.copy(), start.shape.copy(), start.texture.copy())
         init_how = "given start"
+        if cfg.start_search == "global":
+            # a rough start: search around it on the lowest level of a wider crop (the face may
+            # lie up to the grid's reach away), then crop again around what was found
+            q = project_vertices(fm, p0, cam0)
+            if q.shape[0] < 3:
+                raise InputError(where, "the start pose puts the face outside the image")
+            scrop = box_crop(q, cfg.size, cfg.search_margin)
+            sobj, _ = make_objective(scrop, with_landmarks=False)
+            sp = to_crop(p0, scrop)
+            sobj.set_level(cfg.levels - 1, sp)
+            sp, ginfo = finit.global_search(sobj, sp, lo, hi)
+            p0 = to_original(sp, scrop)
+            init_how = (f"given start, global search ({ginfo['candidates']} candidates by NCC, "
+                        f"{ginfo['refined']} refined, score {ginfo['score']:.3g})")
     elif lm_pts is not None:
         whole = Crop(0.0, 0.0, float(max(W, H)), max(W, H))          # scale 1: original pixels
         lobj = Objective(None, [], bands, cam0, fm, lm_pts, lm_idx, weights)
@@ -402,7 +417,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
             scored.append((obj.evaluate(pk, np.zeros(0, np.int64), jac=False).parts["photo"], k, pk))
         _, k, p = min(scored, key=lambda t: t[0])
         init_how += f" (landmark solution {k + 1} of {len(candidates)}, by the photometric cost)"
-    if start is not None and cfg.start_search:
+    if start is not None and cfg.start_search in ("cost", "ncc"):
         p, _ = finit.ncc_search(obj, p) if cfg.start_search == "ncc" else finit.local_search(obj, p)
         if cfg.light_search:
             obj.choose_support(p)

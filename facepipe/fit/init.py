@@ -29,6 +29,7 @@ from facepipe.render.geometry import F_AXES
 
 POSE_COLS = np.arange(6)
 INTENSITY_COLS = np.array([9, 10, 11])
+POSE_LIGHT_COLS = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11])
 
 
 def frontal_guess(fm, obs: np.ndarray, idx: np.ndarray, camera: Camera, base: Params) -> Params:
@@ -255,3 +256,80 @@ def local_search(obj: Objective, params: Params, yaw_deg=(-20, -10, 0, 10, 20), 
                 if best is None or c < best[1]:
                     best = (p, c)
     return best
+
+
+def _distinct(cands, yaw_sep: float, shift_sep_mm: float, keep: int):
+    """The best ``keep`` of ``cands`` [(score, Params)] (higher first) at least ``yaw_sep`` rad
+    or ``shift_sep_mm`` apart from every one kept before."""
+    out = []
+    for s, p in sorted(cands, key=lambda t: -t[0]):
+        if all(abs(p.pose[1] - q.pose[1]) >= yaw_sep or np.abs(p.pose[3:5] - q.pose[3:5]).max() >= shift_sep_mm
+               for _, q in out):
+            out.append((s, p))
+        if len(out) == keep:
+            break
+    return out
+
+
+def refined_score(obj: Objective, params: Params, lo, hi, rounds: int = 4, iterations: int = 8):
+    """Pose-only LM at the current level from ``params`` with the intensities solved
+    linearly first and the support re-chosen each round; returns (Params, score) with score
+    the photometric cost per support pixel over the refined pose's own (untrimmed)
+    silhouette with its intensities solved again: the cost of trial steps compares within a
+    candidate (fixed support per round) and the score across candidates (a mean over each
+    one's own face pixels, all at the same level, light refitted)."""
+    p = params
+    for r in range(rounds):
+        obj.choose_support(p)
+        if r % 2 == 0:
+            p, _, _ = search_light(obj, p)
+        p, _, _ = levenberg_marquardt(obj.evaluate, p, POSE_LIGHT_COLS, typical_scales(p), lo, hi, iterations,
+                                      1e-3, max_reject=3)
+    trim, obj.trim = obj.trim, 0.0
+    try:
+        obj.choose_support(p)
+    finally:
+        obj.trim = trim
+    if obj.support.sum() < 20:
+        return p, np.inf
+    p, c = solve_intensities(obj, p)
+    return p, obj.evaluate(p, np.zeros(0, np.int64), jac=False).parts.get("photo", c)
+
+
+def global_search(obj: Objective, params: Params, lo, hi, yaw_deg=(-20, -10, 0, 10, 20),
+                  shift_mm=(-30, -15, 0, 15, 30), keep: int = 4, rounds: int = 4, iterations: int = 8):
+    """Coarse-to-fine pose search around a rough ``params`` at the current (lowest) level.
+
+    1. every yaw offset x tx offset x ty offset of the grid is scored by ``ncc_score`` (one
+       render each; invariant to the light's gain and offset, over the candidate's own
+       eroded silhouette, so no assumption about the background);
+    2. the ``keep`` best distinct candidates (10° or 10 mm apart) are refined by
+       ``refined_score`` (pose LM with the light's intensities solved linearly);
+    3. the lowest refined score wins (ties to the better NCC).
+    Scale (tz) is not gridded: the refinement moves it. Returns (Params, info dict)."""
+    cands = []
+    for yaw in np.radians(yaw_deg):
+        for dy in shift_mm:
+            for dx in shift_mm:
+                x = params.to_vector()
+                x[1] += yaw
+                x[3] += dx
+                x[4] += dy
+                p = params.from_vector(x)
+                cands.append((ncc_score(obj, p), p))
+    # the best of each yaw (a wrong yaw with a compensating shift scores nearly as well as the
+    # right one, so the plain top few tend to lie along that ridge), then the best others
+    top = []
+    for yaw in np.radians(yaw_deg):
+        row = [c for c in cands if abs(c[1].pose[1] - params.pose[1] - yaw) < 1e-9]
+        top.append(max(row, key=lambda t: t[0]))
+    rest = [c for c in cands if not any(c[1] is t[1] for t in top)]
+    top += _distinct(rest, np.radians(10) - 1e-9, 10.0, keep)[:max(0, keep - len(top))]
+    refined = []
+    for s, p in top:
+        q, c = refined_score(obj, p, lo, hi, rounds, iterations)
+        refined.append((c, -s, q))
+    refined.sort(key=lambda t: (t[0], t[1]))
+    c, s, best = refined[0]
+    return best, {"candidates": len(cands), "refined": len(refined), "ncc": -s, "score": c,
+                  "scores": [float(r[0]) for r in refined]}

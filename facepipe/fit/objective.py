@@ -197,7 +197,7 @@ class Objective:
         self.r.camera = lev.camera
         self.calls["jacobian"] += 1
         if self.device_path:
-            ne = self.r.jacobian(p, target=lev.target, mask=S)
+            ne = self.r.jacobian(p, target=lev.target, mask=S, columns=cols)   # only the step's kinds of column
             self.last_used = ne.used
             rtr = ne.rtr + float(self.bg_sq[S & ~ne.used].sum())
             JtJ, Jtr = ne[0], ne[1]

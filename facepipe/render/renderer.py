@@ -242,7 +242,7 @@ class Renderer:
                             self._download("lit", (h, w), np.int32))
 
     def jacobian(self, params: Params, target: np.ndarray | None = None, mask: np.ndarray | None = None,
-                 full: bool = False) -> NormalEquations:
+                 full: bool = False, columns=None) -> NormalEquations:
         """Gauss-Newton normal equations of r = I_model(params) - target over face pixels.
 
         ``target`` (H,W,C) (None: zeros; a read-only array passed again is not uploaded again),
@@ -251,6 +251,11 @@ class Renderer:
         J^T J and J^T r are reduced on the device; the full Jacobian (H,W,C,P) and the
         residual r (H,W,C) are read back only with ``full=True`` (zero outside the used pixels;
         r is ``render(params).image - target`` there, bit for bit).
+        ``columns`` (indices in ``Params.to_vector`` order, None: all): when none of them is a
+        shape (or texture) column, the shape (texture) columns are not computed (no shape
+        derivative table, no texture-mode lookups, a smaller Gram reduction) and are 0 in the
+        result; pose and light columns are always computed (issue 11: the fit's pose and light
+        steps).
         """
         self._check_params(params)
         m, cam = self.model, self.camera
@@ -272,7 +277,13 @@ class Renderer:
         pix = np.flatnonzero(sel).astype(np.int32)
         npix, K, Lm = pix.size, params.shape.size, params.texture.size
         ncol = 14 + K + Lm
-        nc = ncol + 1                                   # + residual column
+        Kd, Ld = K, Lm                                  # shape / texture columns the kernel computes
+        if columns is not None:
+            cs = np.asarray(columns, np.int64)
+            Kd = K if ((cs >= 14) & (cs < 14 + K)).any() else 0
+            Ld = Lm if (cs >= 14 + K).any() else 0
+        phys = np.concatenate([np.arange(14 + Kd), 14 + K + np.arange(Ld)])   # computed column -> full column
+        nc = phys.size + 1                              # + residual column
         nblk = -(-npix // 8)                            # 8-pixel blocks (kernels/jacobian.cl)
         nrows = nblk * 8 * C                            # device rows, those past npix pixels 0
         npanels = max(1, -(-nrows // ROWBLOCK))
@@ -286,7 +297,8 @@ class Renderer:
         vrow = np.zeros(m.mean.shape[0], np.int32)
         vrow[rows] = np.arange(rows.size, dtype=np.int32)
         self._upload("vrow", vrow)
-        self._upload("deriv", geo.vertex_derivatives(m, self.topology, params, vd, rows))
+        dparams = params if Kd == K else Params(params.pose, params.light, params.shape[:Kd], params.texture)
+        self._upload("deriv", geo.vertex_derivatives(m, self.topology, dparams, vd, rows))
         # a read-only target passed again (the fit's per-level images) stays on the device (issue 11)
         if not (target is self._target_ref and not target.flags.writeable):
             self._upload("target", target)
@@ -299,8 +311,8 @@ class Renderer:
                                 np.int32(self.shadow_size), self._pool["sm"], np.int32(self.shadow_size > 0),
                                 self._pool["tris"],
                                 self._pool["main_q"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
-                                self._pool["vrow"], self._pool["deriv"], np.int32(7 + K), self._pool["tex"], self._pool["tex_modes"],
-                                np.int32(Lm), np.int32(tw), np.int32(th), self._pool["lp"],
+                                self._pool["vrow"], self._pool["deriv"], np.int32(7 + Kd), self._pool["tex"], self._pool["tex_modes"],
+                                np.int32(Ld), np.int32(tw), np.int32(th), self._pool["lp"],
                                 self._pool["dlp"], np.int32(cam.is_weak), self._pool["target"], jbuf,
                                 np.int32(nc))
         nchunks = -(-npanels // GRAM_PANELS)
@@ -308,15 +320,21 @@ class Renderer:
         self._k["gram"](self.queue, (nchunks,), (1,), jbuf, np.int32(nc), np.int32(nrows), np.int32(GRAM_PANELS),
                         self._buf("partial", 4 * nchunks * npairs))
         partial = self._download("partial", (nchunks, npairs), np.float32)
-        gram = np.zeros((nc, nc))
-        gram[np.triu_indices(nc)] = partial.astype(np.float64).sum(axis=0)
-        gram = gram + np.triu(gram, 1).T
+        g = np.zeros((nc, nc))
+        g[np.triu_indices(nc)] = partial.astype(np.float64).sum(axis=0)
+        g = g + np.triu(g, 1).T
+        full_idx = np.append(phys, ncol)
+        gram = np.zeros((ncol + 1, ncol + 1))
+        gram[np.ix_(full_idx, full_idx)] = g
         J = residual = None
         if full:
             panels = self._download("J", (npanels, nc, ROWBLOCK), np.float32)
             block = panels.transpose(0, 2, 1).reshape(npanels * ROWBLOCK, nc)[:nrows]
-            Jr = np.zeros((h * w, C, nc), np.float32)
-            Jr[pix] = block.reshape(nblk, C, 8, nc).transpose(0, 2, 1, 3).reshape(nblk * 8, C, nc)[:npix]
+            Jc = block.reshape(nblk, C, 8, nc).transpose(0, 2, 1, 3).reshape(nblk * 8, C, nc)[:npix]
+            Jp = np.zeros((npix, C, ncol + 1), np.float32)
+            Jp[:, :, full_idx] = Jc
+            Jr = np.zeros((h * w, C, ncol + 1), np.float32)
+            Jr[pix] = Jp
             J, residual = Jr[..., :ncol].reshape(h, w, C, ncol), Jr[..., ncol].reshape(h, w, C)
         return NormalEquations(gram[:ncol, :ncol], gram[:ncol, ncol], J, float(gram[ncol, ncol]), npix * C, sel,
                                residual)
