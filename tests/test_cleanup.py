@@ -221,6 +221,23 @@ def test_surface_mask_bridges_gaps_fills_holes_and_keeps_the_landmark_piece():
     assert holes and max(holes) <= 100
 
 
+def test_surface_mask_bridges_the_chin_shadow_to_a_large_piece_only():
+    """The neck below a wide chin shadow joins the face (up/down bridge), a speck does not."""
+    support = np.zeros((80, 40), bool)
+    support[40:78, 5:35] = True          # the face
+    support[5:20, 8:32] = True           # the neck, 20 rows below (wider than the gap closing)
+    support[30:32, 1:3] = True           # a speck
+    region_ = np.ones_like(support)
+    keep = np.zeros_like(support)
+    keep[60, 20] = True
+    plain, _ = surface.surface_mask(support, region_, 2, 50, keep)
+    assert not plain[10, 20] and not plain[30, 20]
+    bridged, _ = surface.surface_mask(support, region_, 2, 50, keep, bridge_nodes=25, min_piece_nodes=100)
+    assert bridged[10, 20] and bridged[30, 20] and not bridged[31, 2]
+    short, _ = surface.surface_mask(support, region_, 2, 50, keep, bridge_nodes=10, min_piece_nodes=100)
+    assert not short[10, 20]
+
+
 def test_mouth_opening_tells_a_pit_from_a_crease():
     H, W = 40, 60
     I, J = np.mgrid[0:H, 0:W]

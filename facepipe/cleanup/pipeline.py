@@ -59,6 +59,8 @@ class CleanupParams:
     huber_mm: float = 0.8               # robust fit: residuals beyond this are down-weighted
     reject_mm: float = 4.0              # ... and beyond this left out of the refit (flaps, spikes); 0: never
     gap_mm: float = 12.0                # shadow gaps up to this width are bridged
+    bridge_mm: float = 40.0             # up/down gaps up to this to large pieces are bridged (0: off)
+    bridge_piece_mm2: float = 400.0     # ... pieces of at least this area (the neck below the chin shadow)
     max_hole_mm2: float = 3000.0        # holes up to this area are filled
     mouth_open_depth_mm: float = 9.0    # deeper than this below the lips' crest = inside an open mouth
     mouth_open_min_mm: float = 3.0      # ... over at least this height
@@ -244,7 +246,8 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     if margin_nodes:
         mouth_nodes = ndimage.binary_dilation(mouth_nodes, iterations=margin_nodes)
     mask, holes = surface_mask(support, region, gap_nodes, int(p.max_hole_mm2 / cell_mm ** 2), lm_nodes,
-                               force=mouth_nodes)
+                               force=mouth_nodes, bridge_nodes=int(round(p.bridge_mm / cell_mm)),
+                               min_piece_nodes=max(int(p.bridge_piece_mm2 / cell_mm ** 2), 1))
     mouth_filled = mouth_nodes & region & ~ndimage.binary_dilation(support)
     if mouth_filled.any():
         warnings.append(f"no scan data over {mouth_filled.sum() * cell_mm ** 2:.0f} mm² around the mouth: "

@@ -145,14 +145,41 @@ def support_mask(shape: tuple[int, int], rows: np.ndarray, cols: np.ndarray) -> 
     return m
 
 
+def bridge_pieces(face: np.ndarray, lab: np.ndarray, best: int, bridge_nodes: int, min_piece_nodes: int
+                  ) -> np.ndarray:
+    """The face piece (rows, cols) bool joined to the other large pieces of ``lab`` (labels,
+    ``best`` the face's) across gaps up to ``bridge_nodes`` along the rows of a column (the
+    chin's shadow between the face and the neck runs across the columns): in every column
+    where a piece of at least ``min_piece_nodes`` nodes lies within that many nodes above or
+    below the face, the nodes between them are added, with that piece."""
+    out = face.copy()
+    sizes = np.bincount(lab.ravel())
+    for c in np.flatnonzero(sizes >= min_piece_nodes):
+        if c == 0 or c == best:
+            continue
+        other = lab == c
+        added = np.zeros_like(face)
+        for j in np.flatnonzero(other.any(0) & face.any(0)):
+            fr, orr = np.flatnonzero(face[:, j]), np.flatnonzero(other[:, j])
+            if orr.max() < fr.min() and fr.min() - orr.max() - 1 <= bridge_nodes:
+                added[orr.max() + 1:fr.min(), j] = True
+            elif orr.min() > fr.max() and orr.min() - fr.max() - 1 <= bridge_nodes:
+                added[fr.max() + 1:orr.min(), j] = True
+        if added.sum(0).astype(bool).sum() >= 3:              # a bridge, not a touch in one column
+            out |= added | other
+    return out
+
+
 def surface_mask(support: np.ndarray, region: np.ndarray, gap_nodes: int, max_hole_nodes: int,
-                 keep: np.ndarray | None = None, force: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, list[int]]:
+                 keep: np.ndarray | None = None, force: np.ndarray | None = None,
+                 bridge_nodes: int = 0, min_piece_nodes: int = 1 << 30) -> tuple[np.ndarray, list[int]]:
     """Nodes that carry the cleaned surface: the data support within the region, closed
     over gaps (``gap_nodes`` radius), the ``force`` nodes (e.g. the mouth, which must carry
     surface for the lips to be cut even where the scanner missed it), holes of at most
     ``max_hole_nodes`` filled, and the one connected piece that holds the most ``keep``
-    nodes (landmark nodes) or else the largest. All masks (rows, cols) bool.
+    nodes (landmark nodes) or else the largest, joined to the pieces of at least
+    ``min_piece_nodes`` within ``bridge_nodes`` above or below it (:func:`bridge_pieces`).
+    All masks (rows, cols) bool.
     Returns (mask, sizes in nodes of the holes that were filled)."""
     s = support & region
     st = ndimage.generate_binary_structure(2, 1)
@@ -171,6 +198,8 @@ def surface_mask(support: np.ndarray, region: np.ndarray, gap_nodes: int, max_ho
     else:
         best = int(np.argmax(np.bincount(lab.ravel())[1:])) + 1
     face = lab == best
+    if bridge_nodes > gap_nodes:
+        face = bridge_pieces(face, lab, best, bridge_nodes, min_piece_nodes) & (region | face)
     holes, nh = ndimage.label(~face, st)
     border = np.unique(np.concatenate([holes[0], holes[-1], holes[:, 0], holes[:, -1]]))
     sizes = np.bincount(holes.ravel(), minlength=nh + 1)
