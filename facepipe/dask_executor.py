@@ -65,6 +65,25 @@ class PoclThreads(WorkerPlugin):
 
 
 
+# Dask's nanny starts workers with OMP/MKL/OPENBLAS_NUM_THREADS=1; the process pool does not, and BLAS's
+# thread count changes the last bits of some results (a cleaned real scan: measured). Workers of the
+# clusters facepipe starts get the pool's environment, so both executors give the same bytes.
+WORKER_ENVIRON = {"MALLOC_TRIM_THRESHOLD_": 65536}
+
+
+def local_cluster(workers: int):
+    """A ``LocalCluster`` as facepipe starts one: ``workers`` processes of 1 thread on loopback.
+
+    Its HTTP server takes a free loopback port; its workers the process pool's BLAS threads.
+    """
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": WORKER_ENVIRON}):
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                            dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL)
+
+
 def run_item(job: Job) -> JobResult:
     """The task: :func:`facepipe.runner.execute` on a worker."""
     return execute(job)
@@ -80,7 +99,7 @@ class DaskExecutor:
                  connect_timeout_s: float = 20.0):
         try:
             import dask
-            from distributed import Client, LocalCluster
+            from distributed import Client
         except ImportError as exc:  # pragma: no cover - the pinned dependencies include it
             raise FacepipeError(f"the dask executor needs dask and distributed ({exc}); "
                                 "`pip install -e .` installs the pinned versions") from None
@@ -108,9 +127,7 @@ class DaskExecutor:
                           file=out)
                     self.retries = allowed
             else:
-                self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                            host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                                            silence_logs=logging.CRITICAL)
+                self.cluster = local_cluster(workers)
                 self.client = Client(self.cluster)
                 self.address = self.cluster.scheduler_address
             if not self.client.scheduler_info().get("workers"):

@@ -31,19 +31,31 @@ from tests.test_runner import SLOW_TOML, make_project, mortal_project, runs
 pytestmark = pytest.mark.timeout(240)
 
 SIM_STAGES = ("synth_albedo", "synth_scans")
+CHAIN_STAGES = ("synth_albedo", "synth_scans", "import_scans", "cleanup")  # cleanup: BLAS-heavy on real scans
+FEWER = {"synth_scans.n_expressions": 1, "synth_scans.n_identities": 1}  # 2 simulated + 2 real scans
 
 
 @pytest.fixture(scope="module")
 def cluster():
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address="127.0.0.1:0") as lc, Client(lc) as client:
+    from facepipe.dask_executor import local_cluster
+
+    with local_cluster(2) as lc, Client(lc) as client:
         yield lc, client
 
 
+def targets() -> list[str]:
+    """The simulated dataset and, once the chain has it, cleanup (of simulated and real scans)."""
+    chain = load_pipeline(PROJECT_ROOT / "pipeline.toml").stages
+    return [s for s in CHAIN_STAGES if s in chain]
+
+
 def sim_pipeline(build: Path):
-    overrides = parse_overrides([f"{k}={v}" for k, v in REDUCED_SAMPLE.items() if k.split(".")[0] in SIM_STAGES])
+    chain = load_pipeline(PROJECT_ROOT / "pipeline.toml").stages
+    sample = {**REDUCED_SAMPLE, **FEWER}
+    overrides = parse_overrides([f"{k}={v}" for k, v in sample.items()
+                                 if k.split(".")[0] in targets() and k.split(".")[1] in chain[k.split(".")[0]].params])
     return load_pipeline(PROJECT_ROOT / "pipeline.toml", build_dir=build, overrides=overrides)
 
 
@@ -53,16 +65,33 @@ def tree_digest(build: Path) -> dict[str, str]:
             for p in sorted(build.rglob("*")) if p.is_file() and not {".facepipe", "logs"} & set(p.relative_to(build).parts)}
 
 
+def _without_times_and_paths(obj, build: Path):
+    """``obj`` with timing entries dropped and its build directory's path replaced by a placeholder."""
+    if isinstance(obj, dict):
+        return {k: _without_times_and_paths(v, build) for k, v in obj.items()
+                if not any(w in k for w in ("seconds", "timing", "time"))}
+    if isinstance(obj, list):
+        return [_without_times_and_paths(v, build) for v in obj]
+    if isinstance(obj, str):
+        return obj.replace(str(build), "BUILD")
+    return obj
+
+
 def test_dask_cluster_gives_the_bytes_of_the_process_executor_and_a_rerun_submits_nothing(tmp_path, cluster):
     lc, client = cluster
     serial = Runner(sim_pipeline(tmp_path / "processes"), jobs=2)
-    assert serial.run(list(SIM_STAGES)) == 0
+    assert serial.run(targets()) == 0
     runner = Runner(sim_pipeline(tmp_path / "dask"), scheduler=lc.scheduler_address)
     assert runner.executor == "dask"
-    assert runner.run(list(SIM_STAGES)) == 0
-    assert runner.submitted == 1 + REDUCED_SAMPLE["synth_scans.n_expressions"] + REDUCED_SAMPLE["synth_scans.n_identities"]
+    assert runner.run(targets()) == 0
+    assert runner.submitted == serial.submitted >= 1 + 2
     a, b = tree_digest(tmp_path / "processes"), tree_digest(tmp_path / "dask")
-    assert len(a) >= 16 and a == b
+    assert len(a) >= 8
+    differ = sorted(f for f in a if a[f] != b.get(f))
+    assert not differ or all(f.endswith(".json") for f in differ), differ
+    for f in differ:  # item records may hold timings and their own build directory's paths, nothing else
+        ja, jb = json.loads((tmp_path / "processes" / f).read_text()), json.loads((tmp_path / "dask" / f).read_text())
+        assert _without_times_and_paths(ja, tmp_path / "processes") == _without_times_and_paths(jb, tmp_path / "dask"), f
     # the workers wrote the manifests (relative paths) and logs; they ran in the cluster's processes
     log = (tmp_path / "dask/logs/synth_scans/expr00.log").read_text()
     pids = set(client.run(os.getpid).values())
@@ -74,7 +103,7 @@ def test_dask_cluster_gives_the_bytes_of_the_process_executor_and_a_rerun_submit
     assert set(threads.values()) == {str(max(1, usable_cores() // 2))}, threads
 
     again = Runner(sim_pipeline(tmp_path / "dask"), scheduler=lc.scheduler_address)
-    assert again.run(list(SIM_STAGES)) == 0
+    assert again.run(targets()) == 0
     assert again.submitted == 0, "a rerun with nothing changed submits no task"
 
 

@@ -130,13 +130,12 @@ def _noop_seconds(tmp: Path, n: int, **runner_args) -> float:
 
 
 def _overhead(tmp: Path) -> tuple[list[dict], dict]:
-    from distributed import LocalCluster
+    from facepipe.dask_executor import local_cluster
 
     slope = {}
     pool = [min(_noop_seconds(tmp / f"p{r}", n) for r in range(REPEATS)) for n in (SMALL, LARGE)]
     slope["processes"] = (pool[1] - pool[0]) / (LARGE - SMALL)
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address="127.0.0.1:0") as cluster:
+    with local_cluster(2) as cluster:
         dask = [min(_noop_seconds(tmp / f"d{r}", n, scheduler=cluster.scheduler_address) for r in range(REPEATS))
                 for n in (SMALL, LARGE)]
     slope["dask"] = (dask[1] - dask[0]) / (LARGE - SMALL)
