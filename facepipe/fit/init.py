@@ -297,7 +297,8 @@ def refined_score(obj: Objective, params: Params, lo, hi, rounds: int = 4, itera
 
 
 def global_search(obj: Objective, params: Params, lo, hi, yaw_deg=(-20, -10, 0, 10, 20),
-                  shift_mm=(-30, -15, 0, 15, 30), keep: int = 4, rounds: int = 4, iterations: int = 8):
+                  shift_mm=(-30, -15, 0, 15, 30), keep: int = 4, rounds: int = 4, iterations: int = 8,
+                  ridge_deg: float = 8.0, ridge_mm_per_deg: float = 2.2):
     """Coarse-to-fine pose search around a rough ``params`` at the current (lowest) level.
 
     1. every yaw offset x tx offset x ty offset of the grid is scored by ``ncc_score`` (one
@@ -329,6 +330,16 @@ def global_search(obj: Objective, params: Params, lo, hi, yaw_deg=(-20, -10, 0, 
     for s, p in top:
         q, c = refined_score(obj, p, lo, hi, rounds, iterations)
         refined.append((c, -s, q))
+    refined.sort(key=lambda t: (t[0], t[1]))
+    # a turn and a sideways shift trade against each other (about ridge_mm_per_deg): the winner
+    # may sit on the ridge short of the face; seeds along the ridge either side of it, refined
+    c, s, best = refined[0]
+    for sgn in (-1.0, 1.0):
+        x = best.to_vector()
+        x[1] += sgn * np.radians(ridge_deg)
+        x[3] += sgn * ridge_deg * ridge_mm_per_deg * (1 if x[5] > 0 else -1)
+        q, cq = refined_score(obj, best.from_vector(x), lo, hi, rounds, iterations)
+        refined.append((cq, -s, q))
     refined.sort(key=lambda t: (t[0], t[1]))
     c, s, best = refined[0]
     return best, {"candidates": len(cands), "refined": len(refined), "ncc": -s, "score": c,
