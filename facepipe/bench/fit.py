@@ -217,16 +217,26 @@ def benchmarks(quick: bool = False) -> list[dict]:
                          "steps); the analytic Jacobian skips shape/texture columns a step does not use"))
     recs.append(full_jacobian_speedup(fm, build, items[0]))
     # success from perturbed starts, no landmarks
+    # two random starts per image (the first draw is the one of earlier benches)
     rng = np.random.default_rng(11)
     starts = [(np.radians(rng.uniform(-20, 20)), rng.uniform(-30, 30), rng.uniform(-30, 30)) for _ in items]
-    pert = run_synth(fm, build, items, cfg, start_offsets=starts)
+    rng = np.random.default_rng(101)
+    starts += [(np.radians(rng.uniform(-20, 20)), rng.uniform(-30, 30), rng.uniform(-30, 30)) for _ in items]
+    pitems = list(items) * 2
+    pert = run_synth(fm, build, pitems, cfg, start_offsets=starts)
     ok = [e["rot_deg"] < 3 and e["landmark_px"] < 3 for e in pert]
-    recs.append(rec("fit_synth_success_pct", 100 * np.mean(ok), "%", "higher", images=len(items),
+    loc = run_synth(fm, build, pitems, replace(cfg, start_search="cost"), start_offsets=starts)
+    recs.append(rec("fit_synth_success_pct_local_search", 100 * np.mean(
+        [e["rot_deg"] < 3 and e["landmark_px"] < 3 for e in loc]), "%", "higher", starts=len(pitems),
+        search="cost: 125-point yaw x tx x ty grid scored on the start's dilated silhouette, default light",
+        seconds=float(np.mean([e["seconds"] for e in loc])),
+        mean_rot_err=float(np.mean([e["rot_deg"] for e in loc]))))
+    recs.append(rec("fit_synth_success_pct", 100 * np.mean(ok), "%", "higher", images=len(items), starts_n=len(pitems),
                     search=cfg.start_search, seconds=float(np.mean([e["seconds"] for e in pert])),
                     starts="truth + yaw U(-20,20) deg, tx, ty U(-30,30) mm, default light, no landmarks",
                     success="rotation error < 3 deg and mean landmark error < 3 px",
                     mean_rot_err=float(np.mean([e["rot_deg"] for e in pert]))))
-    band = run_synth(fm, build, items, replace(cfg, support="band", support_px=3), start_offsets=starts)
+    band = run_synth(fm, build, pitems, replace(cfg, support="band", support_px=3), start_offsets=starts)
     recs.append(rec("fit_synth_success_pct_band_support", 100 * np.mean(
         [e["rot_deg"] < 3 and e["landmark_px"] < 3 for e in band]), "%", "higher", images=len(items),
         support="silhouette dilated by 3 px, background colour off the face",
