@@ -5,7 +5,8 @@
 1. the original camera: pinhole, principal point at the image centre, focal length
    ``focal_factor`` x the image's longer edge (2.4: a ~24° field of view, a portrait lens);
 2. initialisation (``facepipe.fit.init``): the pose from the 2D landmarks when given, else
-   a coarse search at the lowest pyramid level of the whole image;
+   a coarse search at the lowest pyramid level of the whole image; a given rough start is
+   searched around (``start_search``, ``init.global_search``);
 3. the working crop: a square ``crop_margin`` x the projected face's extent, resampled to
    ``size`` px (``facepipe.fit.crop``); a Gaussian pyramid of ``levels`` levels of it;
 4. light direction and intensities by search at the lowest level;

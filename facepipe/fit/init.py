@@ -10,6 +10,13 @@ pose and light; here it is automatic).
   scored by the fraction of the sample's variance over the candidate's silhouette that the
   model leaves unexplained after the best non-negative light intensities (a flat or cluttered
   region explains badly, the face explains well), then the best is refined.
+* **Around a rough start** (``fit_image(start=...)``, ``start_search = "global"``, the
+  default): ``global_search`` on the lowest level of a wider crop (``search_margin``): a
+  yaw x tx x ty grid (±20° by 10°, ±30 mm by 15 mm) scored by NCC, the best candidate of each
+  yaw plus the next best refined by pose+light LM (light direction searched, intensities
+  solved linearly), then seeds along the turn/shift ridge either side of the winner refined
+  too; the lowest photometric cost per support pixel wins (each over its own silhouette, at
+  the same level, light refitted). ``"cost"`` is the older single-grid local search.
 * **Light**: for each direction of a 5 x 3 grid (azimuth -60°..60°, elevation -15°..45°) the
   ambient, diffuse and specular intensities enter the image linearly, so their best
   non-negative values come from one evaluation's 3 x 3 normal equations; the best direction
