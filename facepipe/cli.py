@@ -293,6 +293,9 @@ def _stage_names() -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from facepipe.workers import single_thread_blas
+
+    single_thread_blas()  # before anything loads NumPy: one BLAS thread per process (see facepipe.workers)
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(_stage_names()).parse_args(argv)
     if args.device:

@@ -65,16 +65,17 @@ class PoclThreads(WorkerPlugin):
 
 
 
-# Dask's nanny starts workers with OMP/MKL/OPENBLAS_NUM_THREADS=1; the process pool does not, and BLAS's
-# thread count changes the last bits of some results (a cleaned real scan: measured). Workers of the
-# clusters facepipe starts get the pool's environment, so both executors give the same bytes.
-WORKER_ENVIRON = {"MALLOC_TRIM_THRESHOLD_": 65536}
+# The environment of the workers of the clusters facepipe starts: Dask's own default, one BLAS/OpenMP
+# thread, as the process pool's workers and the CLI have (facepipe.workers: BLAS's thread count changes
+# the last bits of some results, measured on the cleaned real scans, and more threads were slower).
+WORKER_ENVIRON = {"MALLOC_TRIM_THRESHOLD_": 65536, "OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1,
+                  "OPENBLAS_NUM_THREADS": 1}
 
 
 def local_cluster(workers: int):
     """A ``LocalCluster`` as facepipe starts one: ``workers`` processes of 1 thread on loopback.
 
-    Its HTTP server takes a free loopback port; its workers the process pool's BLAS threads.
+    Its HTTP server takes a free loopback port; its workers run one BLAS thread (:data:`WORKER_ENVIRON`).
     """
     import dask
     from distributed import LocalCluster
@@ -162,9 +163,12 @@ class DaskExecutor:
                           "are kept: rerun to do the rest)")
 
     def _threads(self) -> int:
-        """Worker threads connected now (at least 1: a restarting worker comes back)."""
-        info = self.client.scheduler_info().get("workers", {})
-        return max(1, sum(int(w.get("nthreads", 1)) for w in info.values()))
+        """Worker threads connected now, asked of the scheduler (at least 1: a restarting worker comes back).
+
+        Not the client's cached ``scheduler_info()``: for a second after a worker dies it still lists
+        it, and a second task sent to the surviving worker would be blamed if that one died too.
+        """
+        return max(1, sum(self.client.nthreads().values()))
 
     def run(self, jobs: list[Job], finished: Callable[[JobResult], None], stop_requested: Callable[[], bool]) -> None:
         """Run ``jobs`` as tasks, hand each result to ``finished`` as it arrives.
@@ -192,15 +196,15 @@ class DaskExecutor:
                         pending.add(fut)
                         self.submitted += 1
                     done, not_done = wait(list(pending), timeout=2.0, return_when="FIRST_COMPLETED")
+                    pending = set(not_done)
+                    if self.client.status not in ("running", "newly-created"):
+                        raise self._scheduler_gone()
+                    for fut in done:
+                        self._collect(fut, futures[fut], finished)
                 except gone as exc:
                     if isinstance(exc, TimeoutError) and self.client.status == "running":
                         continue
                     raise self._scheduler_gone(exc) from None
-                pending = set(not_done)
-                if self.client.status not in ("running", "newly-created"):
-                    raise self._scheduler_gone()
-                for fut in done:
-                    self._collect(fut, futures[fut], finished)
                 if stop_requested():
                     self.client.cancel(list(pending))
                     return

@@ -475,9 +475,10 @@ def _worker_init(pocl_threads: int | None = None) -> None:
         ctypes.CDLL("libc.so.6").prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     signal.signal(signal.SIGTERM, _signal_exit)
     signal.signal(signal.SIGINT, _signal_exit)
-    if pocl_threads:
-        from facepipe.workers import limit_pocl_threads
+    from facepipe.workers import limit_pocl_threads, single_thread_blas
 
+    single_thread_blas()
+    if pocl_threads:
         limit_pocl_threads(pocl_threads)
 
 
