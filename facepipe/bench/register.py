@@ -164,6 +164,39 @@ def truth_check(build: Path, item: str) -> dict:
             "noise_sigma_mm": float(truth["noise_sigma"]), "truth_to_clean_mean_mm": float(np.sqrt(d2).mean())}
 
 
+def heat_check(build: Path, item: str, every: int = 10) -> dict:
+    """The heat method's error against exact geodesics (issue 9, step 1), mm, from each
+    landmark of the first triple: on the cleaned scan ``item`` as the stage solves it
+    (t = ``heat_t_mm2``; the exact solver to every ``every``-th vertex, on the scan as
+    cleaned: on the mouth-bridged domain libigl's exact solver runs out of memory), and on
+    the prototype (heat on it upsampled once, the stage's ``proto_geodesics = "heat"``,
+    against exact on the bridged prototype)."""
+    import igl
+
+    from facepipe.register.geodesic import HeatGeodesics, exact_geodesics
+
+    params = stage_params()
+    mesh = read_mesh(build / "clean" / f"{item}.ply")
+    lm = read_landmarks(build / "clean" / f"{item}.pp")
+    V, F = np.ascontiguousarray(mesh.vertices, np.float64), np.ascontiguousarray(mesh.faces, np.int64)
+    heat = HeatGeodesics(V, F, t_mm2=params.heat_t_mm2)
+    tg = np.arange(0, len(V), every, dtype=np.int64)
+    none = np.array([], np.int64)
+    scan_err, proto_err = [], []
+    proto = load_prototype(PROTO / "prototype.ply", PROTO / "prototype.pp", PROTO / "prototype.npz")
+    PV, PF = proto.domain()
+    for n in params.triples[0]:
+        v = int(np.argmin(np.linalg.norm(V - lm[n], axis=1)))
+        ex = np.asarray(igl.exact_geodesic(V, F, np.array([v], np.int64), none, tg, none), np.float64)
+        scan_err.append(np.abs(heat.distances([v])[tg] - ex))
+        pe = exact_geodesics(PV, PF, proto.landmarks[n])[: len(proto.vertices)]
+        proto_err.append(np.abs(proto.distances(n, "heat", params.heat_t_mm2) - pe))
+    a, b = np.concatenate(scan_err), np.concatenate(proto_err)
+    return {"scan_mean_mm": float(a.mean()), "scan_p95_mm": float(np.percentile(a, 95)), "scan_max_mm": float(a.max()),
+            "proto_mean_mm": float(b.mean()), "proto_p95_mm": float(np.percentile(b, 95)), "proto_max_mm": float(b.max()),
+            "item": item, "sources": list(params.triples[0]), "scan_vertices": len(V)}
+
+
 def james_check(build: Path) -> dict | None:
     """The real check (issue 9): ``james`` (cleaned) registered by the stage's method from
     the canonical 13 of its annotated landmarks, and from 12 (the chin, 8, left out); the
@@ -360,6 +393,10 @@ def benchmarks(quick: bool = False) -> list[dict]:
                 "value": float(np.mean([c["truth_to_clean_mean_mm"] for c in checks.values()])), "unit": "mm",
                 "better": "lower", "context": {"what": "mean distance of the seen true points from the cleaned "
                                                        "surface, over the scans (a floor for snapping onto it)"}})
+    hc = heat_check(build, extreme[0] if extreme else items[0])
+    for where in ("scan", "proto"):
+        out.append({"name": f"register_heat_vs_exact_{where}_mean_mm", "value": hc[f"{where}_mean_mm"], "unit": "mm",
+                    "better": "lower", "context": hc})
     jm = james_check(build)
     if jm is not None:
         for key, r in jm.items():
