@@ -195,7 +195,8 @@ class DaskExecutor:
                         futures[fut] = job
                         pending.add(fut)
                         self.submitted += 1
-                    done, not_done = wait(list(pending), timeout=2.0, return_when="FIRST_COMPLETED")
+                    with self.client.as_current():  # wait() uses the current client's loop, not ours otherwise
+                        done, not_done = wait(list(pending), timeout=2.0, return_when="FIRST_COMPLETED")
                     pending = set(not_done)
                     if self.client.status not in ("running", "newly-created"):
                         raise self._scheduler_gone()
