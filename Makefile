@@ -9,7 +9,7 @@ INSTALLED := $(VENV)/.installed
 FACEPIPE := $(BIN)/facepipe
 RUN := $(FACEPIPE) run -j $(JOBS)
 
-.PHONY: all pipeline test bench clean synth import fit register cleanup model cleanup report status info
+.PHONY: all pipeline test bench clean synth import fit cleanup register model report status info
 
 all: pipeline
 
@@ -33,9 +33,6 @@ import: $(INSTALLED)
 fit: $(INSTALLED)
 	$(RUN) fit fit_photos
 
-register: $(INSTALLED)
-	$(RUN) register
-
 cleanup: $(INSTALLED)
 	$(RUN) cleanup
 
@@ -44,9 +41,6 @@ register: $(INSTALLED)
 
 model: $(INSTALLED)
 	$(RUN) pdm model
-
-cleanup: $(INSTALLED)
-	$(RUN) cleanup
 
 report: $(INSTALLED)
 	$(RUN) report
