@@ -152,6 +152,28 @@ def test_face_frame_warps_the_prototype_onto_the_landmarks():
     assert np.allclose(fr.to_scan(fr.to_face(lm["30"][None]))[0], lm["30"])
 
 
+def test_chin_floor_stays_under_the_chin_when_the_jaw_drops():
+    """The region's floor under the chin: on the prototype's own landmarks it is the
+    prototype's lowest point; with the chin (and lower lip) pulled 12 mm down, as on a
+    dropped jaw, the warped prototype's underside moves down with the chin, but the floor
+    moves much less (the skin under the chin turns with the jaw), and without the jaw-drop
+    term it would follow the chin."""
+    P = region.load_prototype()
+    names = ["36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51", "57", "8"]
+    lm = {n: P.vertices[P.landmarks68[int(n)]] for n in names}
+    ymin = P.vertices[:, 1].min()
+    assert region.chin_floor_mm(region.face_frame(lm, P), P) == pytest.approx(ymin, abs=0.05)
+    dropped = dict(lm)
+    dropped["8"] = lm["8"] + np.array([0.0, -12.0, 0.0])
+    dropped["57"] = lm["57"] + np.array([0.0, -8.0, 0.0])
+    fr = region.face_frame(dropped, P)
+    floor = region.chin_floor_mm(fr, P)
+    assert fr.warped[:, 1].min() < ymin - 9.0                  # the warp stretches down the neck
+    assert abs(floor - ymin) < 4.0                              # the floor does not
+    assert region.chin_floor_mm(fr, P, jaw_drop_factor=0.0) < floor - 7.0
+    assert region.chin_floor_mm(fr, P, margin_mm=-200.0) is None
+
+
 def test_fill_continues_the_curvature():
     """A hole in a sphere cap filled by the faired fit lies on the sphere, not on a flat patch."""
     g = surface.Grid(np.zeros(3), -0.5, -0.5, 0.01, (101, 101), 100.0)

@@ -8,7 +8,8 @@ from the scan and its landmarks:
    faces, non-manifold edges and vertices, spikes, unreferenced vertices;
 2. face region (:mod:`facepipe.cleanup.region`): the prototype's face warped onto the
    landmarks; small pieces, outliers, surroundings dropped;
-3. holes and gaps filled by a faired radial fit (:mod:`facepipe.cleanup.surface`): one surface;
+3. holes and gaps filled by a faired radial fit (:mod:`facepipe.cleanup.surface`): one surface,
+   trimmed under the chin where the prototype's face ends (:func:`~facepipe.cleanup.region.chin_floor_mm`);
 4. lips separated along the contact crease (:mod:`facepipe.cleanup.lips`);
 5. smoothing and isotropic remeshing (:mod:`facepipe.cleanup.remesh`);
 6. landmarks snapped to the cleaned surface, and a record of what was done.
@@ -28,7 +29,8 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from facepipe.cleanup import lips as lipsmod
-from facepipe.cleanup.region import Prototype, drop_small_pieces, face_frame, load_prototype
+from facepipe.cleanup.region import (Prototype, chin_floor_mm, drop_small_pieces, face_frame,
+                                     load_prototype)
 from facepipe.cleanup.remesh import remesh
 from facepipe.cleanup.repair import check_input, repair, unit_scale
 from facepipe.cleanup.surface import (cell_faces, fair_fit, fix_pinches, make_grid, prototype_radius,
@@ -50,7 +52,9 @@ class CleanupParams:
     landmark_max_mm: float = 10.0       # a landmark farther than this from the surface is an error
     tps_smoothing: float = 5.0          # thin-plate regularisation of the prototype warp (mm)
     region_margin_mm: float = 0.0       # grow (+) or shrink (-) the prototype's outline
-    forehead_margin_mm: float = 0.0     # extra growth above the brows
+    forehead_margin_mm: float = 3.0     # extra growth above the brows
+    chin_margin_mm: float = 0.0         # the fitted face ends this far (mm) below the prototype's own depth under the chin (8), scaled; < -100: off
+    jaw_drop_factor: float = 1.0        # ... less this times the jaw's drop (chin 8 below subnasale 33, beyond the prototype's, mm)
     surface_tolerance_mm: float = 25.0  # data farther than this from the warped prototype is dropped
     border_slack_mm: float = 3.0        # data sideways beyond the warped prototype's border by more is dropped
     grid_mm: float = 1.5                # spacing of the radial fit's grid
@@ -264,18 +268,35 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
                                     gap_height=max(int(round(p.mouth_open_gap_mm / cell_mm)), 2))
     mouth_open = bool(opening.any())
     mask &= ~opening
-    cells = fix_pinches(mask)
-    lab, n_lab = ndimage.label(cells)            # cells joined by edges: keep the face's piece
-    if n_lab > 1:
-        score = np.bincount(lab[lm_nodes[:-1, :-1]], minlength=n_lab + 1)[1:]
-        size = np.bincount(lab.ravel(), minlength=n_lab + 1)[1:]
-        cells = lab == (int(np.argmax(score * 1e9 + size)) + 1)
-    nodes = np.zeros(grid.shape, bool)
-    for di in (0, 1):
-        for dj in (0, 1):
-            nodes[di:H - 1 + di, dj:Wd - 1 + dj] |= cells
+
+    def face_cells(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The face's cells (rows-1, cols-1) and their nodes (rows, cols) from a node mask."""
+        cells = fix_pinches(m)
+        lab, n_lab = ndimage.label(cells)            # cells joined by edges: keep the face's piece
+        if n_lab > 1:
+            score = np.bincount(lab[lm_nodes[:-1, :-1]], minlength=n_lab + 1)[1:]
+            size = np.bincount(lab.ravel(), minlength=n_lab + 1)[1:]
+            cells = lab == (int(np.argmax(score * 1e9 + size)) + 1)
+        nodes = np.zeros(grid.shape, bool)
+        for di in (0, 1):
+            for dj in (0, 1):
+                nodes[di:H - 1 + di, dj:Wd - 1 + dj] |= cells
+        return cells, nodes
+
+    cells, nodes = face_cells(mask)
     rfit, _ = fair_fit(grid, nodes, sr, sc, srad, sw, p.smoothness, p.huber_mm, iterations=2, prior=rproto,
                        reject_mm=p.reject_mm if p.reject_mm > 0 else None)
+    # the face ends under the chin where the prototype's face would (:func:`chin_floor_mm`),
+    # measured on the fitted surface itself (the mouth and its margin always stay)
+    floor = chin_floor_mm(frame, proto, p.chin_margin_mm, p.jaw_drop_factor)
+    chin_trimmed = 0
+    if floor is not None:
+        I, J = np.mgrid[0:H, 0:Wd]
+        below = nodes & (grid.points(I, J, np.where(nodes, rfit, grid.rho))[..., 1] < floor) & ~mouth_nodes
+        if below.any():
+            n_before = int(nodes.sum())
+            cells, nodes = face_cells(nodes & ~below)
+            chin_trimmed = n_before - int(nodes.sum())
     node_index = -np.ones(grid.shape, np.int64)
     ni, nj = np.nonzero(nodes)
     node_index[ni, nj] = np.arange(len(ni))
@@ -339,6 +360,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         "faces_in_region": int(len(Fr)),
         "holes_filled_mm2": [round(h * cell_mm ** 2, 1) for h in holes],
         "filled_area_mm2": round(float(filled_nodes.sum()) * cell_mm ** 2, 1),
+        "chin_trimmed_mm2": round(chin_trimmed * cell_mm ** 2, 1),
         "mouth_area_filled_mm2": round(float(mouth_filled.sum()) * cell_mm ** 2, 1),
         "mouth": "open" if mouth_open else "closed",
         "lip_cut_length_mm": round(cut_len, 2),

@@ -174,3 +174,31 @@ def drop_small_pieces(vertices: np.ndarray, faces: np.ndarray, min_faces: int, m
     area = np.bincount(lab, a)
     big = (n >= min_faces) & (area >= min_area_mm2)
     return big[lab], {"pieces": int(len(n)), "small_pieces_dropped": int((~big).sum())}
+
+
+def chin_floor_mm(frame: FaceFrame, proto: Prototype, margin_mm: float = 0.0, jaw_drop_factor: float = 1.0
+                  ) -> float | None:
+    """The lowest face-frame height y (mm) the face region may reach under the chin, or None
+    (no chin landmark 8, or ``margin_mm`` < -100: off).
+
+    The warp extrapolates below the chin landmark: on a dropped jaw it stretches the
+    prototype's underside of the chin down the neck, while the skin there turns with the jaw
+    (about its hinge near the ears) and reaches less far down. So the face ends no lower
+    below the chin (8) than the prototype's own face does below its chin, scaled to the
+    scan's size (the rms spread of the landmarks used, over the prototype's), less
+    ``jaw_drop_factor`` times the jaw's drop (how much farther the chin lies below the
+    subnasale 33 than on the scaled prototype; 0 when it lies less far), plus ``margin_mm``.
+    """
+    if margin_mm < -100.0 or "8" not in frame.landmarks:
+        return None
+    names = [n for n in frame.used if n in frame.landmarks]
+    q = np.array([frame.landmarks[n] for n in names])
+    P0 = proto.vertices[proto.landmarks68[[int(n) for n in names]]]
+    size = float(np.sqrt(((q - q.mean(0)) ** 2).sum() / max(((P0 - P0.mean(0)) ** 2).sum(), 1e-12)))
+    y8 = proto.vertices[proto.landmarks68[8], 1]
+    depth = size * float(y8 - proto.vertices[:, 1].min())
+    if "33" in frame.landmarks:
+        drop = (frame.landmarks["33"][1] - frame.landmarks["8"][1]) - size * float(
+            proto.vertices[proto.landmarks68[33], 1] - y8)
+        depth -= jaw_drop_factor * max(drop, 0.0)
+    return float(frame.landmarks["8"][1] - depth - margin_mm)
