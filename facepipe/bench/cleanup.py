@@ -19,7 +19,11 @@ expr00, expression = expr01.., identity = id..; and over all scans):
   true lip contact line: the midpoints of the closest pairs of the posed model's upper- and
   lower-lip points (within 2 mm of the closest); closed = the scanner saw nothing of the
   mouth's inside (the ICT inner-lip boundary loop itself lies several mm inside the mouth
-  even when the lips touch in front);
+  even when the lips touch in front). Note: this is not the issue's literal wording ("the
+  model's inner-lip boundary, posed"), and these pairs too lie behind the outer crease where
+  the scanned lips meet and the slit is cut; the literal reading is recorded beside it as
+  ``cleanup_lip_cut_inner_boundary_mm`` (mean distance from the slit's edges to the posed
+  inner-lip boundary loop), which no cut of the outer surface the scanner saw can reach;
 - ``cleanup_s_per_100k_vertices``: cleanup seconds per 10⁵ input vertices (one core).
 
 The build directory is the project's (``build/``) or ``$FACEPIPE_BENCH_BUILD``.
@@ -140,16 +144,19 @@ def measure_scan(scene: TrueScene, raw_path: Path, truth_path: Path, clean_path:
     near = d_ul <= d_ul.min() + CONTACT_SLACK_MM
     contact = 0.5 * (head[up_i[near]] + head[lo_i[k_ul[near]]])
     closed_mouth = int((truth["kind"] == KIND_MOUTH).sum()) == 0
-    lip_cut = None
+    lip_cut = lip_cut_inner = None
     if closed_mouth and len(loops) >= 2:
         border = max(loops, key=len)
         inner = [lp for lp in loops if lp is not border]
         slit = min(inner, key=lambda lp: np.linalg.norm(V[lp].mean(0) - contact.mean(0)))
         lip_cut = float(cKDTree(contact).query(V[slit])[0].mean())
+        inner_boundary = head[np.concatenate([scene.closure.mouth_upper, scene.closure.mouth_lower])]
+        lip_cut_inner = float(cKDTree(inner_boundary).query(V[slit])[0].mean())
     return {
         "fidelity": dist[over], "fill": dist[~over], "coverage_pct": 100.0 * float((dc <= COVERED_MM).mean()),
         "outside_pct": 100.0 * float(area[outside].sum() / max(area.sum(), 1e-12)),
         "two_loops": two, "why": ", ".join(why), "lip_cut_mm": lip_cut, "closed_mouth": closed_mouth,
+        "lip_cut_inner_boundary_mm": lip_cut_inner,
         "s_per_100k": 1e5 * record["seconds"] / max(record["vertices_in"], 1),
         "mouth_found": record.get("mouth"),
     }
@@ -203,6 +210,8 @@ def summarise(numbers: dict[str, dict]) -> dict[str, dict]:
         fill = np.concatenate([numbers[i]["fill"] for i in items])
         cuts = [numbers[i]["lip_cut_mm"] for i in items if numbers[i]["closed_mouth"]]
         cut_vals = [c for c in cuts if c is not None]
+        inner_vals = [numbers[i]["lip_cut_inner_boundary_mm"] for i in items
+                      if numbers[i]["closed_mouth"] and numbers[i]["lip_cut_inner_boundary_mm"] is not None]
         out[g] = {
             "scans": len(items),
             "cleanup_fidelity_mean_mm": float(fid.mean()) if len(fid) else float("nan"),
@@ -212,6 +221,7 @@ def summarise(numbers: dict[str, dict]) -> dict[str, dict]:
             "cleanup_outside_pct": float(np.mean([numbers[i]["outside_pct"] for i in items])),
             "cleanup_two_loops_pct": 100.0 * float(np.mean([numbers[i]["two_loops"] for i in items])),
             "cleanup_lip_cut_mm": float(np.mean(cut_vals)) if cut_vals else float("nan"),
+            "cleanup_lip_cut_inner_boundary_mm": float(np.mean(inner_vals)) if inner_vals else float("nan"),
             "cleanup_s_per_100k_vertices": float(np.mean([numbers[i]["s_per_100k"] for i in items])),
             "closed_mouth_scans": len(cuts), "closed_mouth_uncut": len(cuts) - len(cut_vals),
             "not_two_loops": {i: numbers[i]["why"] for i in items if not numbers[i]["two_loops"]},
@@ -222,7 +232,8 @@ def summarise(numbers: dict[str, dict]) -> dict[str, dict]:
 UNITS = {"cleanup_fidelity_mean_mm": ("mm", "lower"), "cleanup_fidelity_p95_mm": ("mm", "lower"),
          "cleanup_fill_mean_mm": ("mm", "lower"), "cleanup_coverage_pct": ("%", "higher"),
          "cleanup_outside_pct": ("%", "lower"), "cleanup_two_loops_pct": ("%", "higher"),
-         "cleanup_lip_cut_mm": ("mm", "lower"), "cleanup_s_per_100k_vertices": ("s", "lower")}
+         "cleanup_lip_cut_mm": ("mm", "lower"), "cleanup_lip_cut_inner_boundary_mm": ("mm", "lower"),
+         "cleanup_s_per_100k_vertices": ("s", "lower")}
 
 
 def benchmarks(quick: bool = False) -> list[dict]:
