@@ -218,8 +218,10 @@ def ncc_score(obj: Objective, params: Params, min_pixels: int = 30) -> float:
     return float(m @ t / den) if den > 0 else -1.0
 
 
-def ncc_search(obj: Objective, params: Params, yaw_deg=(-20, -10, 0, 10, 20), shift_mm=(-30, -15, 0, 15, 30)):
-    """Best pose on a grid around ``params`` (yaw, tx, ty) by ``ncc_score``: (Params, score)."""
+def _grid_best(params: Params, yaw_deg, shift_mm, score, maximize: bool):
+    """Best of the poses on the grid yaw (deg) x ty (mm) x tx (mm) added to ``params``
+    (pose[1], pose[4], pose[3]; in that loop order, the first of equal scores kept) by
+    ``score(Params) -> float``, highest when ``maximize`` else lowest: (Params, score)."""
     best = None
     for yaw in np.radians(yaw_deg):
         for dy in shift_mm:
@@ -229,10 +231,15 @@ def ncc_search(obj: Objective, params: Params, yaw_deg=(-20, -10, 0, 10, 20), sh
                 x[3] += dx
                 x[4] += dy
                 p = params.from_vector(x)
-                c = ncc_score(obj, p)
-                if best is None or c > best[1]:
+                c = score(p)
+                if best is None or (c > best[1] if maximize else c < best[1]):
                     best = (p, c)
     return best
+
+
+def ncc_search(obj: Objective, params: Params, yaw_deg=(-20, -10, 0, 10, 20), shift_mm=(-30, -15, 0, 15, 30)):
+    """Best pose on a grid around ``params`` (yaw, tx, ty) by ``ncc_score``: (Params, score)."""
+    return _grid_best(params, yaw_deg, shift_mm, lambda p: ncc_score(obj, p), maximize=True)
 
 
 def local_search(obj: Objective, params: Params, yaw_deg=(-20, -10, 0, 10, 20), shift_mm=(-30, -15, 0, 15, 30)):
@@ -250,19 +257,8 @@ def local_search(obj: Objective, params: Params, yaw_deg=(-20, -10, 0, 10, 20), 
     obj.support = binary_dilation(mask, np.ones((3, 3), bool), iterations=max(reach, 1)) & lev.valid
     ring = obj.support & ~mask
     obj.set_background(np.median(lev.target[ring], axis=0) if ring.sum() >= 8 else obj.background)
-    best = None
-    for yaw in np.radians(yaw_deg):
-        for dy in shift_mm:
-            for dx in shift_mm:
-                x = params.to_vector()
-                x[1] += yaw
-                x[3] += dx
-                x[4] += dy
-                p = params.from_vector(x)
-                c = obj.evaluate(p, np.zeros(0, np.int64), jac=False).cost
-                if best is None or c < best[1]:
-                    best = (p, c)
-    return best
+    return _grid_best(params, yaw_deg, shift_mm, lambda p: obj.evaluate(p, np.zeros(0, np.int64), jac=False).cost,
+                      maximize=False)
 
 
 def _distinct(cands, yaw_sep: float, shift_sep_mm: float, keep: int):
