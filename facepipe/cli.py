@@ -189,26 +189,6 @@ def cmd_register(args) -> int:
     return 0
 
 
-def cmd_cleanup(args) -> int:
-    """One file: a raw scan + landmarks -> ``--out CLEAN.ply`` (mm, the scan's frame), ``CLEAN.pp``, ``CLEAN.json``."""
-    from facepipe.atomic import atomic_paths
-    from facepipe.cleanup import CleanupParams, clean_scan
-    from facepipe.io import read_landmarks, read_mesh, side_paths, write_json, write_landmarks, write_mesh
-
-    side = side_paths(args.out)
-    check_outputs([args.raw, args.landmarks], [args.out, side.landmarks, side.json])
-    result = clean_scan(read_mesh(args.raw), read_landmarks(args.landmarks), CleanupParams(units=args.units),
-                        path=args.raw)
-    with atomic_paths(args.out, side.landmarks, side.json) as (mesh_tmp, lm_tmp, json_tmp):   # all or nothing
-        write_mesh(mesh_tmp, result.mesh)
-        write_landmarks(lm_tmp, result.landmarks, mesh_name=Path(args.out).name)
-        write_json(json_tmp, {"command": "cleanup", "source": str(args.raw), **result.report})
-    for w in result.report["warnings"]:
-        print(f"warning: {w}", file=sys.stderr)
-    print(f"wrote {args.out}, {side.landmarks}, {side.json}")
-    return 0
-
-
 def cmd_stage(args) -> int:
     runner = _runner(args)
     return runner.run([args.stage_name], force=args.force, dry_run=args.dry_run)
@@ -258,6 +238,13 @@ def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="X.ply; X.pp and X.json are written beside it")
     p.set_defaults(func=cmd_import_scan)
 
+    p = sub.add_parser("cleanup", help="one raw scan + landmarks to a clean face surface (mm) with .pp and .json")
+    p.add_argument("raw", type=Path, help="raw scan (PLY/OBJ)")
+    p.add_argument("--landmarks", type=Path, required=True, help=".pp, .ljson or .csv (names = iBUG-68 indices)")
+    p.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
+    p.add_argument("--out", type=Path, required=True, help="CLEAN.ply; CLEAN.pp and CLEAN.json are written beside it")
+    p.set_defaults(func=cmd_cleanup)
+
     p = sub.add_parser("register", help="one cleaned scan + landmarks onto the prototype: REG.ply (prototype topology), .pp, .json")
     p.add_argument("scan", type=Path, help="cleaned scan (PLY/OBJ, mm)")
     p.add_argument("--landmarks", type=Path, required=True, help=".pp, .ljson or .csv (names = iBUG-68 indices)")
@@ -269,13 +256,6 @@ def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
 
     from facepipe.stages.fit import add_cli as add_fit_cli   # facepipe fit IMAGE ... --out DIR (engineer F)
     add_fit_cli(sub)
-
-    p = sub.add_parser("cleanup", help="one raw scan + landmarks to a clean face surface (mm) with .pp and .json")
-    p.add_argument("raw", type=Path, help="raw scan (PLY/OBJ)")
-    p.add_argument("--landmarks", type=Path, required=True, help=".pp, .ljson or .csv (names = iBUG-68 indices)")
-    p.add_argument("--units", default="auto", choices=["auto", "m", "cm", "mm"])
-    p.add_argument("--out", type=Path, required=True, help="CLEAN.ply; CLEAN.pp and CLEAN.json are written beside it")
-    p.set_defaults(func=cmd_cleanup)
 
     for name in stage_names:
         if name.replace("_", "-") in sub.choices:   # a per-file command of that name (cleanup): use `run NAME`
