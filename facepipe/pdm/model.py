@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from facepipe.errors import InputError
-from facepipe.pdm.pca import PCAModel, fit_pca, n_modes_for_fraction, thin_svd
+from facepipe.pdm.pca import PCAModel, fit_pca, kept_modes, thin_svd
 from facepipe.pdm.procrustes import check_shapes, fit_similarity, generalized_procrustes, robust_similarity
 from facepipe.pdm.texture import TexturePCA
 from facepipe.render import RenderModel
@@ -132,16 +132,8 @@ def expression_model(offsets: np.ndarray, fraction: float = 1.0, max_modes: int 
         raise InputError(None, "the expression model needs at least 1 expression scan", "expression")
     Xf = D.reshape(E, -1)
     sv, Vt = thin_svd(Xf)
-    var = sv ** 2 / E
-    total = float(var.sum())
-    keep = var > max(total, 1e-300) * 1e-12
-    var, Vt = var[keep], Vt[keep]
-
-    k = n_modes_for_fraction(var, total, fraction, max_modes)
-    basis = Vt[:k].T.copy()
-    idx = np.abs(basis).argmax(0)
-    basis *= np.sign(basis[idx, np.arange(k)])
-    return PCAModel(np.zeros(Xf.shape[1]), basis, var[:k].copy(), total, E)
+    basis, var, total = kept_modes(sv ** 2 / E, Vt, fraction, max_modes)
+    return PCAModel(np.zeros(Xf.shape[1]), basis, var, total, E)
 
 
 def to_render_model(model: FaceModel, n_identity: int | None = None, n_expression: int | None = None,

@@ -118,7 +118,19 @@ def fit_pca(data: np.ndarray, fraction: float = 1.0, max_modes: int | None = Non
     S = X.shape[0]
     mean = X.mean(0)
     sv, Vt = thin_svd(X - mean)
-    var = sv ** 2 / (S - 1)
+    basis, var, total = kept_modes(sv ** 2 / (S - 1), Vt, fraction, max_modes)
+    return PCAModel(mean, basis, var, total, S)
+
+
+def kept_modes(var: np.ndarray, Vt: np.ndarray, fraction: float = 1.0,
+               max_modes: int | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """The modes a PCA keeps from per-mode variances ``var`` (r,) (mm² for shapes) and right
+    singular vectors ``Vt`` (r,D): (basis (D,k), variance (k,), total variance = var's sum).
+
+    Modes with (numerically) zero variance (≤ 1e-12 of the total) are dropped, then the first
+    k by :func:`n_modes_for_fraction` are kept; each mode's sign is fixed so its
+    largest-magnitude component is positive (deterministic output).
+    """
     total = float(var.sum())
     keep = var > max(total, 1e-300) * 1e-12
     var, Vt = var[keep], Vt[keep]
@@ -127,7 +139,7 @@ def fit_pca(data: np.ndarray, fraction: float = 1.0, max_modes: int | None = Non
     idx = np.abs(basis).argmax(0)
     sign = np.sign(basis[idx, np.arange(k)])
     basis *= np.where(sign == 0, 1.0, sign)
-    return PCAModel(mean, basis, var[:k].copy(), total, S)
+    return basis, var[:k].copy(), total
 
 
 def thin_svd(Xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
