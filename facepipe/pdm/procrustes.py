@@ -146,15 +146,20 @@ def generalized_procrustes(shapes: np.ndarray, weights: np.ndarray | None = None
     transforms = [Similarity(1.0, np.eye(3), np.zeros(3))] * S
     used = W.copy()
     aligned = X.copy()
-    it = 0
-    for it in range(1, max_iter + 1):
+
+    def fit_all(target):
+        """Fit every shape onto ``target`` (N,3): fills transforms, aligned and (robust) used."""
         for k in range(S):
             if robust:
-                T, used[k] = robust_similarity(X[k], mean, W[k], scale)
+                T, used[k] = robust_similarity(X[k], target, W[k], scale)
             else:
-                T = fit_similarity(X[k], mean, W[k], scale)
+                T = fit_similarity(X[k], target, W[k], scale)
             transforms[k] = T
             aligned[k] = T.apply(X[k])
+
+    it = 0
+    for it in range(1, max_iter + 1):
+        fit_all(mean)
         wsum = W.sum(0)
         new = np.where(wsum[:, None] > 0, (W[:, :, None] * aligned).sum(0) / np.maximum(wsum, 1e-12)[:, None],
                        aligned.mean(0))
@@ -168,11 +173,5 @@ def generalized_procrustes(shapes: np.ndarray, weights: np.ndarray | None = None
         mean = new
         if moved < tol:
             break
-    for k in range(S):   # final fits onto the converged mean
-        if robust:
-            T, used[k] = robust_similarity(X[k], mean, W[k], scale)
-        else:
-            T = fit_similarity(X[k], mean, W[k], scale)
-        transforms[k] = T
-        aligned[k] = T.apply(X[k])
+    fit_all(mean)   # final fits onto the converged mean
     return GPAResult(aligned, mean, transforms, it, used)
