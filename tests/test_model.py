@@ -8,32 +8,16 @@ import h5py
 import numpy as np
 import pytest
 
-from facepipe import DATA_DIR
 from facepipe.errors import InputError
-from facepipe.io.ict import load_ict
 from facepipe.pdm.model import FaceModel, expression_model, expression_offsets, identity_model, to_render_model
 from facepipe.pdm.modelfile import load_model, save_h5, save_npz
 from facepipe.pdm.pca import fit_pca, principal_angles
 from facepipe.pdm.registered import read_registered
 from facepipe.pdm.texture import TexturePCA, fit_shading, _shading, prototype_uv, rasterize_uv, texture_pca
 from facepipe.io import Mesh, write_mesh
+from tests.helpers import PROTO, ict, proto_shape  # noqa: F401  (ict: a module-scoped fixture)
 
-PROTO = np.load(DATA_DIR / "prototype" / "prototype.npz")
 N = len(PROTO["vertices"])
-
-
-@pytest.fixture(scope="module")
-def ict():
-    return load_ict(DATA_DIR / "ict-face" / "ict_face_lite.npz")
-
-
-def proto_shape(ict, identity=None, expression=None):
-    v = ict.shape(identity, expression)
-    tri, bary = PROTO["ict_tri"], PROTO["ict_bary"].astype(float)
-    on = tri >= 0
-    x = PROTO["vertices"].copy()
-    x[on] = np.einsum("nk,nkd->nd", bary[on], v[ict.faces[tri[on]]])
-    return x
 
 
 @pytest.fixture(scope="module")

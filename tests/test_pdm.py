@@ -5,31 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from facepipe import DATA_DIR
 from facepipe.errors import InputError
 from facepipe.geom.frames import head_pose_rotation
-from facepipe.io.ict import load_ict
 from facepipe.pdm.iterate import (PDMParams, Scan, extend_residual, fit_to_shape, graph_laplacian, iterate_pdm,
                                   placement_trusted)
 from facepipe.pdm.pca import fit_pca, generalisation, n_modes_for_fraction, principal_angles, specificity
 from facepipe.pdm.procrustes import fit_similarity, generalized_procrustes, robust_similarity
-
-PROTO = np.load(DATA_DIR / "prototype" / "prototype.npz")
-
-
-@pytest.fixture(scope="module")
-def ict():
-    return load_ict(DATA_DIR / "ict-face" / "ict_face_lite.npz")
-
-
-def proto_shape(ict, identity=None, expression=None):
-    """Prototype-topology shape (N,3) mm of an ICT face (eye caps: the prototype's, moved rigidly)."""
-    v = ict.shape(identity, expression)
-    tri, bary = PROTO["ict_tri"], PROTO["ict_bary"].astype(float)
-    on = tri >= 0
-    x = PROTO["vertices"].copy()
-    x[on] = np.einsum("nk,nkd->nd", bary[on], v[ict.faces[tri[on]]])
-    return x
+from tests.helpers import PROTO, ict, proto_shape  # noqa: F401  (ict: a module-scoped fixture)
 
 
 def random_rotation(rng):
