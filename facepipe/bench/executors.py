@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from facepipe import PROJECT_ROOT
-from facepipe.bench.pipeline import REDUCED_SAMPLE, run_cli
+from facepipe.bench.pipeline import REDUCED_SAMPLE, reduced_sample_flags, run_cli
 from facepipe.config import load_pipeline
 from facepipe.runner import EXIT_FAILED_ITEMS, Runner
 
@@ -42,13 +42,7 @@ def _flags(quick: bool, stages: list[str]) -> list[str]:
     sample = dict(REDUCED_SAMPLE)
     if not quick:
         sample.update({"synth_scans.n_expressions": 6, "synth_scans.n_identities": 4})
-    pipeline = load_pipeline(PROJECT_ROOT / "pipeline.toml")
-    flags = []
-    for key, value in sample.items():
-        stage, param = key.split(".")
-        if stage in pipeline.stages and param in pipeline.stages[stage].params:
-            flags += ["--set", f"{key}={value}"]
-    return flags
+    return reduced_sample_flags(sample)
 
 
 def _throughput(tmp: Path, quick: bool) -> tuple[list[dict], dict]:

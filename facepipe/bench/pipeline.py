@@ -36,11 +36,12 @@ REDUCED_SAMPLE = {
 }
 
 
-def reduced_sample_flags() -> list[str]:
-    """``--set`` flags for the reduced sample, for the stages and params the chain has."""
+def reduced_sample_flags(sample: dict | None = None) -> list[str]:
+    """``--set`` flags for ``sample`` ({"stage.param": value}; None: :data:`REDUCED_SAMPLE`),
+    for the stages and params the chain has."""
     pipeline = load_pipeline(PROJECT_ROOT / "pipeline.toml")
     flags = []
-    for key, value in REDUCED_SAMPLE.items():
+    for key, value in (REDUCED_SAMPLE if sample is None else sample).items():
         stage, param = key.split(".")
         if stage in pipeline.stages and param in pipeline.stages[stage].params:
             flags += ["--set", f"{key}={value}"]
