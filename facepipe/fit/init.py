@@ -218,11 +218,9 @@ def ncc_score(obj: Objective, params: Params, min_pixels: int = 30) -> float:
     return float(m @ t / den) if den > 0 else -1.0
 
 
-def _grid_best(params: Params, yaw_deg, shift_mm, score, maximize: bool):
-    """Best of the poses on the grid yaw (deg) x ty (mm) x tx (mm) added to ``params``
-    (pose[1], pose[4], pose[3]; in that loop order, the first of equal scores kept) by
-    ``score(Params) -> float``, highest when ``maximize`` else lowest: (Params, score)."""
-    best = None
+def _pose_grid(params: Params, yaw_deg, shift_mm):
+    """The poses of the grid yaw (deg) x ty (mm) x tx (mm) added to ``params`` (pose[1],
+    pose[4], pose[3]), in that loop order (yaw outermost): a generator of Params."""
     for yaw in np.radians(yaw_deg):
         for dy in shift_mm:
             for dx in shift_mm:
@@ -230,10 +228,17 @@ def _grid_best(params: Params, yaw_deg, shift_mm, score, maximize: bool):
                 x[1] += yaw
                 x[3] += dx
                 x[4] += dy
-                p = params.from_vector(x)
-                c = score(p)
-                if best is None or (c > best[1] if maximize else c < best[1]):
-                    best = (p, c)
+                yield params.from_vector(x)
+
+
+def _grid_best(params: Params, yaw_deg, shift_mm, score, maximize: bool):
+    """Best of the :func:`_pose_grid` poses by ``score(Params) -> float``, highest when
+    ``maximize`` else lowest (the first of equal scores kept): (Params, score)."""
+    best = None
+    for p in _pose_grid(params, yaw_deg, shift_mm):
+        c = score(p)
+        if best is None or (c > best[1] if maximize else c < best[1]):
+            best = (p, c)
     return best
 
 
@@ -311,16 +316,7 @@ def global_search(obj: Objective, params: Params, lo, hi, yaw_deg=(-20, -10, 0, 
        ``refined_score`` (pose LM with the light's intensities solved linearly);
     3. the lowest refined score wins (ties to the better NCC).
     Scale (tz) is not gridded: the refinement moves it. Returns (Params, info dict)."""
-    cands = []
-    for yaw in np.radians(yaw_deg):
-        for dy in shift_mm:
-            for dx in shift_mm:
-                x = params.to_vector()
-                x[1] += yaw
-                x[3] += dx
-                x[4] += dy
-                p = params.from_vector(x)
-                cands.append((ncc_score(obj, p), p))
+    cands = [(ncc_score(obj, p), p) for p in _pose_grid(params, yaw_deg, shift_mm)]
     # the best of each yaw (a wrong yaw with a compensating shift scores nearly as well as the
     # right one, so the plain top few tend to lie along that ridge), then the best others
     top = []
