@@ -269,3 +269,24 @@ def test_jacobian_column_subset_matches_the_full_jacobian(fm):
     a = r.jacobian(truth, img, full=True, columns=np.arange(7))
     b = r.jacobian(truth, img, full=True)
     assert np.array_equal(a[2][..., :14], b[2][..., :14]) and not a[2][..., 14:].any()
+
+
+def test_five_landmarks_pose_fits_identity_with_its_prior(fm):
+    """From 5 exact landmarks of a face that is not the mean, the landmark-only start fits
+    the identity (with its prior) with the pose: the pose comes out closer than with the
+    mean shape held, and the identity moves toward the face's."""
+    from facepipe.fit import init as finit
+
+    cam = original_camera(512, 512, CFG.focal_factor)
+    p = truth_params(fm, cam, yaw=0.35)
+    p.shape[:] = [2.0, -1.5, 1.0, -1.0]
+    obj = Objective(None, [], ("R", "G", "B"), cam, fm, np.zeros((68, 2)), np.arange(68))
+    q = obj.landmark_residual(p)[0][SUBSET5]
+    obj = Objective(None, [], ("R", "G", "B"), cam, fm, q, np.array(SUBSET5))
+    base = Params.default(cam, fm.render.n_shape, fm.render.n_texture)
+    base.pose[6] = cam.fx
+    with_id = finit.from_landmarks(obj, base)[0][0]
+    mean_only = finit.from_landmarks(obj, base, fit_identity=False)[0][0]
+    assert np.abs(mean_only.shape).max() == 0.0
+    assert np.abs(with_id.shape).max() > 0.05
+    assert rot_err_deg(with_id, p) < rot_err_deg(mean_only, p)

@@ -4,7 +4,8 @@ pose and light; here it is automatic).
 * **From 2D landmarks** (all 68 or any subset of at least 4): the pose that best projects
   the model's mean landmarks onto them (Levenberg-Marquardt on the landmark term from a
   frontal start at the distance the points' spread implies, best of yaw -35°, 0°, +35°),
-  plus the identity coefficients (with their prior) when 30 or more points are given.
+  then pose and identity together (the identity with its Gaussian prior, so a few points
+  move it little: a MAP estimate), for any number of points.
 * **Without landmarks**: a coarse search at the lowest pyramid level over face position
   (5 x 5 grid over the image), size (3 distances) and yaw (-20°, 0°, +20°); each candidate is
   scored by the fraction of the sample's variance over the candidate's silhouette that the
@@ -61,10 +62,12 @@ def frontal_guess(fm, obs: np.ndarray, idx: np.ndarray, camera: Camera, base: Pa
     return Params(pose, base.light.copy(), np.zeros_like(base.shape), np.zeros_like(base.texture))
 
 
-def from_landmarks(obj: Objective, base: Params, fit_identity: bool | None = None, iterations: int = 30,
+def from_landmarks(obj: Objective, base: Params, fit_identity: bool = True, iterations: int = 30,
                    ambiguity: float = 3.0):
-    """Pose (and identity when ``fit_identity``, default: 30 or more points) from ``obj``'s
-    landmark term alone, from yaw starts -35°, 0°, +35°. Returns a list of (Params,
+    """Pose, then pose and identity (when ``fit_identity`` and the model has identity modes;
+    the identity with its prior, also from as few as 4-5 points: with the mean shape alone a
+    face whose proportions differ from the mean's turns the pose to make up for them) from
+    ``obj``'s landmark term alone, from yaw starts -35°, 0°, +35°. Returns a list of (Params,
     landmark-only cost), best first: the distinct solutions (yaw 5° or more apart) whose cost
     is within ``ambiguity`` x the best's plus 1 (a few nearly coplanar points leave the sign
     of a turn ambiguous; the photometric cost decides between them)."""
@@ -83,7 +86,7 @@ def from_landmarks(obj: Objective, base: Params, fit_identity: bool | None = Non
             p.pose[1] = yaw
             p, ev, _ = levenberg_marquardt(obj.evaluate, p, POSE_COLS, typical_scales(p), lo, hi, iterations,
                                            rtol=1e-7)
-            if fit_identity if fit_identity is not None else idx.size >= 30:
+            if fit_identity and fm.n_identity > 0:
                 cols = np.concatenate([POSE_COLS, 14 + np.arange(fm.n_identity)])
                 p, ev, _ = levenberg_marquardt(obj.evaluate, p, cols, typical_scales(p), lo, hi, iterations,
                                                rtol=1e-7)
