@@ -362,15 +362,21 @@ out = "build/slow/{item}.txt"
 '''
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
-def test_interrupted_run_leaves_no_partial_files_and_rerun_redoes_only_the_rest(tmp_path, sig):
+def _start_slow_run(tmp_path: Path, min_done: int) -> tuple[subprocess.Popen, Path]:
+    """A `facepipe run -j 2` of 12 slow items in its own process group, once ``min_done`` are written."""
     make_project(tmp_path, n_items=12, stages=("slow",))
     (tmp_path / "stages/slow.toml").write_text(SLOW_TOML)
     proc = _cli(tmp_path, "run", "-j", "2", start_new_session=True)
     out_dir = tmp_path / "build/slow"
     deadline = time.time() + 120
-    while time.time() < deadline and len(list(out_dir.glob("t*.txt"))) < 3:
+    while time.time() < deadline and len(list(out_dir.glob("t*.txt"))) < min_done:
         time.sleep(0.05)
+    return proc, out_dir
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+def test_interrupted_run_leaves_no_partial_files_and_rerun_redoes_only_the_rest(tmp_path, sig):
+    proc, out_dir = _start_slow_run(tmp_path, 3)
     assert len(list(out_dir.glob("t*.txt"))) >= 3, "the run did not get going"
     os.killpg(proc.pid, sig)  # the whole process group, as a terminal or CI timeout does
     proc.communicate(timeout=60)
@@ -585,13 +591,7 @@ def test_status_into_a_closed_pipe_exits_quietly(tmp_path):
 
 @pytest.mark.parametrize("whom", ["group", "runner-only"])
 def test_sigterm_stops_like_ctrl_c_with_status_143(tmp_path, whom):
-    make_project(tmp_path, n_items=12, stages=("slow",))
-    (tmp_path / "stages/slow.toml").write_text(SLOW_TOML)
-    proc = _cli(tmp_path, "run", "-j", "2", start_new_session=True)
-    out_dir = tmp_path / "build/slow"
-    deadline = time.time() + 120
-    while time.time() < deadline and len(list(out_dir.glob("t*.txt"))) < 2:
-        time.sleep(0.05)
+    proc, out_dir = _start_slow_run(tmp_path, 2)
     if whom == "group":
         os.killpg(proc.pid, signal.SIGTERM)  # a CI timeout, `kill -- -PGID`
     else:
