@@ -152,6 +152,45 @@ def test_face_frame_warps_the_prototype_onto_the_landmarks():
     assert np.allclose(fr.to_scan(fr.to_face(lm["30"][None]))[0], lm["30"])
 
 
+def test_surface_fit_follows_a_dropped_jaw_the_landmarks_miss():
+    """The scan is the prototype with everything below the mouth turned 8 degrees down
+    about a hinge behind the face; its landmarks are the prototype's except the chin (8),
+    so the landmark warp leaves the jaw's underside where it was. Fitting to the surface
+    brings the prototype's lower face onto the turned jaw; the landmarks stay put."""
+    from facepipe.geom.triangles import vertex_normals
+
+    P = region.load_prototype()
+    V = P.vertices.copy()
+    mouth_y = V[P.landmarks68[[48, 54]], 1].mean()
+    hinge = np.array([0.0, mouth_y + 20.0, V[:, 2].min() - 40.0])
+    a = np.radians(8.0)
+    Rx = np.array([[1, 0, 0], [0, np.cos(a), np.sin(a)], [0, -np.sin(a), np.cos(a)]])
+    w = np.clip((mouth_y - V[:, 1]) / 15.0, 0.0, 1.0)[:, None]          # 0 above the mouth, 1 below
+    S = (1 - w) * V + w * ((V - hinge) @ Rx.T + hinge)
+    names = [n for n in CANON if n != "8"]
+    lm = {n: S[P.landmarks68[int(n)]] for n in names}
+    fr = region.face_frame(lm, P)
+    import igl
+
+    low = (V[:, 1] < mouth_y - 25.0)
+
+    def off_surface(W):                                  # distance (mm) to the scan's surface
+        return np.sqrt(igl.point_mesh_squared_distance(W[low], S, P.faces.astype(np.int64))[0])
+
+    before = off_surface(fr.warped)
+    fitted, info = region.fit_to_surface(fr, P, S, vertex_normals(S, P.faces))
+    after = off_surface(fitted.warped)
+    assert before.mean() > 3.0
+    assert after.mean() < 0.5 * before.mean()
+    for n in names:
+        k = P.landmarks68[int(n)]
+        assert np.linalg.norm(fitted.warped[k] - fr.warped[k]) < 1.5
+    assert len(info["surface_fit_matched"]) == 3
+    # no surface near: nothing to fit, the landmark warp stays
+    far, _ = region.fit_to_surface(fr, P, S + 100.0, vertex_normals(S, P.faces))
+    assert np.array_equal(far.warped, fr.warped)
+
+
 def test_chin_floor_stays_under_the_chin_when_the_jaw_drops():
     """The region's floor under the chin: on the prototype's own landmarks it is the
     prototype's lowest point; with the chin (and lower lip) pulled 12 mm down, as on a

@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 
 from facepipe.cleanup import lips as lipsmod
 from facepipe.cleanup.region import (Prototype, chin_floor_mm, drop_small_pieces, face_frame,
-                                     load_prototype)
+                                     fit_to_surface, load_prototype)
 from facepipe.cleanup.remesh import remesh
 from facepipe.cleanup.repair import check_input, repair, unit_scale
 from facepipe.cleanup.surface import (cell_faces, fair_fit, fix_pinches, make_grid, prototype_radius,
@@ -38,6 +38,7 @@ from facepipe.cleanup.surface import (cell_faces, fair_fit, fix_pinches, make_gr
 from facepipe.errors import InputError
 from facepipe.io import Mesh
 from facepipe.geom.topology import mesh_summary
+from facepipe.geom.triangles import vertex_normals
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,10 @@ class CleanupParams:
     forehead_margin_mm: float = 3.0     # extra growth above the brows
     chin_margin_mm: float = 0.0         # the fitted face ends this far (mm) below the prototype's own depth under the chin (8), scaled; < -100: off
     jaw_drop_factor: float = 1.0        # ... less this times the jaw's drop (chin 8 below subnasale 33, beyond the prototype's, mm)
+    surface_fit_rounds: int = 3         # rounds of fitting the warped prototype onto the scan's surface (0: landmarks only)
+    surface_fit_reach_mm: float = 12.0  # ... first round's reach (mm), down to 0.4 x this in the last
+    surface_fit_normal_dot: float = 0.6  # ... matched normals at least this parallel (|cos|)
+    surface_fit_smoothing: float = 1000.0  # ... thin-plate regulariser of the fit's warp
     surface_tolerance_mm: float = 25.0  # data farther than this from the warped prototype is dropped
     border_slack_mm: float = 3.0        # data sideways beyond the warped prototype's border by more is dropped
     grid_mm: float = 1.5                # spacing of the radial fit's grid
@@ -198,6 +203,16 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     far = [n for n in names if before[n] > p.landmark_max_mm]
     if far:
         warnings.append(f"landmarks {far} lie more than {p.landmark_max_mm:g} mm off the surface")
+    fit_info: dict = {}
+    if p.surface_fit_rounds > 0:
+        used_v = np.unique(Fk)
+        rm = np.full(len(V), -1, np.int64)
+        rm[used_v] = np.arange(len(used_v))
+        Qs = frame.to_face(V[used_v])
+        frame, fit_info = fit_to_surface(
+            frame, proto, Qs, vertex_normals(Qs, rm[Fk]),
+            tuple(np.linspace(p.surface_fit_reach_mm, 0.4 * p.surface_fit_reach_mm, p.surface_fit_rounds)),
+            p.surface_fit_normal_dot, p.surface_fit_smoothing)
     W = frame.warped
     L = proto.landmarks68
     eye_mid = 0.5 * (W[L[36]] + W[L[45]])
@@ -357,7 +372,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         "vertices_in": int(len(mesh.vertices)), "faces_in": int(len(mesh.faces)),
         "vertices_out": int(len(out_V)), "faces_out": int(len(RF)),
         "repaired": repaired, **piece_counts,
-        "faces_in_region": int(len(Fr)),
+        "faces_in_region": int(len(Fr)), **fit_info,
         "holes_filled_mm2": [round(h * cell_mm ** 2, 1) for h in holes],
         "filled_area_mm2": round(float(filled_nodes.sum()) * cell_mm ** 2, 1),
         "chin_trimmed_mm2": round(chin_trimmed * cell_mm ** 2, 1),

@@ -13,7 +13,7 @@ and the landmarks themselves may lie on several pieces.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ from facepipe import DATA_DIR
 from facepipe.errors import InputError
 from facepipe.geom.align import similarity
 from facepipe.geom.topology import connected_components
-from facepipe.geom.triangles import face_areas
+from facepipe.geom.triangles import face_areas, vertex_normals
 
 DEFAULT_PROTOTYPE = DATA_DIR / "prototype" / "prototype.npz"
 LEFT_RIGHT_PAIRS = (("36", "45"), ("39", "42"), ("31", "35"), ("48", "54"), ("0", "16"), ("17", "26"))
@@ -140,6 +140,51 @@ def face_frame(landmarks: dict[str, np.ndarray], proto: Prototype, tps_smoothing
     tps = fit_tps(src, local, tps_smoothing)
     warped = tps(proto.vertices)
     return FaceFrame(R, t, warped, {n: local[i] for i, n in enumerate(names)}, names)
+
+
+def fit_to_surface(frame: FaceFrame, proto: Prototype, points: np.ndarray, normals: np.ndarray,
+                   reach_mm: tuple[float, ...] = (12.0, 8.0, 5.0), normal_dot: float = 0.6,
+                   smoothing: float = 1e3, step: int = 3) -> tuple[FaceFrame, dict]:
+    """The landmark warp of the prototype refined onto the scan's surface (a few rounds of
+    non-rigid ICP): the prototype then follows a dropped jaw, the underside of the chin and
+    the forehead's curve where the 13 landmarks say nothing.
+
+    points (S,3), normals (S,3) (unit, either orientation): the scan's surface in the face
+    frame (mm). Each round (one per entry of ``reach_mm``) every ``step``-th prototype vertex
+    whose closest scan point lies within that many mm, with normals at least ``normal_dot``
+    parallel (|cos|: a merged scan's orientation may flip), is moved onto that point's
+    tangent plane (point-to-plane, so flat skin does not drag the prototype sideways); the
+    prototype's landmark vertices stay where the landmark warp put them; a thin-plate spline
+    through these moves (:func:`facepipe.register.tps.tps_warp`, ``smoothing`` its
+    regulariser, kernel units mm² log mm) carries all vertices along. Returns the frame with
+    the refined ``warped`` (P,3) and a record (matched fraction per round, mean move mm).
+    """
+    from scipy.spatial import cKDTree
+
+    from facepipe.register.tps import tps_warp
+
+    W0 = frame.warped
+    W = W0.copy()
+    lmv = np.unique(proto.landmarks68[[int(n) for n in frame.used]])
+    ctrl = np.setdiff1d(np.arange(0, len(W), max(int(step), 1)), lmv)
+    tree = cKDTree(np.asarray(points, np.float64))
+    nrm = np.asarray(normals, np.float64)
+    matched = []
+    for reach in reach_mm:
+        nW = vertex_normals(W, proto.faces)[ctrl]
+        d, k = tree.query(W[ctrl], distance_upper_bound=float(reach))
+        ok = np.isfinite(d)
+        ok[ok] = np.abs((nW[ok] * nrm[k[ok]]).sum(1)) >= normal_dot
+        matched.append(round(float(ok.mean()), 3) if len(ok) else 0.0)
+        if ok.sum() < 10:
+            break
+        x, n = W[ctrl[ok]], nrm[k[ok]]
+        target = x + ((points[k[ok]] - x) * n).sum(1, keepdims=True) * n
+        f = tps_warp(np.r_[W[lmv], x], np.r_[W[lmv], target], smoothing)
+        W = f(W)
+    info = {"surface_fit_matched": matched,
+            "surface_fit_mean_move_mm": round(float(np.linalg.norm(W - W0, axis=1).mean()), 2)}
+    return replace(frame, warped=W), info
 
 
 def _check_handedness(src: np.ndarray, dst: np.ndarray, names: tuple[str, ...], path, item) -> None:
