@@ -4,6 +4,8 @@
  *
  * Column layout (ncol = 14 + K + L, then the residual as column ncol):
  *   0..6 pose, 7..13 light, 14..14+K-1 shape, 14+K.. texture.
+ * G = 0 computes no geometric column (no pose, no shape; deriv and vrow are not read): the
+ * layout is then light 0..6, texture 7.., residual at ncol = 7 + L (a light or texture step).
  * Rows: the pixel block b = slot / 8 (slot: index in pix[]) has rows JROW(b, c) + lane for
  * channel c and lane = slot % 8, so one block's channel is 8 consecutive rows (one vstore8);
  * rows of lanes past npix are 0. Output J uses a panel layout: row r of column col is at
@@ -95,7 +97,8 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     float8 lnrv = f.log2rv * M_LN2_F;
     float8 dspec_drv = SELECT((float8)0.0f, alpha * spec / f.rv, f.shiny);
 
-    int K = G - 7, ncol = 14 + K + L_modes;
+    int K = G > 0 ? G - 7 : 0, off = G > 0 ? 0 : 7;       /* off: columns left out before the light's */
+    int ncol = 14 + K + L_modes - off;
     for (int c = 0; c < CHANNELS; ++c)
         STORE(ncol, c, I[c] - G8(target, o * CHANNELS + c));
 
@@ -111,98 +114,100 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
      * and the edge functions to weights on dq_k (2) and dz_k. */
     float8 sl = SELECT((float8)0.0f, (float8)1.0f, lit), fr = SELECT((float8)0.0f, (float8)1.0f, f.front);
     float8 NV = Nx * Vx + Ny * Vy + Nz * Vz, sp = ks * dspec_drv;
-    float8 ax = sl * (kd * fr * Lx + sp * (2.0f * NV * Lx + 2.0f * nl * Vx));
-    float8 ay = sl * (kd * fr * Ly + sp * (2.0f * NV * Ly + 2.0f * nl * Vy));
-    float8 az = sl * (kd * fr * Lz + sp * (2.0f * NV * Lz + 2.0f * nl * Vz));
-    float8 bvx = sl * sp * Rx, bvy = sl * sp * Ry, bvz = sl * sp * Rz;
-    float8 Na = Nx * ax + Ny * ay + Nz * az;
-    float8 a1x = (ax - Nx * Na) * inv_n, a1y = (ay - Ny * Na) * inv_n, a1z = (az - Nz * Na) * inv_n;
-    float8 Vb = Vx * bvx + Vy * bvy + Vz * bvz;
-    float8 b1x = weak ? (float8)0.0f : (Vx * Vb - bvx) * inv_p;
-    float8 b1y = weak ? (float8)0.0f : (Vy * Vb - bvy) * inv_p;
-    float8 b1z = weak ? (float8)0.0f : (Vz * Vb - bvz) * inv_p;
-    float8 na[3];
-    for (int k = 0; k < 3; ++k)
-        na[k] = nx[k] * a1x + ny[k] * a1y + nz[k] * a1z + Yx[k] * b1x + Yy[k] * b1y + Yz[k] * b1z;
-    float8 vm = SELECT((float8)0.0f, (float8)1.0f, valid);
-    /* per channel, corner and entry of deriv's [dY(3), dq(2), dn(3)] the weight (lanes):
-     * dI_c/dp_g = sum_k sum_e Wt[c][k][e] deriv[v_k, e, g] */
-    float8 Wt[CHANNELS][3][8];
-    for (int c = 0; c < CHANNELS; ++c) {
-        float8 ct = col[c] * T[c] * vm, lc = l[c] * vm;
-        float8 h[3], g[3], gl[3], hb = 0.0f, gll = 0.0f;
-        for (int k = 0; k < 3; ++k) {
-            h[k] = ct * na[k] + lc * (Tu[c] * su[k] + Tv[c] * sv[k]);
-            hb += h[k] * be[k];
-        }
-        float8 wz[3], ge[3];
-        for (int k = 0; k < 3; ++k) {
-            g[k] = weak ? h[k] : (h[k] - hb) * inv_W;           /* d/d w_k (pinhole) or d/d lambda_k */
-            gl[k] = weak ? g[k] : g[k] * inv_z[k];              /* d/d lambda_k */
-            wz[k] = weak ? (float8)0.0f : -g[k] * w[k] * inv_z[k];   /* d/d z_k */
-            gll += gl[k] * lm[k];
-        }
-        for (int k = 0; k < 3; ++k) ge[k] = (gl[k] - gll) * inv_A;    /* d/d E_k */
-        for (int k = 0; k < 3; ++k) {
-            /* dE_k = cross2(db_k1, b_k2) + cross2(b_k1, db_k2), cross2(d, b) = d.x b.y - d.y b.x */
-            int k1 = (k + 1) % 3, k2 = (k + 2) % 3;
-            float8 cb = ct * be[k];
-            Wt[c][k][0] = cb * b1x; Wt[c][k][1] = cb * b1y; Wt[c][k][2] = cb * b1z + wz[k];
-            Wt[c][k][3] = ge[k2] * by[k1] - ge[k1] * by[k2];
-            Wt[c][k][4] = ge[k1] * bx[k2] - ge[k2] * bx[k1];
-            Wt[c][k][5] = cb * a1x; Wt[c][k][6] = cb * a1y; Wt[c][k][7] = cb * a1z;
-        }
-    }
-    /* per lane, 16 parameters at a time: float16 over g, scalar weights (no horizontal sums) */
-    int nchunk = (G + 15) / 16;
-    int8 dr[3] = {GI8(vrow, vk[0]), GI8(vrow, vk[1]), GI8(vrow, vk[2])};
-    for (int ln = 0; ln < 8; ++ln) {
-        int rl = JROW(blk, 0) + ln;
-        for (int ch = 0; ch < nchunk; ++ch) {
-            float16 acc[CHANNELS];
-            for (int c = 0; c < CHANNELS; ++c) acc[c] = 0.0f;
+    if (G > 0) {
+        float8 ax = sl * (kd * fr * Lx + sp * (2.0f * NV * Lx + 2.0f * nl * Vx));
+        float8 ay = sl * (kd * fr * Ly + sp * (2.0f * NV * Ly + 2.0f * nl * Vy));
+        float8 az = sl * (kd * fr * Lz + sp * (2.0f * NV * Lz + 2.0f * nl * Vz));
+        float8 bvx = sl * sp * Rx, bvy = sl * sp * Ry, bvz = sl * sp * Rz;
+        float8 Na = Nx * ax + Ny * ay + Nz * az;
+        float8 a1x = (ax - Nx * Na) * inv_n, a1y = (ay - Ny * Na) * inv_n, a1z = (az - Nz * Na) * inv_n;
+        float8 Vb = Vx * bvx + Vy * bvy + Vz * bvz;
+        float8 b1x = weak ? (float8)0.0f : (Vx * Vb - bvx) * inv_p;
+        float8 b1y = weak ? (float8)0.0f : (Vy * Vb - bvy) * inv_p;
+        float8 b1z = weak ? (float8)0.0f : (Vz * Vb - bvz) * inv_p;
+        float8 na[3];
+        for (int k = 0; k < 3; ++k)
+            na[k] = nx[k] * a1x + ny[k] * a1y + nz[k] * a1z + Yx[k] * b1x + Yy[k] * b1y + Yz[k] * b1z;
+        float8 vm = SELECT((float8)0.0f, (float8)1.0f, valid);
+        /* per channel, corner and entry of deriv's [dY(3), dq(2), dn(3)] the weight (lanes):
+         * dI_c/dp_g = sum_k sum_e Wt[c][k][e] deriv[v_k, e, g] */
+        float8 Wt[CHANNELS][3][8];
+        for (int c = 0; c < CHANNELS; ++c) {
+            float8 ct = col[c] * T[c] * vm, lc = l[c] * vm;
+            float8 h[3], g[3], gl[3], hb = 0.0f, gll = 0.0f;
             for (int k = 0; k < 3; ++k) {
-                __global const float16 *d = deriv + (dr[k][ln] * 8) * nchunk + ch;
-                for (int e = 0; e < 8; ++e) {
-                    float16 de = d[e * nchunk];
-                    for (int c = 0; c < CHANNELS; ++c) acc[c] += Wt[c][k][e][ln] * de;
-                }
+                h[k] = ct * na[k] + lc * (Tu[c] * su[k] + Tv[c] * sv[k]);
+                hb += h[k] * be[k];
             }
-            int gn = min(16, G - 16 * ch);
-            for (int c = 0; c < CHANNELS; ++c) {
-                float16 a16 = acc[c];
-                const float *a = (const float *)&a16;
-                __global float *jr = J + JIDX(rl + 8 * c, 0);
-                for (int i = 0; i < gn; ++i) {
-                    int g = 16 * ch + i;
-                    jr[(g < 7 ? g : 7 + g) * ROWBLOCK] = a[i];
+            float8 wz[3], ge[3];
+            for (int k = 0; k < 3; ++k) {
+                g[k] = weak ? h[k] : (h[k] - hb) * inv_W;           /* d/d w_k (pinhole) or d/d lambda_k */
+                gl[k] = weak ? g[k] : g[k] * inv_z[k];              /* d/d lambda_k */
+                wz[k] = weak ? (float8)0.0f : -g[k] * w[k] * inv_z[k];   /* d/d z_k */
+                gll += gl[k] * lm[k];
+            }
+            for (int k = 0; k < 3; ++k) ge[k] = (gl[k] - gll) * inv_A;    /* d/d E_k */
+            for (int k = 0; k < 3; ++k) {
+                /* dE_k = cross2(db_k1, b_k2) + cross2(b_k1, db_k2), cross2(d, b) = d.x b.y - d.y b.x */
+                int k1 = (k + 1) % 3, k2 = (k + 2) % 3;
+                float8 cb = ct * be[k];
+                Wt[c][k][0] = cb * b1x; Wt[c][k][1] = cb * b1y; Wt[c][k][2] = cb * b1z + wz[k];
+                Wt[c][k][3] = ge[k2] * by[k1] - ge[k1] * by[k2];
+                Wt[c][k][4] = ge[k1] * bx[k2] - ge[k2] * bx[k1];
+                Wt[c][k][5] = cb * a1x; Wt[c][k][6] = cb * a1y; Wt[c][k][7] = cb * a1z;
+            }
+        }
+        /* per lane, 16 parameters at a time: float16 over g, scalar weights (no horizontal sums) */
+        int nchunk = (G + 15) / 16;
+        int8 dr[3] = {GI8(vrow, vk[0]), GI8(vrow, vk[1]), GI8(vrow, vk[2])};
+        for (int ln = 0; ln < 8; ++ln) {
+            int rl = JROW(blk, 0) + ln;
+            for (int ch = 0; ch < nchunk; ++ch) {
+                float16 acc[CHANNELS];
+                for (int c = 0; c < CHANNELS; ++c) acc[c] = 0.0f;
+                for (int k = 0; k < 3; ++k) {
+                    __global const float16 *d = deriv + (dr[k][ln] * 8) * nchunk + ch;
+                    for (int e = 0; e < 8; ++e) {
+                        float16 de = d[e * nchunk];
+                        for (int c = 0; c < CHANNELS; ++c) acc[c] += Wt[c][k][e][ln] * de;
+                    }
+                }
+                int gn = min(16, G - 16 * ch);
+                for (int c = 0; c < CHANNELS; ++c) {
+                    float16 a16 = acc[c];
+                    const float *a = (const float *)&a16;
+                    __global float *jr = J + JIDX(rl + 8 * c, 0);
+                    for (int i = 0; i < gn; ++i) {
+                        int g = 16 * ch + i;
+                        jr[(g < 7 ? g : 7 + g) * ROWBLOCK] = a[i];
+                    }
                 }
             }
         }
-    }
+    }   /* G > 0 */
 
-    /* light parameters (columns 7..13); dlp: dL/daz, dL/del, dcol/dbalance (DLP_*) */
+    /* light parameters (columns 7..13, 0..6 when G = 0); dlp: dL/daz, dL/del, dcol/dbalance (DLP_*) */
     for (int a = 0; a < 2; ++a) {
         __constant float *dL = dlp + (a ? DLP_EL : DLP_AZ);
         float dLx = dL[0], dLy = dL[1], dLz = dL[2];
         float8 dnl = Nx * dLx + Ny * dLy + Nz * dLz;
         float8 drv = (2.0f * dnl * Nx - dLx) * Vx + (2.0f * dnl * Ny - dLy) * Vy + (2.0f * dnl * Nz - dLz) * Vz;
         float8 ddirect = sl * (kd * fr * dnl + sp * drv);
-        for (int c = 0; c < CHANNELS; ++c) STORE(7 + a, c, col[c] * ddirect * T[c]);
+        for (int c = 0; c < CHANNELS; ++c) STORE(7 + a - off, c, col[c] * ddirect * T[c]);
     }
     for (int c = 0; c < CHANNELS; ++c) {
-        STORE(9, c, T[c]);
-        STORE(10, c, sl * col[c] * diff * T[c]);
-        STORE(11, c, sl * col[c] * spec * T[c]);
-        STORE(12, c, sl * col[c] * ks * spec * lnrv * T[c]);
-        STORE(13, c, dlp[DLP_COLOUR + c] * direct * T[c]);
+        STORE(9 - off, c, T[c]);
+        STORE(10 - off, c, sl * col[c] * diff * T[c]);
+        STORE(11 - off, c, sl * col[c] * spec * T[c]);
+        STORE(12 - off, c, sl * col[c] * ks * spec * lnrv * T[c]);
+        STORE(13 - off, c, dlp[DLP_COLOUR + c] * direct * T[c]);
     }
 
     /* texture coefficients (columns 14+K..): linear */
     for (int m = 0; m < L_modes; ++m) {
         __global const float *tm = tex_modes + (long)m * tw * th * CHANNELS;
         for (int c = 0; c < CHANNELS; ++c) {
-            STORE(14 + K + m, c, l[c] * bilinear8_value(tm, tb, CHANNELS, c));
+            STORE(14 + K + m - off, c, l[c] * bilinear8_value(tm, tb, CHANNELS, c));
         }
     }
 }

@@ -253,15 +253,19 @@ def test_both_fit_stage_files_share_their_parameters():
 
 def test_jacobian_column_subset_matches_the_full_jacobian(fm):
     """Renderer.jacobian(columns=...) leaves out the shape/texture columns when none is asked
-    for (the fit's pose and light steps): the columns it computes equal the full ones, the
-    left-out ones are 0."""
+    for (the fit's pose and light steps), and the pose columns when no pose or shape column is
+    (light and texture steps: no geometric column in the kernel): the columns it computes
+    equal the full ones bit for bit, the left-out ones are 0."""
     img, truth, _ = synth(fm, seed=10)
     r = Renderer(fm.render, original_camera(128, 128, CFG.focal_factor))
     full = r.jacobian(truth, img)
-    K = truth.shape.size
-    for cols in (np.arange(7), np.r_[0:7, 14:14 + K], np.r_[7:14, 14 + K:14 + K + truth.texture.size]):
+    K, L = truth.shape.size, truth.texture.size
+    for cols, kept in ((np.arange(7), np.r_[0:14]), (np.r_[0:7, 14:14 + K], np.r_[0:14 + K]),
+                       (np.r_[14:14 + K], np.r_[0:14 + K]),
+                       (np.r_[7:14, 14 + K:14 + K + L], np.r_[7:14, 14 + K:14 + K + L]),
+                       (np.array([9, 10, 11]), np.r_[7:14]), (np.r_[14 + K:14 + K + L], np.r_[7:14, 14 + K:14 + K + L])):
         sub = r.jacobian(truth, img, columns=cols)
-        keep = np.unique(np.r_[0:14, cols])
+        keep = kept
         assert np.array_equal(sub[0][np.ix_(keep, keep)], full[0][np.ix_(keep, keep)])
         assert np.array_equal(sub[1][keep], full[1][keep]) and sub.rtr == full.rtr
         gone = np.setdiff1d(np.arange(full[1].size), keep)
@@ -269,6 +273,43 @@ def test_jacobian_column_subset_matches_the_full_jacobian(fm):
     a = r.jacobian(truth, img, full=True, columns=np.arange(7))
     b = r.jacobian(truth, img, full=True)
     assert np.array_equal(a[2][..., :14], b[2][..., :14]) and not a[2][..., 14:].any()
+    c = r.jacobian(truth, img, full=True, columns=np.arange(7, 14))
+    assert np.array_equal(c[2][..., 7:14], b[2][..., 7:14]) and not c[2][..., :7].any()
+    assert np.array_equal(c.residual, b.residual) and not c[2][..., 14:].any()
+
+
+def test_repeated_params_reuse_the_visibility_state(fm):
+    """A render or Jacobian at the pose, light and shape of the call before reuses its raster
+    and shadow passes (Renderer._forward_state): the results are bit-identical to a fresh
+    renderer's, whatever the order, and a changed texture, light, shape or camera is seen."""
+    img, truth, _ = synth(fm, seed=11)
+    cam = original_camera(128, 128, CFG.focal_factor)
+    r = Renderer(fm.render, cam)
+
+    def fresh(p, kind, camera=cam):
+        q = Renderer(fm.render, camera)
+        return q.render(p) if kind == "render" else q.jacobian(p, img)
+
+    def same(a, b):
+        if isinstance(a, tuple):
+            return np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a.rtr == b.rtr
+        return all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ("image", "mask", "tri_id", "depth", "lit"))
+
+    other = Params(truth.pose, truth.light, truth.shape, truth.texture + 0.3)    # texture only
+    lit = Params(truth.pose, truth.light + np.r_[0.1, 0, 0, 0, 0, 0, 0], truth.shape, truth.texture)
+    shp = Params(truth.pose, truth.light, truth.shape + 0.2, truth.texture)
+    for p, kind in ((truth, "render"), (truth, "jacobian"), (truth, "render"), (other, "render"),
+                    (other, "jacobian"), (truth, "jacobian"), (truth, "render"), (lit, "render"),
+                    (lit, "jacobian"), (shp, "jacobian"), (shp, "render")):
+        before = r._forward_key
+        got = r.render(p) if kind == "render" else r.jacobian(p, img)
+        assert same(got, fresh(p, kind)), (kind, p.light, p.texture)
+        if before is not None and before[0][1:4] == (p.pose.tobytes(), p.light.tobytes(), p.shape.tobytes()):
+            assert r._forward_key[1] is before[1]                 # reused, not recomputed
+    assert not same(r.render(truth), r.render(other))
+    small = original_camera(96, 96, CFG.focal_factor)
+    r.camera = small
+    assert same(r.render(truth), fresh(truth, "render", small))
 
 
 def test_five_landmarks_pose_fits_identity_with_its_prior(fm):

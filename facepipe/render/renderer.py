@@ -105,6 +105,8 @@ class Renderer:
         self.model, self.camera, self.shadow_size = model, camera, shadow_size
         self._texture_key = None
         self._target_ref = None      # the read-only target array last uploaded (jacobian)
+        self._forward_key = None     # (geometry + light + camera key, VertexData) of the device's visibility state
+        self._shaded_key = None      # key of the shaded image/lit buffers (the forward key + texture)
         if model is not None:
             if camera is None:
                 raise InputError(None, "a Renderer with a model needs a camera", "Renderer")
@@ -197,12 +199,26 @@ class Renderer:
             self._upload("tex", tex.astype(np.float32))
             self._texture_key = key
 
-    def _forward(self, params: Params, vd: geo.VertexData, shade: bool = True):
+    def _forward_state(self, params: Params) -> tuple[tuple, geo.VertexData | None]:
+        """(key, VertexData or None): the key of the device's visibility state for ``params``
+        (pose, light and shape values, the camera, the shadow map's size, the model) and the
+        cached per-vertex data when the buffers already hold that state (the last ``render``
+        or ``jacobian`` had the same key), else None."""
+        c = self.camera
+        key = (id(self.model), params.pose.tobytes(), params.light.tobytes(), params.shape.tobytes(),
+               (c.width, c.height, c.fx, c.fy, c.cx, c.cy, c.model), self.shadow_size)
+        cached = self._forward_key
+        return key, (cached[1] if cached is not None and cached[0] == key else None)
+
+    def _forward(self, params: Params, vd: geo.VertexData, shade: bool = True, key: tuple | None = None):
         """Raster, shadow map and (if ``shade``) shading into device buffers (main_tri,
         main_bary, image, lit) and the constant blocks (pooled buffers lp, dlp, sm; see
-        ``constants``)."""
+        ``constants``). ``key`` (``_forward_state``): the state is remembered, so a second
+        render or Jacobian with the same pose, light and shape (the fit's support choice,
+        then its first step) skips the per-vertex work and both raster passes."""
         m, cam = self.model, vd.camera
         self._texture(params)
+        self._forward_key = self._shaded_key = None
         self._upload("Y", vd.Y.astype(np.float32))
         self._upload("nrm", vd.normals.astype(np.float32))
         self._raster("main", vd.q, vd.z, m.triangles, self._pool["tris"], cam)
@@ -222,19 +238,39 @@ class Renderer:
         self._upload("dlp", dlp)
         self._upload("sm", sm)
         if shade:
-            npx = cam.width * cam.height
-            th, tw, C = m.texture_mean.shape
-            self._k["shade"](self.queue, (_pad(-(-npx // 8)),), (LOCAL,), np.int32(npx), self._pool["main_tri"],
-                             self._pool["main_bary"], self._pool["tris"], self._pool["Y"], self._pool["nrm"],
-                             self._pool["uv"], self._pool["tex"], np.int32(tw), np.int32(th),
-                             self._pool["lp"], np.int32(cam.is_weak), self._pool["shadow_depth"], np.int32(S),
-                             self._pool["sm"], np.int32(S > 0), self._buf("image", 4 * npx * C), self._buf("lit", 4 * npx))
+            self._shade(cam)
+        if key is not None:
+            self._forward_key = (key, vd)
+            self._shaded_key = (key, self._texture_key) if shade else None
+
+    def _shade(self, cam: Camera):
+        """The shade kernel on the device's visibility state into the image and lit buffers."""
+        m, S = self.model, self.shadow_size
+        npx = cam.width * cam.height
+        th, tw, C = m.texture_mean.shape
+        self._k["shade"](self.queue, (_pad(-(-npx // 8)),), (LOCAL,), np.int32(npx), self._pool["main_tri"],
+                         self._pool["main_bary"], self._pool["tris"], self._pool["Y"], self._pool["nrm"],
+                         self._pool["uv"], self._pool["tex"], np.int32(tw), np.int32(th),
+                         self._pool["lp"], np.int32(cam.is_weak), self._pool["shadow_depth"], np.int32(S),
+                         self._pool["sm"], np.int32(S > 0), self._buf("image", 4 * npx * C), self._buf("lit", 4 * npx))
+
+    def _shade_cached(self, params: Params, key: tuple):
+        """Shade from the cached visibility state (``key`` is current) unless the image and
+        lit buffers already hold this state with this texture."""
+        self._texture(params)
+        if self._shaded_key != (key, self._texture_key):
+            self._shade(self._forward_key[1].camera)
+            self._shaded_key = (key, self._texture_key)
 
     def render(self, params: Params) -> RenderResult:
         """Render the model with ``params`` (see ``facepipe.render.camera`` for conventions)."""
         self._check_params(params)
-        vd = geo.vertex_data(self.model, self.topology, params, self.camera)
-        self._forward(params, vd)
+        key, vd = self._forward_state(params)
+        if vd is None:
+            vd = geo.vertex_data(self.model, self.topology, params, self.camera)
+            self._forward(params, vd, key=key)
+        else:
+            self._shade_cached(params, key)
         h, w, C = self.camera.height, self.camera.width, self.model.channels
         tri = self._download("main_tri", (h, w), np.int32)
         return RenderResult(self._download("image", (h, w, C), np.float32), tri >= 0, tri,
@@ -254,14 +290,19 @@ class Renderer:
         ``columns`` (indices in ``Params.to_vector`` order, None: all): when none of them is a
         shape (or texture) column, the shape (texture) columns are not computed (no shape
         derivative table, no texture-mode lookups, a smaller Gram reduction) and are 0 in the
-        result; pose and light columns are always computed (issue 11: the fit's pose and light
-        steps).
+        result; light columns are always computed, pose columns when a pose or shape column is
+        asked (a light or texture step computes no geometric column and no derivative table;
+        issue 11: the fit's pose and light steps).
         """
         self._check_params(params)
         m, cam = self.model, self.camera
         h, w, C = cam.height, cam.width, m.channels
-        vd = geo.vertex_data(m, self.topology, params, cam)
-        self._forward(params, vd, shade=False)
+        key, vd = self._forward_state(params)
+        if vd is None:
+            vd = geo.vertex_data(m, self.topology, params, cam)
+            self._forward(params, vd, shade=False, key=key)
+        else:
+            self._texture(params)
         tri = self._download("main_tri", (h, w), np.int32)
         sel = tri >= 0
         if mask is not None:
@@ -277,28 +318,34 @@ class Renderer:
         pix = np.flatnonzero(sel).astype(np.int32)
         npix, K, Lm = pix.size, params.shape.size, params.texture.size
         ncol = 14 + K + Lm
-        Kd, Ld = K, Lm                                  # shape / texture columns the kernel computes
+        Kd, Ld, geometric = K, Lm, True                 # shape / texture / pose columns the kernel computes
         if columns is not None:
             cs = np.asarray(columns, np.int64)
             Kd = K if ((cs >= 14) & (cs < 14 + K)).any() else 0
             Ld = Lm if (cs >= 14 + K).any() else 0
-        phys = np.concatenate([np.arange(14 + Kd), 14 + K + np.arange(Ld)])   # computed column -> full column
+            geometric = bool((cs < 7).any() or Kd)
+        # computed column -> full column (no geometric columns: light, texture; kernels/jacobian.cl)
+        phys = np.concatenate([np.arange(14 + Kd) if geometric else np.arange(7, 14), 14 + K + np.arange(Ld)])
         nc = phys.size + 1                              # + residual column
         nblk = -(-npix // 8)                            # 8-pixel blocks (kernels/jacobian.cl)
         nrows = nblk * 8 * C                            # device rows, those past npix pixels 0
         npanels = max(1, -(-nrows // ROWBLOCK))
         self._upload("pix", pix)
-        # derivative table of the vertices of the used pixels' triangles only; vrow: vertex -> table row
-        used_tri = np.zeros(m.triangles.shape[0], bool)
-        used_tri[tri.ravel()[pix]] = True
-        used_vtx = np.zeros(m.mean.shape[0], bool)
-        used_vtx[m.triangles[used_tri].ravel()] = True
-        rows = np.flatnonzero(used_vtx)
-        vrow = np.zeros(m.mean.shape[0], np.int32)
-        vrow[rows] = np.arange(rows.size, dtype=np.int32)
-        self._upload("vrow", vrow)
-        dparams = params if Kd == K else Params(params.pose, params.light, params.shape[:Kd], params.texture)
-        self._upload("deriv", geo.vertex_derivatives(m, self.topology, dparams, vd, rows))
+        if geometric:
+            # derivative table of the vertices of the used pixels' triangles only; vrow: vertex -> table row
+            used_tri = np.zeros(m.triangles.shape[0], bool)
+            used_tri[tri.ravel()[pix]] = True
+            used_vtx = np.zeros(m.mean.shape[0], bool)
+            used_vtx[m.triangles[used_tri].ravel()] = True
+            rows = np.flatnonzero(used_vtx)
+            vrow = np.zeros(m.mean.shape[0], np.int32)
+            vrow[rows] = np.arange(rows.size, dtype=np.int32)
+            self._upload("vrow", vrow)
+            dparams = params if Kd == K else Params(params.pose, params.light, params.shape[:Kd], params.texture)
+            self._upload("deriv", geo.vertex_derivatives(m, self.topology, dparams, vd, rows))
+        else:
+            self._buf("vrow", 4)                         # not read by the kernel (G = 0)
+            self._buf("deriv", 4)
         # a read-only target passed again (the fit's per-level images) stays on the device (issue 11)
         if not (target is self._target_ref and not target.flags.writeable):
             self._upload("target", target)
@@ -311,7 +358,7 @@ class Renderer:
                                 np.int32(self.shadow_size), self._pool["sm"], np.int32(self.shadow_size > 0),
                                 self._pool["tris"],
                                 self._pool["main_q"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
-                                self._pool["vrow"], self._pool["deriv"], np.int32(7 + Kd), self._pool["tex"], self._pool["tex_modes"],
+                                self._pool["vrow"], self._pool["deriv"], np.int32(7 + Kd if geometric else 0), self._pool["tex"], self._pool["tex_modes"],
                                 np.int32(Ld), np.int32(tw), np.int32(th), self._pool["lp"],
                                 self._pool["dlp"], np.int32(cam.is_weak), self._pool["target"], jbuf,
                                 np.int32(nc))
