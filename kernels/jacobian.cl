@@ -23,7 +23,7 @@
  * its barycentrics depend on the projected vertices (dlambda from the edge functions, then
  * the perspective correction), so every geometric derivative includes the image-space
  * motion term (texture gradient, normal and position change through dbeta).
- * deriv (R, 8, GP), G = 7 + K, GP = G rounded up to 16: per vertex (row vrow[v] for vertex v,
+ * deriv (R, 8, GP), G = 7 + K, GP = G rounded up to 16 (8 when G <= 8): per vertex (row vrow[v] for vertex v,
  * only the vertices of the listed pixels' triangles have one) the entries [dY(3), dq(2), dn(3)]
  * of each geometric parameter (7 pose, then K shape; zero past G).
  */
@@ -157,10 +157,33 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
                 Wt[c][k][5] = cb * a1x; Wt[c][k][6] = cb * a1y; Wt[c][k][7] = cb * a1z;
             }
         }
-        /* per lane, 16 parameters at a time: float16 over g, scalar weights (no horizontal sums) */
+        /* per lane, 16 parameters at a time: float16 over g, scalar weights (no horizontal sums);
+         * G <= 8 (the pose alone): 8 at a time, float8 (deriv's rows are then 8 wide) */
         int nchunk = (G + 15) / 16;
         int8 dr[3] = {GI8(vrow, vk[0]), GI8(vrow, vk[1]), GI8(vrow, vk[2])};
-        for (int ln = 0; ln < 8; ++ln) {
+        if (G <= 8) {
+            __global const float8 *d8 = (__global const float8 *)deriv;
+            for (int ln = 0; ln < 8; ++ln) {
+                float8 acc[CHANNELS];
+                for (int c = 0; c < CHANNELS; ++c) acc[c] = 0.0f;
+                for (int k = 0; k < 3; ++k) {
+                    __global const float8 *d = d8 + dr[k][ln] * 8;
+                    for (int e = 0; e < 8; ++e) {
+                        float8 de = d[e];
+                        for (int c = 0; c < CHANNELS; ++c) acc[c] += Wt[c][k][e][ln] * de;
+                    }
+                }
+                for (int c = 0; c < CHANNELS; ++c) {
+                    float8 a8 = acc[c];
+                    const float *a = (const float *)&a8;
+                    __global float *jr = J + JIDX(JROW(blk, 0) + ln + 8 * c, 0);
+                    for (int g = 0; g < G; ++g)
+                        jr[(g < 7 ? g : 7 + g) * ROWBLOCK] = a[g];
+                }
+            }
+            nchunk = 0;
+        }
+        for (int ln = 0; ln < 8 && nchunk; ++ln) {
             int rl = JROW(blk, 0) + ln;
             for (int ch = 0; ch < nchunk; ++ch) {
                 float16 acc[CHANNELS];

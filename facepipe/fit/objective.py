@@ -188,7 +188,10 @@ class Objective:
         """Background colour b (C,) of the model image off the face, and the normaliser."""
         lev = self.levels[self.level]
         self.background = np.asarray(b, np.float32)
-        self.bg_sq = ((lev.target.astype(np.float64) - self.background) ** 2).sum(axis=2)
+        if not self.background.any():                   # b = 0: the level's own sum of squares
+            self.bg_sq = lev.target_sq
+        else:
+            self.bg_sq = ((lev.target.astype(np.float64) - self.background) ** 2).sum(axis=2)
         self._norm = self.w.photo / (self.w.sigma_image ** 2 * max(1, int(self.support.sum())) * len(self.bands))
 
     # ---- terms ----------------------------------------------------------------------------

@@ -170,7 +170,7 @@ def vertex_derivatives(model, topo: Topology, params: Params, vd: VertexData, ro
     """Derivative table (R,8,GP) float32 of the vertices ``rows`` (R,) (the Jacobian kernel's
     layout): for each geometric parameter (G = 7 pose, then K shape) the derivatives
     [dY (3), dq (2), dn (3)] (computed in float64), zero-padded to GP = G rounded up to 16
-    (the kernel takes 16 parameters per vector)."""
+    (the kernel takes 16 parameters per vector), or to 8 when G <= 8 (the pose alone: 8 per vector)."""
     k, nv, G = params.shape.size, rows.size, 7 + params.shape.size
     R, dR = euler(params.pose[:3])
     RF = R @ F_AXES
@@ -199,7 +199,7 @@ def vertex_derivatives(model, topo: Topology, params: Params, vd: VertexData, ro
         dqy = cam.fy * iz * (dY[1] - Y[:, 1] * dz)
         dqx[6] = (q[:, 0] - cam.cx) / cam.fx
         dqy[6] = (q[:, 1] - cam.cy) / cam.fx
-    D = np.zeros((nv, 8, -(-G // 16) * 16), np.float32)
+    D = np.zeros((nv, 8, 8 if G <= 8 else -(-G // 16) * 16), np.float32)
     for e, plane in enumerate((dY[0], dY[1], dY[2], dqx, dqy, dn[0], dn[1], dn[2])):
         D[:, e, :G] = plane.T
     return D
