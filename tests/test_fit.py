@@ -331,3 +331,40 @@ def test_five_landmarks_pose_fits_identity_with_its_prior(fm):
     assert np.abs(mean_only.shape).max() == 0.0
     assert np.abs(with_id.shape).max() > 0.05
     assert rot_err_deg(with_id, p) < rot_err_deg(mean_only, p)
+
+
+def test_global_search_multi_start_rescored_one_level_finer(fm, monkeypatch):
+    """global_search's multi-start: the best distinct candidates of the lowest level are
+    refined again one level finer and the lowest score there wins, even when another one
+    scored lowest at the lowest level; the objective is left at its level. finer=0: the
+    lowest level's winner."""
+    from facepipe.fit import init as finit
+    from facepipe.fit.crop import Crop, resample
+    from facepipe.fit.fit import build_levels
+    from facepipe.fit.objective import bounds
+
+    img, truth, _ = synth(fm, seed=12)
+    cam = original_camera(128, 128, CFG.focal_factor)
+    r = Renderer(fm.render, cam)
+    crop = Crop(0.0, 0.0, 128.0, 128)
+    obj = Objective(r, build_levels(r, *resample(img, crop), cam, 2, ("R", "G", "B")), ("R", "G", "B"), cam, fm)
+    obj.set_level(1, truth)
+    lo, hi = bounds(truth, 3)
+    seen = []
+
+    def scripted(o, params, lo_, hi_, rounds=4, iterations=8):
+        yaw = float(np.degrees(params.pose[1] - truth.pose[1]))
+        seen.append((o.level, round(yaw)))
+        # coarse: the -20 deg candidate scores lowest, the truth's second; one level finer: the
+        # one nearest the truth
+        coarse = 1.0 if abs(yaw + 20) < 1 else 2.0 if abs(yaw) < 1 else 5.0 + abs(yaw)
+        return params, coarse if o.level == 1 else abs(yaw) + 1.0
+
+    monkeypatch.setattr(finit, "refined_score", scripted)
+    best, info = finit.global_search(obj, truth, lo, hi)
+    assert obj.level == 1 and info["finer"] == 3
+    assert sum(lv == 0 for lv, _ in seen) == 3 and abs(np.degrees(best.pose[1] - truth.pose[1])) < 1.0
+    seen.clear()
+    best0, info0 = finit.global_search(obj, truth, lo, hi, finer=0)
+    assert "finer" not in info0 and all(lv == 1 for lv, _ in seen)
+    assert abs(np.degrees(best0.pose[1] - truth.pose[1]) + 20) < 1.0

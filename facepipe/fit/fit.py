@@ -71,6 +71,7 @@ class FitConfig:
     pose_rounds: int = 4
     start_search: str = "global"
     search_margin: float = 1.8
+    search_finer: int = 3            # global search: candidates refined again one level finer (0: off)
     fine_sweeps: int = 1
 
     def __post_init__(self):
@@ -362,10 +363,11 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
             sobj, _ = make_objective(scrop, with_landmarks=False)
             sp = to_crop(p0, scrop)
             sobj.set_level(cfg.levels - 1, sp)
-            sp, ginfo = finit.global_search(sobj, sp, lo, hi)
+            sp, ginfo = finit.global_search(sobj, sp, lo, hi, finer=cfg.search_finer)
             p0 = to_original(sp, scrop)
             init_how = (f"given start, global search ({ginfo['candidates']} candidates by NCC, "
-                        f"{ginfo['refined']} refined, score {ginfo['score']:.3g})")
+                        f"{ginfo['refined']} refined, {ginfo.get('finer', 0)} again one level finer, "
+                        f"score {ginfo['score']:.3g})")
     elif lm_pts is not None:
         whole = Crop(0.0, 0.0, float(max(W, H)), max(W, H))          # scale 1: original pixels
         lobj = Objective(None, [], bands, cam0, fm, lm_pts, lm_idx, weights)

@@ -17,7 +17,9 @@ pose and light; here it is automatic).
   yaw plus the next best refined by pose+light LM (light direction searched, intensities
   solved linearly), then seeds along the turn/shift ridge either side of the winner refined
   too; the lowest photometric cost per support pixel wins (each over its own silhouette, at
-  the same level, light refitted). ``"cost"`` is the older single-grid local search.
+  the same level, light refitted); the best three distinct ones are then refined again one
+  level finer, where the lowest such cost wins (a multi-start: the lowest level's cost has
+  local minima). ``"cost"`` is the older single-grid local search.
 * **Light**: for each direction of a 5 x 3 grid (azimuth -60°..60°, elevation -15°..45°) the
   ambient, diffuse and specular intensities enter the image linearly, so their best
   non-negative values come from one evaluation's 3 x 3 normal equations; the best direction
@@ -309,7 +311,7 @@ def refined_score(obj: Objective, params: Params, lo, hi, rounds: int = 4, itera
 
 def global_search(obj: Objective, params: Params, lo, hi, yaw_deg=(-20, -10, 0, 10, 20),
                   shift_mm=(-30, -15, 0, 15, 30), keep: int = 4, rounds: int = 4, iterations: int = 8,
-                  ridge_deg: float = 8.0, ridge_mm_per_deg: float = 2.2):
+                  ridge_deg: float = 8.0, ridge_mm_per_deg: float = 2.2, finer: int = 3, finer_rounds: int = 3):
     """Coarse-to-fine pose search around a rough ``params`` at the current (lowest) level.
 
     1. every yaw offset x tx offset x ty offset of the grid is scored by ``ncc_score`` (one
@@ -317,7 +319,12 @@ def global_search(obj: Objective, params: Params, lo, hi, yaw_deg=(-20, -10, 0, 
        eroded silhouette, so no assumption about the background);
     2. the ``keep`` best distinct candidates (10° or 10 mm apart) are refined by
        ``refined_score`` (pose LM with the light's intensities solved linearly);
-    3. the lowest refined score wins (ties to the better NCC).
+    3. the lowest refined score wins (ties to the better NCC);
+    4. multi-start (``finer`` > 0, when the objective has a finer level): the ``finer`` best
+       distinct refined candidates (5° or 5 mm apart) are refined again by ``refined_score``
+       one pyramid level finer (``finer_rounds`` rounds; the lowest level's cost has local
+       minima where a wrong turn and shift explain the blurred face about as well), and the
+       lowest score there wins; the objective is left at the level it came at.
     Scale (tz) is not gridded: the refinement moves it. Returns (Params, info dict)."""
     cands = [(ncc_score(obj, p), p) for p in _pose_grid(params, yaw_deg, shift_mm)]
     # the best of each yaw (a wrong yaw with a compensating shift scores nearly as well as the
@@ -344,5 +351,17 @@ def global_search(obj: Objective, params: Params, lo, hi, yaw_deg=(-20, -10, 0, 
         refined.append((cq, -s, q))
     refined.sort(key=lambda t: (t[0], t[1]))
     c, s, best = refined[0]
-    return best, {"candidates": len(cands), "refined": len(refined), "ncc": -s, "score": c,
-                  "scores": [float(r[0]) for r in refined]}
+    info = {"candidates": len(cands), "refined": len(refined), "ncc": -s, "score": c,
+            "scores": [float(r[0]) for r in refined]}
+    level = obj.level
+    if finer > 0 and level > 0:
+        tops = _distinct([(-r[0], r[2]) for r in refined if np.isfinite(r[0])], np.radians(5), 5.0, finer)
+        obj.set_level(level - 1, best)
+        try:
+            fine = sorted((refined_score(obj, q, lo, hi, finer_rounds, iterations) for _, q in tops),
+                          key=lambda t: t[1])
+        finally:
+            obj.set_level(level, best)
+        best, c = fine[0]
+        info.update(finer=len(fine), finer_scores=[float(f[1]) for f in fine], score=c)
+    return best, info
