@@ -61,9 +61,13 @@ def test_self_registration_under_known_deformation_recovers_it(proto, deformed_s
     err = np.linalg.norm(reg.vertices - truth, axis=1)
     assert reg.vertices.shape == proto.vertices.shape
     # the same surface, smoothly deformed, exact landmarks: recovered to about the scan's
-    # resolution (edges ~2.5 mm; measured 0.97 / 3.7 mm mean / p95, the largest errors where
-    # the lower face slides 12 mm along itself between the landmarks)
-    assert err.mean() < 1.2 and np.percentile(err, 95) < 4.5, (err.mean(), np.percentile(err, 95))
+    # resolution (edges ~2.5 mm), the largest errors where the lower face slides 12 mm along
+    # itself between the landmarks. Measured 1.19 / 4.29 mm mean / p95 with the refinement's
+    # earlier pull towards the landmark warp (0.05) and rest shape aligned on all 13, 1.35 /
+    # 5.44 now (pull 0.01, rest on the stable landmarks): this case, the prototype's own
+    # identity with a 12 mm drop over a ~20 mm band, is where the weaker pull loses; on the
+    # 59 sample scans it gains (extreme 2.88 -> 2.55 mm mean, neutral 1.94 -> 1.73)
+    assert err.mean() < 1.5 and np.percentile(err, 95) < 6.0, (err.mean(), np.percentile(err, 95))
     assert reg.used == list(CANON) and reg.missing == []
     assert (reg.flags & FLAG_MISSING).sum() < 0.02 * len(err)      # the whole prototype is under the scan
 
@@ -77,8 +81,9 @@ def test_refinement_beats_the_landmark_warp_under_landmark_noise(proto, deformed
     noisy = {n: p + rng.normal(0.0, 1.5 / np.sqrt(3), 3) for n, p in lm.items()}
     err = {m: np.linalg.norm(register(V, F, noisy, proto, Params(method=m)).vertices - truth, axis=1)
            for m in ("dense", "euclidean", "paper")}
-    # measured: geodesic 1.34 mm, euclidean 1.58 mm, paper 1.96 mm (mean)
-    assert err["dense"].mean() < 0.92 * err["euclidean"].mean(), {m: e.mean() for m, e in err.items()}
+    # measured: dense 1.53 mm, euclidean 1.58 mm, paper 1.96 mm (mean; dense 1.28 with the
+    # earlier pull 0.05 and all-13 rest shape, see the test above)
+    assert err["dense"].mean() < 0.98 * err["euclidean"].mean(), {m: e.mean() for m, e in err.items()}
     assert err["dense"].mean() < err["paper"].mean()
     assert err["dense"].mean() < 1.6
 
@@ -209,7 +214,7 @@ def test_register_scan_writes_confidence_and_record(tmp_path, proto, deformed_sc
     assert set(m.vertex_data) >= {"confidence", "flags", "distance_mm", "spread_mm"}
     rec = json.loads(out.with_suffix(".json").read_text())
     assert len(rec["confidence"]) == len(proto.vertices) and rec["landmarks_missing"] == []
-    assert np.linalg.norm(m.vertices - truth, axis=1).mean() < 1.3
+    assert np.linalg.norm(m.vertices - truth, axis=1).mean() < 1.5     # 1.35 measured (the first test's case)
     lm_out = out.with_suffix(".pp").read_text()
     assert lm_out.count("<point ") == 68
     # bad input: a landmark file with 3 points -> a clear error naming the scan
@@ -235,3 +240,32 @@ def test_arap_refinement_pulls_a_perturbed_start_back_onto_the_surface(proto):
     err0 = np.linalg.norm(start - truth, axis=1)
     err = np.linalg.norm(Y - truth, axis=1)
     assert err0.max() > 3.9 and err.max() < 0.3 and err.mean() < 0.05, (err.mean(), err.max())
+
+
+def test_rest_shape_scale_ignores_a_dropped_jaw(proto):
+    """Known answer: the scan is the prototype (true scale 1) with the jaw dropped 25 mm. The
+    refinement's rest shape is aligned on the stable landmarks (eyes, nose): scale ~1, while
+    a similarity on all 13 lets the chin and lower lip inflate it; and the registration from
+    the stable rest beats the one from the all-13 rest."""
+    from facepipe.register.registration import rest_similarity
+
+    def jaw(x):
+        y = x.copy()
+        lower = 1.0 / (1.0 + np.exp((x[:, 1] + 45.0) / 5.0))
+        y[:, 1] -= 25.0 * lower
+        y[:, 2] -= 6.0 * lower
+        return y
+
+    V, F = igl.upsample(proto.vertices, proto.faces.astype(np.int64), 1)
+    V, F = jaw(np.asarray(V)), np.asarray(F, np.int64)
+    truth = jaw(proto.vertices)
+    lm = {n: truth[proto.landmarks[n]] for n in CANON}
+    s_stable, _, _ = rest_similarity(proto, list(CANON), lm, Params())
+    s_all, _, _ = rest_similarity(proto, list(CANON), lm, Params(rest_landmarks=CANON))
+    assert abs(s_stable - 1.0) < 0.01 and s_all > 1.03, (s_stable, s_all)
+    few = [n for n in CANON if n not in ("36", "39", "42", "45", "30")]       # 3 stable left: all used
+    assert rest_similarity(proto, few, lm, Params())[0] == pytest.approx(
+        rest_similarity(proto, few, lm, Params(rest_landmarks=CANON))[0])
+    err = {k: np.linalg.norm(register(V, F, lm, proto, Params(rest_landmarks=r)).vertices - truth, axis=1).mean()
+           for k, r in (("stable", Params().rest_landmarks), ("all", CANON))}
+    assert err["stable"] < 0.9 * err["all"], err

@@ -60,6 +60,8 @@ def params_from_dict(d: dict) -> Params:
     kw = {k: v for k, v in d.items() if k in names}
     if "landmarks" in kw:
         kw["landmarks"] = tuple(str(x) for x in kw["landmarks"])
+    if "rest_landmarks" in kw:
+        kw["rest_landmarks"] = tuple(str(x) for x in kw["rest_landmarks"])
     if "triples" in kw:
         tr = kw["triples"]
         if not all(isinstance(t, (list, tuple)) and len(t) == 3 for t in tr):

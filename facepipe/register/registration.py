@@ -101,7 +101,8 @@ class Params:
     refine: "arap" (methods ``dense`` and ``geodesic``: the dense ARAP non-rigid refinement
     of :mod:`facepipe.register.refine` from the combined candidates) or "none". arap_*: :class:`RefineParams` (schedule
     of stiffnesses, alternations per stiffness, landmark weight, pull towards the start,
-    robust scale in mm).
+    robust scale in mm). rest_landmarks: the landmarks the refinement's rest shape is
+    similarity-aligned on (:func:`rest_similarity`; those expressions move least).
     """
 
     method: str = "dense"
@@ -128,8 +129,9 @@ class Params:
     arap_schedule: tuple[float, ...] = (30.0, 10.0, 4.0, 2.0, 1.0)
     arap_iterations: int = 3
     arap_landmark_weight: float = 5.0
-    arap_prior_weight: float = 0.05
+    arap_prior_weight: float = 0.01
     arap_robust_mm: float = 10.0
+    rest_landmarks: tuple[str, ...] = ("36", "39", "42", "45", "30", "31", "35", "33")
 
 
 @dataclass
@@ -596,16 +598,30 @@ def _confidence(flags: np.ndarray, spread: np.ndarray, params: Params) -> np.nda
     return np.where(flags > 0, 0.0, c).astype(np.float32)
 
 
+def rest_similarity(proto: Prototype, used, scan_lm, params: Params) -> tuple[float, np.ndarray, np.ndarray]:
+    """The similarity (s, R, t) placing the prototype as the refinement's rest shape: Umeyama
+    on the used landmarks that are also in ``params.rest_landmarks`` (the eye corners and the
+    nose, which expressions move least), on all used landmarks when fewer than 4 of those are
+    present. Aligning on all 13 lets the expression into the scale: a wide-open jaw (chin and
+    lower lip 20-40 mm down) inflated it by up to 13 % on the sample scans (1.13 against ~1.02
+    over the whole true surface), and the ARAP refinement then kept the whole face that much
+    too large (cheeks and forehead pushed outwards)."""
+    stable = [n for n in used if n in params.rest_landmarks]
+    names = stable if len(stable) >= 4 else list(used)
+    return similarity(proto.vertices[[proto.landmarks[n] for n in names]], np.array([scan_lm[n] for n in names]))
+
+
 def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start: np.ndarray, flags: np.ndarray):
     """Dense ARAP refinement (:func:`facepipe.register.refine.arap_refine`) from ``start``
-    (P,3), the rest shape the prototype similarity-aligned to the landmarks; then every
+    (P,3), the rest shape the prototype similarity-aligned to the stable landmarks
+    (:func:`rest_similarity`); then every
     vertex with the scan under it snapped onto the scan surface, the others (FLAG_MISSING:
     farther than ``missing_mm`` from the scan, or off its border) placed by the deformation
     alone. Returns (X (P,3), flags (P,) with FLAG_MISSING recomputed, FLAG_DISAGREE kept)."""
     from facepipe.register.refine import RefineParams, arap_refine
     li = np.array([proto.landmarks[n] for n in used])
     lp = np.array([scan_lm[n] for n in used])
-    s, R, t = similarity(proto.vertices[li], lp)
+    s, R, t = rest_similarity(proto, used, scan_lm, params)
     rest = proto.vertices @ R.T * s + t
     rp = RefineParams(schedule=tuple(params.arap_schedule), iterations=params.arap_iterations,
                       landmark_weight=params.arap_landmark_weight, prior_weight=params.arap_prior_weight,
