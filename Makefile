@@ -53,6 +53,7 @@ info: $(INSTALLED)
 
 bench: $(INSTALLED)
 	$(FACEPIPE) bench
+	$(RUN) report   # the report shows the new benchmark tables and figures
 
 clean:
 	rm -rf build

@@ -893,11 +893,21 @@ class Runner:
                         break
             except BaseException:
                 self._pool = None
+                # shutdown(wait=False) forgets the pool's manager thread, so a second shutdown
+                # would not wait for it: join it here, or it may still be closing its wakeup pipe
+                # when the interpreter's exit hook writes to it (a traceback after Ctrl-C/SIGTERM)
+                manager = getattr(pool, "_executor_manager_thread", None)
                 pool.shutdown(wait=False, cancel_futures=True)
                 for p in list(procs.values()):
                     with contextlib.suppress(Exception):
                         p.terminate()  # SIGTERM: the worker removes its item's temporaries and exits
-                pool.shutdown(wait=True)
+                if manager is not None:
+                    manager.join(timeout=30)
+                    if manager.is_alive():  # a worker ignored SIGTERM (stuck in C code): end it
+                        for p in list(procs.values()):
+                            with contextlib.suppress(Exception):
+                                p.kill()
+                        manager.join()
                 for job in pending.values():
                     job.remove_temporaries()
                 raise

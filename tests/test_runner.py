@@ -388,14 +388,15 @@ def test_interrupted_run_leaves_no_partial_files_and_rerun_redoes_only_the_rest(
     for f in done:
         text = f.read_text()
         assert text.startswith("BEGIN\n") and text.endswith("END\n"), f"{f.name} is half-written"
+    # an item whose file was renamed but whose manifest was not yet written when the run was
+    # stopped is redone too (the manifests are looked at now: the rerun writes its own)
+    manifests = {p.stem for p in (tmp_path / "build/.facepipe/manifest/slow").glob("*.json")}
     n_before = len(runs(tmp_path))
     proc = _cli(tmp_path, "run")
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0, out
     rerun = runs(tmp_path)[n_before:]
     expected = {f"slow/t{i}" for i in range(12)} - {f"slow/{f.stem}" for f in done}
-    # an item whose file was renamed but whose manifest was not yet written is redone too
-    manifests = {p.stem for p in (tmp_path / "build/.facepipe/manifest/slow").glob("*.json")}
     assert expected <= set(rerun) <= expected | {f"slow/{f.stem}" for f in done if f.stem not in manifests}
     assert len(list(out_dir.glob("t*.txt"))) == 12
     assert not list(out_dir.glob(".tmp-*"))
