@@ -122,6 +122,26 @@ def test_slit_follows_the_lip_contact(real_like, real_clean):
     c = Closure(model)
     contact = 0.5 * (model.neutral[c.mouth_upper].mean(0) + model.neutral[c.mouth_lower].mean(0))
     assert np.abs(out.vertices[slit].mean(0)[1] - contact[1]) < 4.0
+    # the slit ends at the prototype's inner mouth corners: inside the outer corners 48/54,
+    # the lips stay joined at the corners of the mouth
+    mm = 1000.0
+    l48, l54 = real_like[1]["48"] * mm, real_like[1]["54"] * mm
+    width = np.linalg.norm(l54 - l48)
+    along = (out.vertices[slit] - l48) @ (l54 - l48) / width
+    assert along.min() > 2.0 and along.max() < width - 2.0
+    assert along.max() - along.min() > 0.75 * width
+
+
+def test_cut_edges_lie_on_the_crease_polyline():
+    """onto_polyline moves points onto their closest point of the polyline (segments'
+    insides and ends alike)."""
+    poly = np.array([[0.0, 0, 0], [10, 0, 0], [20, 5, 0]])
+    pts = np.array([[5.0, 2, 1], [-3, 1, 0], [15, 1, 3], [25, 9, 0]])
+    out = lips.onto_polyline(pts, poly)
+    assert np.allclose(out[0], [5, 0, 0]) and np.allclose(out[1], [0, 0, 0]) and np.allclose(out[3], [20, 5, 0])
+    d = poly[2] - poly[1]
+    t = (pts[2] - poly[1]) @ d / (d @ d)
+    assert np.allclose(out[2], poly[1] + t * d)
 
 
 # ----------------------------------------------------------------------------- steps

@@ -7,7 +7,9 @@ and 54) it is the deepest valley of the radial height (see :mod:`facepipe.cleanu
 :func:`crease_path` finds it as the cheapest left-to-right path through the valley measure
 (dynamic programming, one node per column, smooth from column to column); :func:`cut_mesh`
 then splits the final mesh along the mesh edges that follow it, so that the upper and
-lower lip become separate surfaces with a slit between them. A mouth that is open (the
+lower lip become separate surfaces with a slit between them, and :func:`onto_polyline`
+puts the slit's edges back onto the crease. The slit runs between the prototype's inner
+mouth corners (60, 64) warped onto the scan, a little inside the outer corners 48 and 54. A mouth that is open (the
 scan sees deep into it, or nothing between the lips) keeps its opening: :func:`mouth_opening`
 finds it and the surface simply has no triangles there.
 """
@@ -165,6 +167,17 @@ def crease_path(r: np.ndarray, lips: np.ndarray, start: tuple[float, float], end
         shift = np.where(np.isfinite(curv) & (curv > 1e-9), 0.5 * (vm - vp) / curv, 0.0)
     out[inner] += np.clip(np.nan_to_num(shift), -0.5, 0.5)
     return out
+
+
+def onto_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
+    """Each point (N,3) moved to its closest point on the polyline (P,3), P >= 2."""
+    q = np.asarray(points, np.float64)
+    a, b = polyline[:-1], polyline[1:]
+    ab = b - a
+    t = np.einsum("nsd,sd->ns", q[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12)
+    c = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]          # (N, S, 3)
+    k = np.argmin(((c - q[:, None]) ** 2).sum(2), axis=1)
+    return c[np.arange(len(q)), k]
 
 
 def _edge_graph(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, sparse.csr_matrix]:

@@ -75,6 +75,8 @@ class CleanupParams:
     mouth_open_min_mm: float = 3.0      # ... over at least this height
     mouth_open_gap_mm: float = 10.0     # or no data over this height between the lips: open
     crease_probe_mm: float = 3.0        # the crease's valley measure looks this far up and down
+    cut_at_inner_corners: bool = True   # the slit ends at the warped prototype's inner mouth corners (60, 64), not at 48/54
+    snap_cut: bool = True               # the cut's edges are moved onto the crease polyline
     mouth_margin_mm: float = 4.0        # the lips and this margin around them always carry surface
     target_vertices: int = 10000        # working resolution of the cleaned mesh
     remesh_iterations: int = 3          # isotropic remeshing iterations
@@ -323,8 +325,12 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     # 4a. the lip crease on the fitted grid (the cut itself is made on the final mesh)
     polyline = None
     if not mouth_open and "48" in frame.landmarks and "54" in frame.landmarks:
-        a = grid.angles(frame.landmarks["48"][None])
-        b = grid.angles(frame.landmarks["54"][None])
+        # the slit ends where the prototype's lips part: its inner mouth corners (60, 64),
+        # warped onto the scan, a few mm inside the outer corners 48 and 54 (the lips stay
+        # joined at the corners of the mouth)
+        ends = (W[L[60]], W[L[64]]) if p.cut_at_inner_corners else (frame.landmarks["48"], frame.landmarks["54"])
+        a = grid.angles(ends[0][None])
+        b = grid.angles(ends[1][None])
         probe = max(int(round(p.crease_probe_mm / cell_mm)), 1)
         rows = lipsmod.crease_path(rfit, lipmask, (a[0][0], a[1][0]), (b[0][0], b[1][0]), probe)
         if rows is None:
@@ -348,7 +354,13 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     if polyline is not None and len(polyline) >= 3:
         vpath = lipsmod.trace_on_mesh(RV, RF, polyline)
         if len(vpath) >= 3:
-            RV, RF, _ = lipsmod.cut_mesh(RV, RF, vpath, np.array([0.0, 1.0, 0.0]))
+            n_before = len(RV)
+            RV, RF, orig = lipsmod.cut_mesh(RV, RF, vpath, np.array([0.0, 1.0, 0.0]))
+            if p.snap_cut:
+                # the cut's edges onto the crease itself (the mesh path zigzags along edges
+                # about it, and smoothing has lifted the mesh out of the crease's bottom)
+                RV[vpath] = lipsmod.onto_polyline(RV[vpath], polyline)
+                RV[n_before:] = RV[orig]
             cut_len = float(np.linalg.norm(np.diff(RV[vpath], axis=0), axis=1).sum())
         else:
             warnings.append("the lip crease could not be traced on the mesh: lips not separated")
