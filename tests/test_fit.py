@@ -368,3 +368,30 @@ def test_global_search_multi_start_rescored_one_level_finer(fm, monkeypatch):
     best0, info0 = finit.global_search(obj, truth, lo, hi, finer=0)
     assert "finer" not in info0 and all(lv == 1 for lv, _ in seen)
     assert abs(np.degrees(best0.pose[1] - truth.pose[1]) + 20) < 1.0
+
+
+def test_adaptive_sigma_is_the_residual_scale_with_a_floor(fm):
+    """With adaptive_sigma the support choice sets sigma_I to the residual's robust scale when
+    that exceeds Weights.sigma_image (a sample the model explains badly weighs less: the
+    photometric cost of the same residual falls by the squared ratio), and keeps the floor
+    for a sample it explains; off (the searches' default), sigma_I stays the floor."""
+    img, truth, _ = synth(fm, seed=13)
+    cam = original_camera(128, 128, CFG.focal_factor)
+    r = Renderer(fm.render, cam)
+    from facepipe.fit.crop import Crop, resample
+    from facepipe.fit.fit import build_levels
+
+    clean = r.render(truth).image
+    noisy = np.clip(clean + np.random.default_rng(0).normal(0, 0.2, clean.shape), -1, 2).astype(np.float32)
+    costs = {}
+    for name, im in (("clean", clean), ("noisy", noisy)):
+        levels = build_levels(r, *resample(im, Crop(0.0, 0.0, 128.0, 128)), cam, 1, ("R", "G", "B"))
+        for adaptive in (False, True):
+            obj = Objective(r, levels, ("R", "G", "B"), cam, fm)
+            obj.adaptive_sigma = adaptive
+            obj.set_level(0, truth)
+            costs[name, adaptive] = (obj.sigma_image, obj.evaluate(truth, np.zeros(0, np.int64), jac=False).parts["photo"])
+    assert costs["clean", True][0] == costs["clean", False][0] == 0.05
+    assert costs["noisy", False][0] == 0.05 and 0.15 < costs["noisy", True][0] < 0.35     # noise 0.2
+    ratio = costs["noisy", False][1] / costs["noisy", True][1]
+    assert np.isclose(ratio, (costs["noisy", True][0] / 0.05) ** 2, rtol=1e-6)

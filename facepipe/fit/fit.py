@@ -72,6 +72,7 @@ class FitConfig:
     start_search: str = "global"
     search_margin: float = 1.8
     search_finer: int = 3            # global search: candidates refined again one level finer (0: off)
+    adaptive_sigma: bool = True
     fine_sweeps: int = 1
 
     def __post_init__(self):
@@ -428,6 +429,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     timings["light_search"] = time.perf_counter() - t0
 
     # ---- schedule, coarse to fine -----------------------------------------------------------
+    obj.adaptive_sigma = cfg.adaptive_sigma
     stages, costs = [], []
     n_iter = n_eval = 0
     amb, tex_solved = None, False

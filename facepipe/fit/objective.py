@@ -9,6 +9,14 @@ Cost (dimensionless)::
          + w_lm / (sigma_lm^2 n) * sum_{landmarks} |proj(X_k(p)) - x_k|^2   (working px)
          + w_prior * (sum_k c_k^2 / var_k + sum_l t_l^2 / var_l)
 
+**Noise level.** ``sigma_I`` is ``Weights.sigma_image`` (0.05), or with ``adaptive_sigma``
+(the fit's schedule, ``FitConfig.adaptive_sigma``) at least the residual's robust scale over
+the support when the support is chosen (median per-pixel RMS / 0.6745), held for the step: a
+sample the model cannot explain (a real photo: hair, light, a face outside the model's span)
+weighs less against the priors and the landmarks, one it explains to the noise (the
+synthetic photos) as before. Searches that compare candidates by the photometric cost keep
+the fixed value.
+
 **Support.** ``S`` is fixed while a schedule step runs: the model's own silhouette at the
 start of the step, eroded by ``support_px`` pixels of that pyramid level, and inside the
 photo (crop pixels outside the original image are never used). Inside ``S`` a pixel the
@@ -133,6 +141,8 @@ class Objective:
         self.lm_obs = None if landmarks is None else np.asarray(landmarks, np.float64).reshape(-1, 2)
         self.lm_idx = None if landmark_index is None else np.asarray(landmark_index, np.int64)
         self.use_photo = True
+        self.adaptive_sigma = False      # sigma_I >= the residual's robust scale (choose_support)
+        self.sigma_image = self.w.sigma_image
         self.calls = {"jacobian": 0, "render": 0}
         self.last_used: np.ndarray | None = None
 
@@ -169,13 +179,16 @@ class Objective:
             S = binary_erosion(mask, box, iterations=k) if k > 0 else mask.copy()
             self.background = np.zeros(lev.target.shape[2], np.float32)
         S &= lev.valid
-        if self.trim > 0 and S.sum() > 50:
+        self.sigma_image = self.w.sigma_image
+        if (self.trim > 0 or self.adaptive_sigma) and S.sum() > 50:
             # outliers (hair, glasses, occluders, specular spots the model lacks): pixels whose
             # residual exceeds trim x its robust scale (median |r| / 0.6745) leave the support
             img = np.where(mask[..., None], self._last_image, self.background)
             e = np.sqrt(((img[S] - lev.target[S]) ** 2).mean(axis=1))
             scale = float(np.median(e)) / 0.6745
-            if scale > 0:
+            if self.adaptive_sigma:
+                self.sigma_image = max(self.w.sigma_image, scale)
+            if scale > 0 and self.trim > 0:
                 keep = np.zeros_like(S)
                 keep[S] = e <= self.trim * scale
                 self.trimmed = int(S.sum() - keep.sum())
@@ -192,7 +205,7 @@ class Objective:
             self.bg_sq = lev.target_sq
         else:
             self.bg_sq = ((lev.target.astype(np.float64) - self.background) ** 2).sum(axis=2)
-        self._norm = self.w.photo / (self.w.sigma_image ** 2 * max(1, int(self.support.sum())) * len(self.bands))
+        self._norm = self.w.photo / (self.sigma_image ** 2 * max(1, int(self.support.sum())) * len(self.bands))
 
     # ---- terms ----------------------------------------------------------------------------
     def _photo_analytic(self, p: Params, cols: np.ndarray):
