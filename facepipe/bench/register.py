@@ -230,6 +230,76 @@ def james_check(build: Path) -> dict | None:
     return out
 
 
+@lru_cache(1)
+def prototype_regions() -> tuple[np.ndarray, tuple[str, ...]]:
+    """A region name per prototype vertex (P,) for the error breakdown, from the prototype's
+    own geometry and its 68 landmarks (mm, prototype axes: x left, y up): ``border`` (within
+    8 mm of the outer boundary), ``mouth`` (8 mm of a lip landmark 48-67), ``chin_jaw``
+    (below 5 mm under the lower lip 57), ``eyes`` (12 mm of an eye landmark 36-47), ``nose``
+    (12 mm of 27-35), ``forehead`` (above the brows 17-26), ``cheek`` (beside nose and mouth),
+    ``other``; later rules win in the order border > chin_jaw > mouth > cheek > eyes > nose >
+    forehead."""
+    import igl
+
+    p = np.load(PROTO / "prototype.npz")
+    V, F, L = p["vertices"], p["faces"], p["landmarks68"]
+    lm = V[L]
+    outer = max(igl.boundary_loop_all(np.asarray(F, np.int64)), key=len)
+
+    def near(idx, r):
+        return cKDTree(lm[list(idx)]).query(V)[0] < r
+
+    reg = np.full(len(V), "other", object)
+    reg[V[:, 1] > lm[17:27, 1].mean()] = "forehead"
+    reg[near(range(27, 36), 12)] = "nose"
+    reg[near(range(36, 48), 12)] = "eyes"
+    reg[(V[:, 1] < lm[33, 1]) & (V[:, 1] > lm[57, 1] - 5) & (np.abs(V[:, 0]) > np.abs(lm[48, 0]) + 10)] = "cheek"
+    reg[(V[:, 1] < lm[40, 1] - 5) & (V[:, 1] > lm[33, 1]) & (np.abs(V[:, 0]) > np.abs(lm[31, 0]) + 8)] = "cheek"
+    reg[near(range(48, 68), 8)] = "mouth"
+    reg[V[:, 1] < lm[57, 1] - 5] = "chin_jaw"
+    reg[cKDTree(V[outer]).query(V)[0] < 8] = "border"
+    return reg, ("border", "chin_jaw", "mouth", "cheek", "eyes", "nose", "forehead", "other")
+
+
+def error_parts(vertices: np.ndarray, X: np.ndarray, seen: np.ndarray, faces: np.ndarray) -> dict:
+    """The registration error split per prototype region and into its component along the
+    true surface normal and the tangential rest: {region: (S_r, 3) rows (error, |normal|,
+    tangential)} over the seen vertices (mm)."""
+    from facepipe.geom.triangles import vertex_normals
+
+    Xt = np.nan_to_num(X)
+    n = np.asarray(vertex_normals(Xt, faces), np.float64)
+    d = (np.asarray(vertices, np.float64) - Xt)[seen]
+    e = np.linalg.norm(d, axis=1)
+    en = np.abs((d * n[seen]).sum(1))
+    et = np.sqrt(np.maximum(e ** 2 - en ** 2, 0.0))
+    reg, names = prototype_regions()
+    rs = reg[seen]
+    return {r: np.stack([e[rs == r], en[rs == r], et[rs == r]], 1) for r in names}
+
+
+def region_records(parts: list[dict], ctx: dict) -> list[dict]:
+    """Records of the stage default's error breakdown: per region mean (mm) with its share of
+    the total error and mean normal / tangential parts in the context, over all scans."""
+    names = prototype_regions()[1]
+    cat = {r: np.concatenate([p[r] for p in parts]) for r in names}
+    total = sum(c[:, 0].sum() for c in cat.values())
+    allrows = np.concatenate(list(cat.values()))
+    out = [{"name": "register_geodesic_tangential_mean_mm", "value": float(allrows[:, 2].mean()), "unit": "mm",
+            "better": "lower", "context": dict(ctx, normal_mean_mm=round(float(allrows[:, 1].mean()), 3),
+                                               error_mean_mm=round(float(allrows[:, 0].mean()), 3),
+                                               what="the stage default's error, all classes: its tangential part")}]
+    for r in names:
+        c = cat[r]
+        if len(c):
+            out.append({"name": f"register_geodesic_region_{r}_mean_mm", "value": float(c[:, 0].mean()), "unit": "mm",
+                        "better": "lower", "context": dict(ctx, share_of_error=round(float(c[:, 0].sum() / total), 3),
+                                                           normal_mm=round(float(c[:, 1].mean()), 3),
+                                                           tangential_mm=round(float(c[:, 2].mean()), 3),
+                                                           vertices=len(c))})
+    return out
+
+
 def bench_build() -> Path:
     env = os.environ.get("FACEPIPE_BENCH_BUILD")
     if env:
@@ -250,6 +320,7 @@ def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> di
     errs = {m: {c: [] for c in CLASSES} for m in list(methods) + ["embedding:0", "embedding:1", "embedding:2"]}
     secs = {m: [] for m in errs}
     classes = {c: [] for c in CLASSES}
+    parts: list[dict] = []
     flagged = {m: 0 for m in errs}
     failed = {m: [] for m in errs}
     for item in items:
@@ -274,6 +345,8 @@ def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> di
                 continue
             secs[m].append(time.perf_counter() - t0)
             errs[m][cls].append(score(reg.vertices, X, seen))
+            if m == "geodesic":
+                parts.append(error_parts(reg.vertices, X, seen, proto.faces))
             flagged[m] += int(np.count_nonzero(reg.flags[seen]))
         if "nicp" in methods:
             t0 = time.perf_counter()
@@ -285,7 +358,8 @@ def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> di
             errs["nicp"][cls].append(score(Y, X, seen))
         if log:
             log(item, cls, {m: round(float(errs[m][cls][-1].mean()), 2) for m in errs if errs[m][cls]})
-    return {"errors": errs, "seconds": secs, "classes": classes, "flagged_seen": flagged, "failed": failed}
+    return {"errors": errs, "seconds": secs, "classes": classes, "flagged_seen": flagged, "failed": failed,
+            "parts": parts}
 
 
 def _stats(e: list[np.ndarray]) -> tuple[float, float, float]:
@@ -386,6 +460,8 @@ def benchmarks(quick: bool = False) -> list[dict]:
                     NICP_DISTANCE_THRESHOLD, "init": "similarity from the landmarks"},
            "flagged_seen_vertices": res["flagged_seen"], "failed": res["failed"], "one_core": True}
     out = records(res, ctx)
+    if res["parts"]:
+        out += region_records(res["parts"], {"items": len(items), "method": "geodesic (the stage default)"})
     rms = [c["raw_vertex_rms_mm"] for c in checks.values()]
     out.append({"name": "register_truth_self_mean_mm", "value": max(c["truth_self_mean_mm"] for c in checks.values()),
                 "unit": "mm", "better": "lower", "context": {
