@@ -180,8 +180,9 @@ def test_iterated_pdm_fills_missing_vertices(ict):
     err_before = np.linalg.norm(shapes[5:, hidden] - np.array(truth)[5:, hidden], axis=2).mean()
     err_after = np.linalg.norm(r.shapes[5:, hidden] - np.array(truth)[5:, hidden], axis=2).mean()
     assert err_before > 10 and err_after < 2.0, (err_before, err_after)
-    # (the prototype's border ring lies on the scan's rim: not trusted, filled)
-    assert not r.observed[5:, hidden].any() and r.observed[:5].mean() > 0.85
+    # (the prototype's border ring lies on the scan's rim: not trusted at step 0, filled, and
+    # it stays filled: trust is decided once, from the registration's placement)
+    assert not r.observed[5:, hidden].any() and r.observed[:5].mean() > 0.8
     assert r.changes[-1] < r.changes[0]
     assert r.accepted.all() and list(r.subset) == [0, 1, 2, 3, 4]
 

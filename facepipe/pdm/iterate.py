@@ -26,14 +26,38 @@ surface under them and the candidates agreed) and a per-scan registration qualit
    ``prior`` (mm²) on b/√λ; pose and b alternate ``fit_rounds`` times (``robust`` > 0:
    Tukey re-weighting of the vertices by their distance to the fit).
 3. **Re-register** each scan by closest surface points starting from the model, with the
-   PDM constraining the result: the new position of an observed vertex is the scan surface
-   point closest to ``(x + μ·m)/(1 + μ)`` — the registered position x pulled towards the
-   fitted model shape m by ``model_weight`` μ (μ = 0: the registration alone; μ → ∞:
-   the model alone) — accepted when within ``max_distance_mm`` of the surface, not on the
-   scan's rim, trusted by :func:`placement_trusted` and (``keep_flags``) not flagged by the
-   registration; an untrusted vertex's target is m itself. Vertices without a scan under
-   them (flagged, or rejected here) are **filled from the model**: m plus the harmonic extension (over the prototype mesh) of the
-   residual between the placed vertices and m, so the fill meets the scan without a step.
+   PDM constraining the result (:func:`_reregister`). The data term is always the
+   **registration's own placement** x₀ (after step 0), never the previous iteration's
+   result, so iterations do not compound: the target of a trusted vertex is
+   ``(c·x₀ + μ_s·m)/(c + μ_s)`` — x₀ weighted by the registration's per-vertex confidence
+   c ∈ [0, 1] (the record's ``confidence``; 1 where it has none; ``replace_outliers``:
+   also times the robust fit's weight) against the fitted model shape m weighted by
+   ``μ_s = model_weight × median(members' fit RMS²) / this scan's fit RMS²`` (inverse
+   variance: a scan the PDM explains worse than its members — an expression the crude PDM
+   has not seen — is pulled less) — snapped along the normal of its closest scan triangle
+   (``t + n nᵀ(p − t)``), kept when within ``max_distance_mm`` of the surface, off the
+   rim, trusted by :func:`placement_trusted` and (``keep_flags``) trusted in step 0: a
+   vertex step 0 did not trust stays filled (measured: placing those from the model
+   made them worse). The rest are **filled from the model**: m plus the harmonic
+   extension (over the prototype mesh) of the residual between the placed vertices and
+   m, so the fill meets the scan without a step; ``fill_shrinkage`` pulls that fill
+   towards step 0's prototype fill by a per-vertex Wiener gain (:func:`_shrunk_fill`).
+   With a reference, the PCA's missing vertices start from step 0's fill every iteration
+   (EM), so a model fill is never learned back as data. Each iteration is a function of
+   (x₀, the PDM of the previous placements) only: a fixed-point iteration, not a drift
+   towards the model.
+
+   Measured on the sample (2-core VM, the registration stage's outputs of main 5c863a4,
+   seen-vertex error against the truth, neutral / moderate / extreme mean mm; step 0:
+   1.911 / 2.086 / 2.824): the earlier form — the *previous iteration's* shapes pulled
+   half-way to the model and snapped to the closest point, untrusted vertices re-placed
+   from the model, fills learned back — drifted (8 iterations: 2.039 / 2.050 / 2.986,
+   first iteration extreme 3.019, not converged); this form converges in 5 iterations
+   (changes 0.71, 0.46, 0.18, 0.09, 0.04 mm) at 1.890 / 2.052 / 2.788. Each piece
+   measured by leaving it out: fills learned back 1.900 / 2.052 / 2.795, no shrinkage
+   1.898 / 2.057 / 2.789, untrusted re-placed 1.905 / 2.054 / 2.788, one μ for every
+   scan: first iteration extreme 2.954 instead of 2.847. The crude PDM's first iteration
+   still costs the extreme scans (2.824 → 2.847): it holds few extreme expressions.
 4. Repeat 1–3 with the PDM of all scans until the mean vertex change between two
    iterations is below ``tol_mm``. A scan whose trusted vertices stay further than
    ``poor_rms_mm`` (RMS) from their fit by the final PDM of all scans is flagged as poorly
@@ -77,6 +101,8 @@ class PDMParams:
     rim_mm: float = 1.0
     min_area_ratio: float = 0.3
     keep_flags: bool = True
+    replace_outliers: bool = False
+    fill_shrinkage: bool = True
 
 
 @dataclass
@@ -100,6 +126,9 @@ class Scan:
         self.rim[b % n] = True
         self._tree = igl.AABB()          # built once, queried every iteration
         self._tree.init(self.vertices, self.faces)
+        fn = np.cross(self.vertices[self.faces[:, 1]] - self.vertices[self.faces[:, 0]],
+                      self.vertices[self.faces[:, 2]] - self.vertices[self.faces[:, 0]])
+        self._face_normals = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
         # the rim's edges sampled every RIM_STEP_MM (distances to the rim within that step)
         a, c = self.vertices[b // n], self.vertices[b % n]
         k = np.maximum(np.ceil(np.linalg.norm(c - a, axis=1) / RIM_STEP_MM).astype(int), 1)
@@ -119,6 +148,15 @@ class Scan:
         """(closest surface points (P,3), distance (P,) mm, on_rim (P,) bool: the hit triangle touches the rim)."""
         d2, tri, c = self._tree.squared_distance(self.vertices, self.faces, np.asarray(points, np.float64))
         return c, np.sqrt(d2), self.rim[self.faces[tri]].any(1)
+
+    def snap_normal(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Like :meth:`closest`, but each point (P,3) moves only along the normal of the hit
+        triangle: ``p + n nᵀ(c − p)`` (no sliding along a curved surface). Returns (snapped
+        points (P,3), distance to the closest surface point (P,) mm, on_rim (P,) bool)."""
+        p = np.asarray(points, np.float64)
+        d2, tri, c = self._tree.squared_distance(self.vertices, self.faces, p)
+        n = self._face_normals[tri]
+        return p + ((c - p) * n).sum(1)[:, None] * n, np.sqrt(d2), self.rim[self.faces[tri]].any(1)
 
 
 @dataclass
@@ -257,10 +295,56 @@ def extend_residual(lap: sp.csr_matrix, residual: np.ndarray, known: np.ndarray)
     return out
 
 
+def _reregister(scan: Scan, x0: np.ndarray, obs0: np.ndarray, conf: np.ndarray,
+                m: np.ndarray, w: np.ndarray, rms: float, ref_rms2: float, p: PDMParams) -> tuple[np.ndarray, np.ndarray]:
+    """Step 3 for one scan: (new positions (N,3) mm, placed (N,) bool).
+
+    x0 (N,3), obs0 (N,) the registration's trusted placement (step 0), conf (N,) its confidence, m (N,3) the fitted model shape, w (N,) the
+    robust fit's weights, rms its RMS residual (mm) and ref_rms2 the median squared RMS of
+    the model's members. The model weight of this scan is ``model_weight × ref_rms2 / rms²``
+    (inverse-variance: a scan the PDM explains worse than its members, e.g. an expression
+    the crude PDM has not seen, is pulled less); the target ``(c·x0 + μ·m)/(c + μ)`` is
+    snapped along the normal of its closest scan triangle. Placed: within
+    ``max_distance_mm``, off the rim and (``keep_flags``) trusted in step 0.
+    """
+    mu = p.model_weight * ref_rms2 / max(rms ** 2, 1e-12)
+    c_data = np.where(obs0, conf * (w if p.replace_outliers else 1.0), 0.0)
+    den = c_data + mu
+    a = np.where(den > 0, mu / np.where(den > 0, den, 1.0), 1.0)
+    target = x0 + a[:, None] * (m - x0)
+    c, d, rim = scan.snap_normal(target)
+    ok = (d <= p.max_distance_mm) & ~(rim & (d > 0.5))
+    if p.keep_flags:
+        ok &= obs0
+    return np.where(ok[:, None], c, target), ok
+
+
+def _shrunk_fill(fill: np.ndarray, m: np.ndarray, placed: np.ndarray, ok: np.ndarray, reference: np.ndarray,
+                 lap: sp.csr_matrix) -> np.ndarray:
+    """The model fill (N,3) shrunk towards the prototype fill, per vertex (a Wiener gain).
+
+    The prototype fill is the step-0 fill of the placed vertices ``placed[ok]``: the
+    reference rigidly fitted to them plus the harmonic extension of their residual. Per
+    vertex the fill is ``base + g·(fill − base)``, ``g = |Δ|² / (|Δ|² + σ²)``, σ² (mm²) the
+    model's mean squared misfit ``|m − placed|²`` over the placed vertices: where the model
+    departs from the prototype by no more than its own error (a neutral face) the prototype
+    fill stays; a departure far beyond it (an open jaw under the chin) is the model's.
+    Measured on the sample: the model fill alone was worse than the prototype fill on the
+    neutral and moderate scans' vertices the scanner saw but the registration could not place.
+    """
+    y = fit_similarity(reference, placed, ok.astype(float)).apply(reference)
+    base = y + extend_residual(lap, placed - y, ok)
+    delta = fill - base
+    sig2 = float(((m - placed) ** 2).sum(1)[ok].mean())
+    d2 = (delta ** 2).sum(1)
+    return base + (d2 / (d2 + sig2 + 1e-12))[:, None] * delta
+
+
 def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, scans: list[Scan],
                 faces: np.ndarray, params: PDMParams = PDMParams(), names: list[str] | None = None,
                 on_iteration: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
-                log=None, reference: np.ndarray | None = None) -> PDMResult:
+                log=None, reference: np.ndarray | None = None,
+                confidence: np.ndarray | None = None) -> PDMResult:
     """Run the iterated PDM (module docstring). shapes (S,N,3) mm in scan frames; observed
     (S,N) bool; quality (S,) lower = better registered; scans: the S surfaces; faces (T,3)
     the prototype's triangles (for the harmonic fill). names: item
@@ -269,7 +353,9 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
     reference (N,3): the prototype's vertices, for the squeezed-triangle test of
     :func:`placement_trusted` (None: that test is off). Before the first iteration, and at
     every re-registration, a placement :func:`placement_trusted` rejects counts as not
-    observed (filled from the model)."""
+    observed (filled from the model). confidence (S,N) in [0, 1]: the registration's
+    per-vertex confidence, the weight of its placement against the model in step 3
+    (None: 1 everywhere)."""
     names = names or [f"shape {i}" for i in range(len(scans))]
     X = check_shapes(shapes, "registered shapes")
     S, N, _ = X.shape
@@ -284,7 +370,12 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
     if few.any():
         raise InputError(None, f"fewer than 3 observed vertices in {[names[i] for i in np.nonzero(few)[0]]}",
                          "iterate_pdm")
+    conf = np.ones((S, N)) if confidence is None else np.asarray(confidence, np.float64)
+    if conf.shape != (S, N) or not np.isfinite(conf).all() or (conf < 0).any() or (conf > 1).any():
+        raise InputError(None, f"confidence must be ({S},{N}) values in [0, 1], got shape {conf.shape}", "iterate_pdm")
     p = params
+    if p.model_weight < 0:
+        raise InputError(None, f"model_weight must be >= 0, got {p.model_weight}", "iterate_pdm")
     lap = graph_laplacian(faces, N)
     ref_area = None if reference is None else _vertex_area(check_shapes(reference[None], "reference", N)[0], faces)
     reg_obs = obs.copy()
@@ -305,6 +396,7 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
     accepted = np.ones(S, bool)
     members = subset
     cur, cur_obs = X.copy(), obs.copy()
+    x0, obs0 = X, obs                    # the data term of every re-registration (step 3)
     changes, n_modes = [], []
     if on_iteration:
         on_iteration(0, cur.copy(), cur_obs.copy())
@@ -312,28 +404,33 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
     rms = np.zeros(S)
     model = None
     for it in range(1, p.max_iterations + 1):
-        gpa = generalized_procrustes(cur[members], cur_obs[members].astype(float))
+        # with a reference, the PCA's missing vertices start from the step-0 prototype fill
+        # (x0) every iteration, not from the previous model fill: a fill is never learned
+        # back as data (measured: the fills drifted a little every iteration); without one
+        # x0 holds the registration's own untrusted placements, so EM goes on from the last fill
+        src = np.where(cur_obs[..., None], cur, x0) if reference is not None else cur
+        gpa = generalized_procrustes(src[members], cur_obs[members].astype(float))
         model, filled = _em_pca(gpa.aligned, cur_obs[members], p.variance_fraction, p.em_rounds)
         n_modes.append(model.n_modes)
         new, new_obs = cur.copy(), cur_obs.copy()
         row = {int(k): j for j, k in enumerate(members)}
         flat = filled.reshape(len(members), -1)
+        fits = []
         for s in range(S):
             model_s = model
             if p.leave_one_out and s in row and len(members) > 3:
                 model_s = fit_pca(np.delete(flat, row[s], 0), p.variance_fraction)
             m, _, rms[s], w = fit_to_shape(model_s, cur[s], cur_obs[s], p.prior, p.fit_rounds, p.robust)
-            # outliers of the robust fit (w -> 0) go to the model shape, inliers to the blend;
-            # vertices not placed on the scan start from the model shape
-            w = np.where(cur_obs[s], w, 0.0)
-            target = w[:, None] * (cur[s] + p.model_weight * m) / (1.0 + p.model_weight) + (1 - w[:, None]) * m
-            c, d, rim = scans[s].closest(target)
-            ok = (d <= p.max_distance_mm) & ~(rim & (d > 0.5))
-            if p.keep_flags:
-                ok &= reg_obs[s]
-            new[s] = np.where(ok[:, None], c, target)
-            ok &= placement_trusted(new[s], scans[s], faces, ref_area, p.rim_mm, p.min_area_ratio)
-            new[s] = np.where(ok[:, None], c, m + extend_residual(lap, c - m, ok))
+            fits.append((m, w))
+        ref_rms2 = float(np.median(rms[members] ** 2))
+        for s in range(S):
+            m, w = fits[s]
+            c, ok = _reregister(scans[s], x0[s], obs0[s], conf[s], m, w, rms[s], ref_rms2, p)
+            ok &= placement_trusted(c, scans[s], faces, ref_area, p.rim_mm, p.min_area_ratio)
+            fill = m + extend_residual(lap, c - m, ok)
+            if p.fill_shrinkage and reference is not None and ok.sum() >= 3:
+                fill = _shrunk_fill(fill, m, c, ok, ref, lap)
+            new[s] = np.where(ok[:, None], c, fill)
             new_obs[s] = ok
         change = float(np.linalg.norm(new - cur, axis=2).mean())
         changes.append(change)

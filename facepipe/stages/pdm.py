@@ -23,7 +23,8 @@ def params_of(p: dict) -> PDMParams:
                      prior=p["prior_mm2"], model_weight=p["model_weight"], max_distance_mm=p["max_distance_mm"],
                      tol_mm=p["tol_mm"], max_iterations=p["max_iterations"], poor_rms_mm=p["poor_rms_mm"],
                      leave_one_out=p["leave_one_out"], robust=p["robust"], rim_mm=p["rim_mm"],
-                     min_area_ratio=p["min_area_ratio"], keep_flags=p["keep_flags"])
+                     min_area_ratio=p["min_area_ratio"], keep_flags=p["keep_flags"],
+                     replace_outliers=p["replace_outliers"], fill_shrinkage=p["fill_shrinkage"])
 
 
 def run(ctx):
@@ -42,7 +43,8 @@ def run(ctx):
         history_observed.append(observed)
 
     result = iterate_pdm(reg.shapes, reg.observed, reg.quality, scans, faces, params_of(ctx.params), items,
-                         on_iteration=keep, log=ctx.log, reference=proto["vertices"])
+                         on_iteration=keep, log=ctx.log, reference=proto["vertices"],
+                         confidence=reg.confidence)
     np.savez_compressed(ctx.outputs["history"], items=np.array(items), shapes=np.array(history),
                         observed=np.array(history_observed), registered=reg.shapes.astype(np.float32),
                         registered_observed=reg.observed, changes=np.array(result.changes))
