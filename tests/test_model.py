@@ -127,6 +127,29 @@ def test_h5_has_the_statismo_layout(tmp_path, small_model):
         assert len(lms) == 68
 
 
+def test_h5_and_npz_are_byte_identical_across_builds(tmp_path, small_model, monkeypatch):
+    """Two writes of the same model, seconds apart, give the same bytes (no wall-clock
+    build-time); SOURCE_DATE_EPOCH sets the statismo build-time; a bad one is refused."""
+    import time
+
+    model, _, _ = small_model
+    monkeypatch.delenv("SOURCE_DATE_EPOCH", raising=False)
+    for name, save in (("m.h5", save_h5), ("m.npz", save_npz)):
+        save(tmp_path / f"a_{name}", model)
+        time.sleep(1.1)
+        save(tmp_path / f"b_{name}", model)
+        assert (tmp_path / f"a_{name}").read_bytes() == (tmp_path / f"b_{name}").read_bytes(), name
+    with h5py.File(tmp_path / "a_m.h5", "r") as h5:
+        assert h5["shape/modelinfo/build-time"][()].decode() == "1970-01-01 00:00:00"
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
+    save_h5(tmp_path / "c.h5", model)
+    with h5py.File(tmp_path / "c.h5", "r") as h5:
+        assert h5["expression/modelinfo/build-time"][()].decode() == "2023-11-14 22:13:20"
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "yesterday")
+    with pytest.raises(InputError, match="SOURCE_DATE_EPOCH"):
+        save_h5(tmp_path / "d.h5", model)
+
+
 def test_loader_refuses_foreign_and_broken_files(tmp_path, small_model):
     model, _, _ = small_model
     foreign = tmp_path / "foreign.h5"

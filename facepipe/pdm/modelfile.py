@@ -14,7 +14,9 @@ GROUP/representer           attributes name ("gravis::Mesh{Shape,Expression,Colo
 GROUP/representer/points    float32 (3, N)   the reference mesh (the identity mean), row = x, y, z
 GROUP/representer/cells     int32   (3, T)   triangles, one per column
 GROUP/representer/colorspace string "RGB"    (colour group only)
-GROUP/modelinfo/build-time  string
+GROUP/modelinfo/build-time  string "YYYY-MM-DD HH:MM:SS" (UTC): $SOURCE_DATE_EPOCH when set (the
+                            reproducible-builds convention), else the fixed 1970-01-01 00:00:00 —
+                            not the wall clock, so identical inputs give a byte-identical file
 GROUP/version/majorVersion = 0, minorVersion = 9 (int32)
 /version/majorVersion = 0, /version/minorVersion = 9
 /catalog/MorphableModel{,.shape,.color,.expression}/{modelType,modelPath}
@@ -30,6 +32,7 @@ refuses an HDF5 file of another layout with an InputError naming the missing dat
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -46,6 +49,18 @@ REPRESENTER = {"shape": "gravis::MeshShapeRepresenter", "expression": "gravis::M
                "color": "gravis::MeshColorRepresenter"}
 MODEL_TYPE = {"shape": "POLYGON_MESH_MODEL", "expression": "POLYGON_MESH_DATA_MODEL",
               "color": "POLYGON_MESH_DATA_MODEL"}
+
+
+def build_time() -> str:
+    """The ``modelinfo/build-time`` string: ``$SOURCE_DATE_EPOCH`` (seconds since 1970, UTC)
+    when set, else the epoch itself; never the wall clock (a rebuild from identical inputs
+    must give identical bytes). InputError for a SOURCE_DATE_EPOCH that is not an integer."""
+    raw = os.environ.get("SOURCE_DATE_EPOCH", "0").strip() or "0"
+    try:
+        epoch = int(raw)
+    except ValueError:
+        raise InputError(None, f"SOURCE_DATE_EPOCH must be an integer (seconds), got {raw!r}", "model file") from None
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(epoch))
 
 
 def noise_variance(pca: PCAModel) -> float:
@@ -123,7 +138,7 @@ def _write_group(h5, name: str, pca: PCAModel, points: np.ndarray, faces: np.nda
     if name == "color":
         r.create_dataset("colorspace", data="RGB")
     info = g.create_group("modelinfo")
-    info.create_dataset("build-time", data=time.strftime("%Y-%m-%d %H:%M:%S"))
+    info.create_dataset("build-time", data=build_time())
     info.create_dataset("scores", data=np.zeros((1, 1), np.float32))
     v = g.create_group("version")
     v.create_dataset("majorVersion", data=np.int32(0))
