@@ -64,9 +64,10 @@ def test_self_registration_under_known_deformation_recovers_it(proto, deformed_s
     # resolution (edges ~2.5 mm), the largest errors where the lower face slides 12 mm along
     # itself between the landmarks. Measured 1.19 / 4.29 mm mean / p95 with the refinement's
     # earlier pull towards the landmark warp (0.05) and rest shape aligned on all 13, 1.35 /
-    # 5.44 now (pull 0.01, rest on the stable landmarks): this case, the prototype's own
-    # identity with a 12 mm drop over a ~20 mm band, is where the weaker pull loses; on the
-    # 59 sample scans it gains (extreme 2.88 -> 2.55 mm mean, neutral 1.94 -> 1.73)
+    # 5.44 with pull 0.01 and the rest on the stable landmarks, 1.26 / 5.16 with the cotangent
+    # and area weights as well: this case, the prototype's own identity with a 12 mm drop over
+    # a ~20 mm band, is where the weaker pull loses; on the 59 sample scans it gains (extreme
+    # 2.88 -> 2.42 mm mean, neutral 1.94 -> 1.73)
     assert err.mean() < 1.5 and np.percentile(err, 95) < 6.0, (err.mean(), np.percentile(err, 95))
     assert reg.used == list(CANON) and reg.missing == []
     assert (reg.flags & FLAG_MISSING).sum() < 0.02 * len(err)      # the whole prototype is under the scan
@@ -81,8 +82,8 @@ def test_refinement_beats_the_landmark_warp_under_landmark_noise(proto, deformed
     noisy = {n: p + rng.normal(0.0, 1.5 / np.sqrt(3), 3) for n, p in lm.items()}
     err = {m: np.linalg.norm(register(V, F, noisy, proto, Params(method=m)).vertices - truth, axis=1)
            for m in ("dense", "euclidean", "paper")}
-    # measured: dense 1.53 mm, euclidean 1.58 mm, paper 1.96 mm (mean; dense 1.28 with the
-    # earlier pull 0.05 and all-13 rest shape, see the test above)
+    # measured: dense 1.48 mm, euclidean 1.58 mm, paper 1.96 mm (mean; dense 1.28 with the
+    # earlier pull 0.05 and all-13 rest shape, 1.53 without the cotangent/area weights)
     assert err["dense"].mean() < 0.98 * err["euclidean"].mean(), {m: e.mean() for m, e in err.items()}
     assert err["dense"].mean() < err["paper"].mean()
     assert err["dense"].mean() < 1.6
@@ -214,7 +215,7 @@ def test_register_scan_writes_confidence_and_record(tmp_path, proto, deformed_sc
     assert set(m.vertex_data) >= {"confidence", "flags", "distance_mm", "spread_mm"}
     rec = json.loads(out.with_suffix(".json").read_text())
     assert len(rec["confidence"]) == len(proto.vertices) and rec["landmarks_missing"] == []
-    assert np.linalg.norm(m.vertices - truth, axis=1).mean() < 1.5     # 1.35 measured (the first test's case)
+    assert np.linalg.norm(m.vertices - truth, axis=1).mean() < 1.5     # 1.26 measured (the first test's case)
     lm_out = out.with_suffix(".pp").read_text()
     assert lm_out.count("<point ") == 68
     # bad input: a landmark file with 3 points -> a clear error naming the scan
@@ -269,3 +270,54 @@ def test_rest_shape_scale_ignores_a_dropped_jaw(proto):
     err = {k: np.linalg.norm(register(V, F, lm, proto, Params(rest_landmarks=r)).vertices - truth, axis=1).mean()
            for k, r in (("stable", Params().rest_landmarks), ("all", CANON))}
     assert err["stable"] < 0.9 * err["all"], err
+
+
+def test_cotan_and_area_weights_on_a_regular_grid():
+    """Known answer: on a flat grid of right triangles the cotangent weight of every diagonal
+    is 0 (cot 90°, dropped), an inner axis edge (two triangles) weighs twice a border one;
+    Voronoi areas: inner vertices equal, border ones half, corners a quarter."""
+    from facepipe.register.refine import ArapSolver
+
+    n = 6
+    x, y = np.meshgrid(np.arange(n) * 3.0, np.arange(n) * 3.0)
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+    g = np.arange(n * n).reshape(n, n)
+    F = np.concatenate([np.stack([g[:-1, :-1], g[:-1, 1:], g[1:, 1:]], -1).reshape(-1, 3),
+                        np.stack([g[:-1, :-1], g[1:, 1:], g[1:, :-1]], -1).reshape(-1, 3)])
+    uni = ArapSolver(V, F, "uniform")
+    cot = ArapSolver(V, F, "cotan")
+    axis = 2 * n * (n - 1)
+    assert len(uni.E) == axis + (n - 1) ** 2 and np.allclose(uni.w, 1.0)
+    assert len(cot.E) == axis, len(cot.E)
+    d = np.abs(V[cot.E[:, 0]] - V[cot.E[:, 1]])
+    assert np.allclose(d.max(1), 3.0) and np.allclose(d.min(1), 0.0)       # axis edges only
+    xy = V[cot.E][:, :, :2]                                                 # (E, 2 ends, x/y)
+    edge = 3.0 * (n - 1)
+    on_border = np.zeros(len(cot.E), bool)
+    for k in (0, 1):                                   # both ends on the same side of the grid
+        on_border |= (xy[:, 0, k] == xy[:, 1, k]) & np.isin(xy[:, 0, k], [0.0, edge])
+    assert on_border.sum() == 4 * (n - 1)
+    assert np.allclose(cot.w[~on_border], cot.w[~on_border][0])
+    assert np.allclose(cot.w[on_border], cot.w[~on_border][0] / 2)
+    a = cot.area.reshape(n, n)
+    assert np.allclose(a[1:-1, 1:-1], a[2, 2]) and np.allclose(a[0, 1:-1], a[2, 2] / 2)
+    assert np.allclose(a[[0, 0, -1, -1], [0, -1, 0, -1]], a[2, 2] / 4)
+    with pytest.raises(ValueError, match="uniform or cotan"):
+        ArapSolver(V, F, "mean")
+
+
+@pytest.mark.parametrize("weighting", ["uniform", "cotan"])
+def test_arap_refinement_recovers_a_bump_with_either_weighting(proto, weighting):
+    """The bump case below with the stage's weighting (cotan edges, area-weighted data) too."""
+    from facepipe.register.refine import ArapSolver, RefineParams, arap_refine
+    from facepipe.register.registration import ScanSide
+    truth = proto.vertices + np.array([1.0, 2.0, 3.0])
+    scan = ScanSide(truth, proto.faces, Params())
+    bump = 4.0 * np.exp(-((proto.vertices[:, 0] - 20.0) ** 2 + proto.vertices[:, 1] ** 2) / 800.0)
+    start = truth + bump[:, None] * np.array([0.6, 0.0, 0.8])
+    li = np.array([proto.landmarks[n] for n in CANON])
+    Y, _, _, _ = arap_refine(scan.query, scan.face_normals(), scan.border_face, truth, proto.faces, start, li,
+                             truth[li], RefineParams(prior_weight=0.0, area_weights=weighting == "cotan"),
+                             solver=ArapSolver(truth, proto.faces, weighting))
+    err = np.linalg.norm(Y - truth, axis=1)
+    assert err.max() < 0.3 and err.mean() < 0.05, (err.mean(), err.max())

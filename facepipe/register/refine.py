@@ -5,11 +5,15 @@ landmark TPS warp, or the combined candidates): an as-rigid-as-possible (ARAP) d
 of the prototype surface, alternated with closest surface points, in a coarse-to-fine
 stiffness schedule. Energy (all lengths mm) over the deformed prototype vertices Y (P,3):
 
-    E(Y, R) = Σ_i ρ_i [ (n_i·(y_i − c_i))² + ε |y_i − c_i|² ]            closest points c_i
-            + λ Σ_(i,j) |(y_i − y_j) − ½(R_i + R_j)(x_i − x_j)|²          ARAP on the rest shape x
+    E(Y, R) = Σ_i a_i ρ_i [ (n_i·(y_i − c_i))² + ε |y_i − c_i|² ]        closest points c_i
+            + λ Σ_(i,j) w_ij |(y_i − y_j) − ½(R_i + R_j)(x_i − x_j)|²     ARAP on the rest shape x
             + μ Σ_l |y_l − L_l|²                                           landmarks, soft
 
-n_i: the scan's normal at c_i (point-to-plane: the surface may slide tangentially under the
+a_i: the vertex's Voronoi area (``area_weights``; else 1) and w_ij the edge's intrinsic
+Delaunay cotangent weight (``ArapSolver(weighting="cotan")``; else 1), both scaled to mean 1,
+so the energy is a surface integral rather than a sum over the prototype's very uneven
+vertices (Voronoi areas 0.06-195 mm²: the decimation kept the mesh fine around the
+landmarks). n_i: the scan's normal at c_i (point-to-plane: the surface may slide tangentially under the
 prototype, the prior decides where), ε: a small point-to-point share. ρ_i: robust weights
 (Tukey biweight of |y_i − c_i| with scale ``robust_mm``, times 0 where the normals are
 incompatible, where c_i is on the scan's border with y_i off it, or where the prototype
@@ -25,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import igl
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -36,7 +41,8 @@ from facepipe.register.surface import SurfaceQuery, on_surface
 class RefineParams:
     """schedule: ARAP stiffnesses λ, coarse to fine (per edge, relative to a data vertex's weight 1);
     iterations: alternations per stiffness. landmark_weight: μ. robust_mm: Tukey scale of
-    the closest-point distance. max_angle_deg: normal compatibility. point_weight: ε."""
+    the closest-point distance. max_angle_deg: normal compatibility. point_weight: ε.
+    area_weights: weight each vertex's closest-point term by its Voronoi area (a_i)."""
 
     schedule: tuple[float, ...] = (30.0, 10.0, 4.0, 2.0, 1.0)
     iterations: int = 3
@@ -45,6 +51,7 @@ class RefineParams:
     max_angle_deg: float = 60.0
     point_weight: float = 0.1
     prior_weight: float = 0.05
+    area_weights: bool = False
 
 
 def edges_of(faces: np.ndarray) -> np.ndarray:
@@ -66,17 +73,34 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
 
 class ArapSolver:
     """ARAP of a fixed mesh (rest vertices (P,3) mm, faces (T,3)): the edge structure and
-    the graph Laplacian built once; :meth:`solve` does the global step for given data
+    the weighted Laplacian built once (``weighting`` "uniform": every mesh edge 1; "cotan":
+    intrinsic Delaunay cotangent weights, scaled to mean 1, edges of weight 0 dropped; ``area``
+    (P,): Voronoi vertex areas scaled to mean 1); :meth:`solve` does the global step for given data
     weights/targets/normals, :meth:`rotations` the local step."""
 
-    def __init__(self, rest: np.ndarray, faces: np.ndarray):
+    def __init__(self, rest: np.ndarray, faces: np.ndarray, weighting: str = "uniform"):
         self.X = np.asarray(rest, np.float64)
         self.F = np.asarray(faces, np.int64)
         self.P = len(self.X)
-        self.E = edges_of(self.F)
-        i, j = self.E[:, 0], self.E[:, 1]
         P = self.P
-        w = np.ones(len(self.E))
+        self.weighting = weighting
+        if weighting == "cotan":
+            # intrinsic Delaunay cotangent weights (never negative on slivers), scaled to mean 1
+            C = igl.intrinsic_delaunay_cotmatrix(self.X, self.F)
+            C = sp.triu(sp.csr_matrix(C[0] if isinstance(C, tuple) else C), k=1).tocoo()
+            keep = C.data > 1e-9 * np.abs(C.data).max()        # a right angle's cotangent is 0
+            self.E = np.stack([C.row[keep], C.col[keep]], 1).astype(np.int64)
+            w = C.data[keep] / C.data[keep].mean()
+        elif weighting == "uniform":
+            self.E = edges_of(self.F)
+            w = np.ones(len(self.E))
+        else:
+            raise ValueError(f"ARAP edge weighting must be uniform or cotan, got {weighting!r}")
+        self.w = w
+        i, j = self.E[:, 0], self.E[:, 1]
+        # per-vertex area (Voronoi, scaled to mean 1): the data term's weight as a surface integral
+        M = sp.csr_matrix(igl.massmatrix(self.X, self.F, igl.MASSMATRIX_TYPE_VORONOI)).diagonal()
+        self.area = M / M.mean()
         A = sp.coo_matrix((w, (i, j)), shape=(P, P))
         A = (A + A.T).tocsr()
         self.L = (sp.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()      # graph Laplacian (P,P)
@@ -99,7 +123,7 @@ class ArapSolver:
         """Local step: per-vertex best rotations (P,3,3) mapping rest one-ring edges onto Y's."""
         i, j = self.E[:, 0], self.E[:, 1]
         d = Y[i] - Y[j]
-        C = np.einsum("ea,eb->eab", d, self.e)                               # (E,3,3): d e^T
+        C = np.einsum("ea,eb->eab", d * self.w[:, None], self.e)             # (E,3,3): w d e^T
         S = np.zeros((self.P, 3, 3))
         np.add.at(S, i, C)
         np.add.at(S, j, C)
@@ -120,7 +144,7 @@ class ArapSolver:
         iterative solve (None: a direct sparse solve)."""
         i, j = self.E[:, 0], self.E[:, 1]
         re = 0.5 * np.einsum("eab,eb->ea", R[i] + R[j], self.e)              # (E,3) rotated rest edges
-        b = self.B.T @ re                                                    # (P,3)
+        b = self.B.T @ (re * self.w[:, None])                                # (P,3)
         # data blocks ρ (n nᵀ + ε I) per vertex, interleaved
         N = normals
         blk = data_w[:, None, None] * (np.einsum("pa,pb->pab", N, N) + point_weight * np.eye(3)[None])
@@ -179,6 +203,8 @@ def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_bo
             w[(n_s * n_p).sum(1) < cos_max] = 0.0
             w[scan_border_face[tri] & (d > 1.0)] = 0.0
             w[excl] = 0.0
+            if params.area_weights:
+                w = w * S.area
             R = S.rotations(Y)
             Y = S.solve(R, lam, w, C, n_s, params.point_weight, lm_idx, lm_pos, params.landmark_weight,
                         Y0, params.prior_weight, x0=Y)

@@ -103,6 +103,8 @@ class Params:
     of stiffnesses, alternations per stiffness, landmark weight, pull towards the start,
     robust scale in mm). rest_landmarks: the landmarks the refinement's rest shape is
     similarity-aligned on (:func:`rest_similarity`; those expressions move least).
+    arap_weights: the ARAP edge weights, "cotan" (intrinsic Delaunay cotangents) or "uniform";
+    arap_area_weights: each vertex's closest-point term weighted by its Voronoi area.
     """
 
     method: str = "dense"
@@ -132,6 +134,8 @@ class Params:
     arap_prior_weight: float = 0.01
     arap_robust_mm: float = 10.0
     rest_landmarks: tuple[str, ...] = ("36", "39", "42", "45", "30", "31", "35", "33")
+    arap_weights: str = "cotan"
+    arap_area_weights: bool = True
 
 
 @dataclass
@@ -161,12 +165,12 @@ class Prototype:
             self._domain = geodesic_domain(self.vertices, self.faces, self.max_loop_mm, corners)
         return self._domain
 
-    def arap_solver(self, rest: np.ndarray):
+    def arap_solver(self, rest: np.ndarray, weighting: str = "uniform"):
         """An :class:`~facepipe.register.refine.ArapSolver` on ``rest`` (the edge structure
         is the prototype's; built once, the rest shape replaced per scan)."""
         from facepipe.register.refine import ArapSolver
-        if self._arap is None:
-            self._arap = ArapSolver(rest, self.faces)
+        if self._arap is None or self._arap.weighting != weighting:
+            self._arap = ArapSolver(rest, self.faces, weighting)
         return self._arap.with_rest(rest)
 
     def distances(self, name: str, solver: str = "exact", t_mm2: float = 4.0) -> np.ndarray:
@@ -625,9 +629,9 @@ def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start
     rest = proto.vertices @ R.T * s + t
     rp = RefineParams(schedule=tuple(params.arap_schedule), iterations=params.arap_iterations,
                       landmark_weight=params.arap_landmark_weight, prior_weight=params.arap_prior_weight,
-                      robust_mm=params.arap_robust_mm)
+                      robust_mm=params.arap_robust_mm, area_weights=params.arap_area_weights)
     Y, _, C, tri = arap_refine(scan.query, scan.face_normals(), scan.border_face, rest, proto.faces, start, li, lp,
-                               rp, solver=proto.arap_solver(rest))
+                               rp, solver=proto.arap_solver(rest, params.arap_weights))
     d2 = ((Y - C) ** 2).sum(1)
     miss = _missing_flags(scan, d2, tri, params)
     flags = (flags & FLAG_DISAGREE) | miss
