@@ -109,6 +109,7 @@ def test_real_like_scan_becomes_one_clean_surface_in_mm(real_like, real_clean):
     assert out.vertices[:, 2].max() < lm["30"][2] * 1000 + 5
     assert rep["repaired"]["meshing_merge_close_vertices"] > 0
     assert rep["repaired"]["spike_faces"] > 0
+    assert 0.0 < rep["cpu_seconds"] and 0.0 < rep["seconds"]     # the bench's speed reads cpu_seconds
 
 
 def test_slit_follows_the_lip_contact(real_like, real_clean):

@@ -24,7 +24,10 @@ expr00, expression = expr01.., identity = id..; and over all scans):
   the scanned lips meet and the slit is cut; the literal reading is recorded beside it as
   ``cleanup_lip_cut_inner_boundary_mm`` (mean distance from the slit's edges to the posed
   inner-lip boundary loop), which no cut of the outer surface the scanner saw can reach;
-- ``cleanup_s_per_100k_vertices``: cleanup seconds per 10⁵ input vertices (one core).
+- ``cleanup_s_per_100k_vertices``: cleanup seconds per 10⁵ input vertices (one core): the
+  process's CPU time (``cpu_seconds`` in the record; the cleanup runs on one thread), so that
+  the number does not depend on what else the machine runs; records without it fall back to
+  their wall-clock ``seconds``.
 
 The build directory is the project's (``build/``) or ``$FACEPIPE_BENCH_BUILD``.
 """
@@ -157,8 +160,9 @@ def measure_scan(scene: TrueScene, raw_path: Path, truth_path: Path, clean_path:
         "outside_pct": 100.0 * float(area[outside].sum() / max(area.sum(), 1e-12)),
         "two_loops": two, "why": ", ".join(why), "lip_cut_mm": lip_cut, "closed_mouth": closed_mouth,
         "lip_cut_inner_boundary_mm": lip_cut_inner,
-        "s_per_100k": 1e5 * record["seconds"] / max(record["vertices_in"], 1),
+        "s_per_100k": 1e5 * record.get("cpu_seconds", record["seconds"]) / max(record["vertices_in"], 1),
         "mouth_found": record.get("mouth"),
+        "clock": "cpu" if "cpu_seconds" in record else "wall",
     }
 
 
@@ -225,6 +229,7 @@ def summarise(numbers: dict[str, dict]) -> dict[str, dict]:
             "cleanup_s_per_100k_vertices": float(np.mean([numbers[i]["s_per_100k"] for i in items])),
             "closed_mouth_scans": len(cuts), "closed_mouth_uncut": len(cuts) - len(cut_vals),
             "not_two_loops": {i: numbers[i]["why"] for i in items if not numbers[i]["two_loops"]},
+            "speed_clock": "+".join(sorted({numbers[i]["clock"] for i in items})),
         }
     return out
 
@@ -249,7 +254,7 @@ def benchmarks(quick: bool = False) -> list[dict]:
     for g, vals in summary.items():
         ctx = {"class": g, "scans": vals["scans"], "closed_mouth_scans": vals["closed_mouth_scans"],
                "closed_mouth_uncut": vals["closed_mouth_uncut"], "build": str(build),
-               "measure_s": round(time.perf_counter() - t0, 1)}
+               "measure_s": round(time.perf_counter() - t0, 1), "speed_clock": vals["speed_clock"]}
         if g == "all":
             ctx["not_two_loops"] = "; ".join(f"{k}: {v}" for k, v in vals["not_two_loops"].items()) or "none"
         for name, (unit, better) in UNITS.items():

@@ -151,6 +151,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     ``path``/``item`` for what cannot be cleaned."""
     p = params or CleanupParams()
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     times: dict[str, float] = {}
     warnings: list[str] = []
 
@@ -379,6 +380,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         warnings.append(f"cleaned surface has {summary['components']} pieces")
     lap("write")
     seconds = time.perf_counter() - t_start
+    cpu_seconds = time.process_time() - cpu_start
     report = {
         "item": item, "units_scale": scale, "units": p.units,
         "vertices_in": int(len(mesh.vertices)), "faces_in": int(len(mesh.faces)),
@@ -394,7 +396,8 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         "components": summary["components"], "boundary_loops": summary["boundary_loops"],
         "landmark_distance_before_mm": before,
         "landmark_distance_after_mm": {n: float(d) for n, d in zip(names, d_after)},
-        "warnings": warnings, "seconds": round(seconds, 3), "step_seconds": times,
+        "warnings": warnings, "seconds": round(seconds, 3),
+        "cpu_seconds": round(cpu_seconds, 3), "step_seconds": times,
         "params": asdict(p),
     }
     return CleanResult(Mesh(out_V, RF, colors), out_lm, report)
