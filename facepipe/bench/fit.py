@@ -2,7 +2,7 @@
 the synthetic photographs (their truth JSON), NME on the real photos from 5 landmarks, and
 the band/pyramid study.
 
-Records: fit_s_256, fit_iteration_ms_256, fit_speedup_analytic_vs_numeric,
+Records: fit_s_256, fit_iteration_ms_256, fit_speedup_analytic_vs_numeric (and _cpu: by CPU time),
 fit_synth_pose_err_deg, fit_synth_trans_err_mm, fit_synth_light_err_deg,
 fit_synth_shape_rms_mm, fit_synth_success_pct, fit_real_nme_pct,
 fit_real_nme_landmark_only_pct, fit_nlopt_* and fit_study_* (per band set and pyramid).
@@ -111,10 +111,13 @@ def fm_default_light():
     return np.array([0.0, 0.3, 0.4, 0.6, 0.1, 10.0, 0.0])
 
 
-def finest_iteration_ms(res) -> float:
+def finest_iteration_ms(res, clock: str = "seconds") -> float:
+    """ms per objective evaluation of the finest level's schedule steps, by the wall clock
+    (``clock="seconds"``) or the process's CPU time (``"cpu_seconds"``: on a shared machine
+    other processes' load slows the wall clock of the analytic fit's many short steps more)."""
     st = [s for s in res.stages if s["level"] == 0 and s.get("evaluations")]
     ev = sum(s["evaluations"] for s in st)
-    return 1e3 * sum(s["seconds"] for s in st) / max(ev, 1)
+    return 1e3 * sum(s[clock] for s in st) / max(ev, 1)
 
 
 def real_nme(fm, build: Path, cfg, landmark_only: bool):
@@ -215,6 +218,11 @@ def benchmarks(quick: bool = False) -> list[dict]:
                     analytic_rot_err=a["rot_deg"], numeric_rot_err=n["rot_deg"], item=items[0], levels=1,
                     note="numeric differentiates only each step's active columns (6-8 in the pose and light "
                          "steps); the analytic Jacobian skips shape/texture columns a step does not use"))
+    ca, cn = finest_iteration_ms(a["result"], "cpu_seconds"), finest_iteration_ms(n["result"], "cpu_seconds")
+    recs.append(rec("fit_speedup_analytic_vs_numeric_cpu", cn / ca, "x", "higher", analytic_cpu_ms=ca,
+                    numeric_cpu_ms=cn, item=items[0], levels=1, load_1min=os.getloadavg()[0],
+                    note="the same two fits as fit_speedup_analytic_vs_numeric, per evaluation by this "
+                         "process's CPU time (OpenCL CPU device threads included) instead of the wall clock"))
     recs.append(full_jacobian_speedup(fm, build, items[0]))
     # success from perturbed starts, no landmarks
     # two random starts per image (the first draw is the one of earlier benches)

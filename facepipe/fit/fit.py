@@ -96,7 +96,8 @@ class FitConfig:
 class FitResult:
     """params: in the original image's camera (``camera``); crop: the working crop;
     crop_params: the same in the crop's camera; cost: final E; costs: E per accepted
-    iteration; stages: per schedule step (level, name, iterations, cost, seconds, stop);
+    iteration; stages: per schedule step (level, name, iterations, cost, seconds (wall),
+    cpu_seconds (this process's CPU time, the OpenCL CPU device's threads included), stop);
     landmarks2d (68,2): model landmarks in original pixels (renderer convention, +0.5 from
     0-based); flags: what went wrong but was survived; timings (s); bands used."""
 
@@ -441,6 +442,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
             cols = _columns("pose", p, fm, cfg, channels)
             for rnd in range(cfg.pose_rounds):
                 ts = time.perf_counter()
+                tc = time.process_time()
                 obj.choose_support(p)
                 x_before = p.to_vector()
                 p, ev, tr = levenberg_marquardt(obj.evaluate, p, cols, typical_scales(p), lo, hi, 8, cfg.lm_rtol,
@@ -452,13 +454,13 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
                 stages.append({"level": level, "size": obj.levels[level].camera.width, "sweep": -1,
                                "step": f"pose round {rnd}", "iterations": len(tr.costs) - 1 + tr.rejected,
                                "evaluations": tr.evaluations, "stop": tr.stop, "cost": ev.cost,
-                               "seconds": time.perf_counter() - ts})
+                               "seconds": time.perf_counter() - ts, "cpu_seconds": time.process_time() - tc})
                 if moved < 0.2:
                     break
         prev_sweep = None
         for sweep in range(cfg.max_sweeps if level else min(cfg.max_sweeps, cfg.fine_sweeps)):
             for step, iters in zip(cfg.schedule, cfg.iterations):
-                ts = time.perf_counter()
+                ts, tc = time.perf_counter(), time.process_time()
                 obj.choose_support(p)
                 parts = step.split("+")
                 info = {"level": level, "size": obj.levels[level].camera.width, "sweep": sweep, "step": step}
@@ -503,6 +505,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
                     cost_now = obj.evaluate(p, np.zeros(0, np.int64), jac=False).cost
                     info["cost"] = cost_now
                 info["seconds"] = time.perf_counter() - ts
+                info["cpu_seconds"] = time.process_time() - tc
                 stages.append(info)
             if prev_sweep is not None and prev_sweep - cost_now < cfg.sweep_rtol * abs(prev_sweep):
                 break
