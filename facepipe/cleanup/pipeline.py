@@ -7,10 +7,12 @@ from the scan and its landmarks:
 1. sanity and repair (:mod:`facepipe.cleanup.repair`): units to mm, duplicates, zero-area
    faces, non-manifold edges and vertices, spikes, unreferenced vertices;
 2. face region (:mod:`facepipe.cleanup.region`): the prototype's face warped onto the
-   landmarks; small pieces, outliers, surroundings dropped;
+   landmarks and refined onto the scan's own surface (:func:`~facepipe.cleanup.region.fit_to_surface`);
+   small pieces, outliers, surroundings dropped;
 3. holes and gaps filled by a faired radial fit (:mod:`facepipe.cleanup.surface`): one surface,
    trimmed under the chin where the prototype's face ends (:func:`~facepipe.cleanup.region.chin_floor_mm`);
-4. lips separated along the contact crease (:mod:`facepipe.cleanup.lips`);
+4. lips separated along the contact crease between the prototype's inner mouth corners
+   (:mod:`facepipe.cleanup.lips`);
 5. smoothing and isotropic remeshing (:mod:`facepipe.cleanup.remesh`);
 6. landmarks snapped to the cleaned surface, and a record of what was done.
 

@@ -3,7 +3,9 @@ region, defined from the scan's landmarks.
 
 The region is the registration prototype's face (``data/prototype/``: the area the
 registered shapes cover) warped onto the scan by its landmarks: a rigid alignment of the
-prototype's landmarks to the scan's, then a regularised thin-plate spline for the rest.
+prototype's landmarks to the scan's, then a regularised thin-plate spline for the rest,
+then a few rounds of fitting that warp to the scan's own surface (:func:`fit_to_surface`),
+where the 13 landmarks say nothing (the underside of the chin, the forehead's curve).
 Everything is then expressed in the *face frame*: the scan's frame rotated and shifted so
 that the face looks along +z with y up and x to the subject's left (the prototype's axes),
 lengths still in mm. Selecting by landmarks rather than by the largest piece matters: in
