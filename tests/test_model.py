@@ -204,6 +204,16 @@ def test_registered_reader_bad_inputs(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps({"spread_mm": [0.1] * N}))
     with pytest.raises(InputError, match=r"c.json.*flags"):
         read_registered(["a"], {"a": good}, {"a": tmp_path / "c.json"}, N)
+    assert (r.confidence == 1).all()                       # no 'confidence' in the record: 1
+    conf = [0.5] * N
+    conf[3] = None                                          # null: 1
+    (tmp_path / "d.json").write_text(json.dumps({"flags": [0] * N, "confidence": conf}))
+    r = read_registered(["a"], {"a": good}, {"a": tmp_path / "d.json"}, N)
+    assert r.confidence[0, 3] == 1 and r.confidence[0, 4] == 0.5
+    for bad in ([0.5] * 7, [1.5] * N):
+        (tmp_path / "e.json").write_text(json.dumps({"flags": [0] * N, "confidence": bad}))
+        with pytest.raises(InputError, match=r"e.json.*confidence"):
+            read_registered(["a"], {"a": good}, {"a": tmp_path / "e.json"}, N)
 
 
 def test_expression_offsets_shared_rigid_region_beats_per_scan_fit(ict):

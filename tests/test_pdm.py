@@ -277,3 +277,85 @@ def test_iterated_pdm_fills_the_dragged_region_from_the_prototype_and_the_model(
     # same iterations lower the error (bench: model_pdm_iterations)
     seen = P[:, 1] > -20
     assert np.linalg.norm(r.shapes[:, seen] - truth[:, seen], axis=2).mean() < 1.0
+
+
+def _slid_registrations(ict, rng, S, amplitude, n_expr=3):
+    """S ICT faces (6 identity dims, ``n_expr`` random expression blendshapes) with their true prototype-topology
+    shapes and a registration of each that slid every vertex along the surface by a smooth
+    random field (``amplitude`` mm), snapped back onto the scan: (scans, registered, truth)."""
+    P = PROTO["vertices"]
+    f = ict.faces[ict.narrow_face[ict.faces].all(1)]
+    scans, reg, truth = [], [], []
+    for s in range(S):
+        ident = rng.standard_normal(6)
+        expr = np.zeros(ict.expression_deltas.shape[0])
+        expr[rng.choice(len(expr), n_expr, replace=False)] = rng.uniform(0, 0.8, n_expr)
+        v = ict.shape(ident, expr)
+        x = proto_shape(ict, ident, expr)
+        k, ph = rng.normal(0, 1 / 40, (3, 3)), rng.uniform(0, 2 * np.pi, 3)
+        scan = Scan(v, f)
+        slid = scan.closest(x + amplitude * np.sin(P @ k + ph))[0]
+        scans.append(scan), reg.append(slid), truth.append(x)
+    return scans, np.array(reg), np.array(truth)
+
+
+def test_iterations_do_not_increase_the_correspondence_error(ict):
+    """Known correspondence: every registration slid its vertices smoothly along the surface
+    (~1.5 mm) and half of them also lost a patch (flagged). The iterations end well below
+    step 0's error against the truth and do not drift back up (every iteration from the
+    third on within 0.03 mm of the best), and converge with shrinking changes. (The earlier
+    form, the previous iteration pulled half-way to the model, drifted here 1.49 -> 2.31 mm
+    over 8 iterations without converging; this one ends at 1.40.)"""
+    rng = np.random.default_rng(21)
+    P = PROTO["vertices"]
+    S = 10
+    scans, reg, truth = _slid_registrations(ict, rng, S, 1.5)
+    obs = np.ones((S, len(P)), bool)
+    patch = (P[:, 0] > 30) & (P[:, 1] < -10)
+    obs[1::2] &= ~patch
+    reg[1::2][:, patch] += 5.0                         # where the registration put the flagged patch
+    errors = []
+
+    def keep(it, shapes, observed):
+        errors.append(float(np.linalg.norm(shapes - truth, axis=2)[:, PROTO["kind"] == 0].mean()))
+
+    params = PDMParams(subset_fraction=0.5, variance_fraction=0.98, max_iterations=10, tol_mm=0.05, robust=4.0)
+    r = iterate_pdm(reg, obs, np.arange(S, dtype=float), scans, PROTO["faces"], params, on_iteration=keep,
+                    reference=P)
+    assert len(errors) == len(r.changes) + 1 >= 4
+    assert errors[-1] < errors[0] - 0.05, errors
+    assert all(e <= min(errors) + 0.03 for e in errors[3:]), errors
+    assert r.converged and r.changes[-1] < 0.1 * max(r.changes), r.changes
+    # the patch the registration lost is filled far better than it was placed
+    e_patch = np.linalg.norm(r.shapes[1::2][:, patch] - truth[1::2][:, patch], axis=2).mean()
+    assert e_patch < 0.5 * np.linalg.norm(reg[1::2][:, patch] - truth[1::2][:, patch], axis=2).mean()
+
+
+def test_confidence_weights_the_registration_against_the_model(ict):
+    """A patch of one scan slid 6 mm along the surface, unflagged: with the registration's
+    confidence 1 there it stays near the slid place; with confidence 0 it goes to the model
+    (the other scans' correspondence), far closer to the truth; model_weight 0 with
+    confidence 1 leaves every trusted placement exactly where the registration put it."""
+    rng = np.random.default_rng(5)
+    P = PROTO["vertices"]
+    S = 8
+    scans, reg, truth = _slid_registrations(ict, rng, S, 0.0, n_expr=0)
+    patch = (np.linalg.norm(P - P[PROTO["landmarks68"][48]], axis=1) < 15) & (PROTO["kind"] == 0)
+    reg[0, patch] = scans[0].closest(truth[0, patch] + [6.0, 0.0, 0.0])[0]
+    obs = np.ones((S, len(P)), bool)
+    params = PDMParams(subset_fraction=1.0, variance_fraction=0.999, max_iterations=3, tol_mm=0.0)
+    conf = np.ones((S, len(P)))
+    r1 = iterate_pdm(reg, obs, np.arange(S, dtype=float), scans, PROTO["faces"], params, reference=P,
+                     confidence=conf)
+    conf[0, patch] = 0.0
+    r0 = iterate_pdm(reg, obs, np.arange(S, dtype=float), scans, PROTO["faces"], params, reference=P,
+                     confidence=conf)
+    e1 = np.linalg.norm(r1.shapes[0, patch] - truth[0, patch], axis=1).mean()
+    e0 = np.linalg.norm(r0.shapes[0, patch] - truth[0, patch], axis=1).mean()
+    assert e0 < 0.5 * e1 and e1 > 2.0, (e0, e1)
+    r = iterate_pdm(reg, obs, np.arange(S, dtype=float), scans, PROTO["faces"],
+                    PDMParams(subset_fraction=1.0, model_weight=0.0, max_iterations=3), reference=P)
+    np.testing.assert_allclose(r.shapes[r.observed], reg[r.observed], atol=1e-6)
+    with pytest.raises(InputError, match="confidence"):
+        iterate_pdm(reg, obs, np.arange(S, dtype=float), scans, PROTO["faces"], params, reference=P,
+                    confidence=conf[:, :10])

@@ -33,8 +33,9 @@ surface under them and the candidates agreed) and a per-scan registration qualit
    c ∈ [0, 1] (the record's ``confidence``; 1 where it has none; ``replace_outliers``:
    also times the robust fit's weight) against the fitted model shape m weighted by
    ``μ_s = model_weight × median(members' fit RMS²) / this scan's fit RMS²`` (inverse
-   variance: a scan the PDM explains worse than its members — an expression the crude PDM
-   has not seen — is pulled less) — snapped along the normal of its closest scan triangle
+   variance: a scan the PDM explains worse than its members is pulled less; in the crude
+   PDM's iteration the scans outside it are fitted and filled but not pulled: μ_s = 0) —
+   snapped along the normal of its closest scan triangle
    (``t + n nᵀ(p − t)``), kept when within ``max_distance_mm`` of the surface, off the
    rim, trusted by :func:`placement_trusted` and (``keep_flags``) trusted in step 0: a
    vertex step 0 did not trust stays filled (measured: placing those from the model
@@ -53,11 +54,13 @@ surface under them and the candidates agreed) and a per-scan registration qualit
    half-way to the model and snapped to the closest point, untrusted vertices re-placed
    from the model, fills learned back — drifted (8 iterations: 2.039 / 2.050 / 2.986,
    first iteration extreme 3.019, not converged); this form converges in 5 iterations
-   (changes 0.71, 0.46, 0.18, 0.09, 0.04 mm) at 1.890 / 2.052 / 2.788. Each piece
-   measured by leaving it out: fills learned back 1.900 / 2.052 / 2.795, no shrinkage
-   1.898 / 2.057 / 2.789, untrusted re-placed 1.905 / 2.054 / 2.788, one μ for every
-   scan: first iteration extreme 2.954 instead of 2.847. The crude PDM's first iteration
-   still costs the extreme scans (2.824 → 2.847): it holds few extreme expressions.
+   (changes 0.55, 0.51, 0.23, 0.11, 0.05 mm) at 1.890 / 2.053 / 2.787, first iteration
+   1.910 / 2.077 / 2.818. Measured by leaving one piece out (with the crude PDM pulling
+   every scan): fills learned back 1.900 / 2.052 / 2.795, no shrinkage 1.898 / 2.057 /
+   2.789, untrusted re-placed 1.905 / 2.054 / 2.788; one μ for every scan: first
+   iteration extreme 2.954; the crude PDM pulling the scans outside it: first iteration
+   extreme 2.847 (it holds few extreme expressions). After convergence the error may
+   wobble by a few µm–0.02 mm between iterations (a fixed-point iteration, not a descent).
 4. Repeat 1–3 with the PDM of all scans until the mean vertex change between two
    iterations is below ``tol_mm``. A scan whose trusted vertices stay further than
    ``poor_rms_mm`` (RMS) from their fit by the final PDM of all scans is flagged as poorly
@@ -425,7 +428,9 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
         ref_rms2 = float(np.median(rms[members] ** 2))
         for s in range(S):
             m, w = fits[s]
-            c, ok = _reregister(scans[s], x0[s], obs0[s], conf[s], m, w, rms[s], ref_rms2, p)
+            # the crude PDM pulls only its own members; the remaining scans are fitted and
+            # filled by it, and pulled from the PDM of all scans on
+            c, ok = _reregister(scans[s], x0[s], obs0[s], conf[s], m, w, rms[s], ref_rms2 if s in row else 0.0, p)
             ok &= placement_trusted(c, scans[s], faces, ref_area, p.rim_mm, p.min_area_ratio)
             fill = m + extend_residual(lap, c - m, ok)
             if p.fill_shrinkage and reference is not None and ok.sum() >= 3:
@@ -438,8 +443,10 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
         if on_iteration:
             on_iteration(it, cur.copy(), cur_obs.copy())
         if log:
-            log.info("pdm iteration %d: %d modes from %d scans, mean vertex change %.4f mm",
-                     it, model.n_modes, len(members), change)
+            log.info("pdm iteration %d: %d modes from %d scans, fit RMS median %.3f mm (members %.3f, others %.3f), "
+                     "mean vertex change %.4f mm", it, model.n_modes, len(members), float(np.median(rms)),
+                     float(np.median(rms[members])), float(np.median(np.delete(rms, members))) if len(members) < S
+                     else float("nan"), change)
         members = np.arange(S)              # after the crude PDM: the PDM of all scans
         if it > 1 and change < p.tol_mm:
             converged = True
