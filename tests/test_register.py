@@ -16,7 +16,7 @@ from facepipe.io import Mesh, read_mesh, write_landmarks, write_mesh
 from facepipe.register import (FLAG_MISSING, Params, RegistrationError, load_prototype, register,
                                register_scan)
 from facepipe.register.geodesic import HeatGeodesics, exact_geodesics, geodesic_domain
-from facepipe.register.tps import DegenerateLandmarks, check_landmarks
+from facepipe.geom.tps import DegenerateLandmarks, check_landmarks
 
 PROTO = PROJECT_ROOT / "data" / "prototype"
 CANON = ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51", "57", "8")

@@ -157,13 +157,13 @@ def fit_to_surface(frame: FaceFrame, proto: Prototype, points: np.ndarray, norma
     parallel (|cos|: a merged scan's orientation may flip), is moved onto that point's
     tangent plane (point-to-plane, so flat skin does not drag the prototype sideways); the
     prototype's landmark vertices stay where the landmark warp put them; a thin-plate spline
-    through these moves (:func:`facepipe.register.tps.tps_warp`, ``smoothing`` its
+    through these moves (:func:`facepipe.geom.tps.tps_warp`, ``smoothing`` its
     regulariser, kernel units mm² log mm) carries all vertices along. Returns the frame with
     the refined ``warped`` (P,3) and a record (matched fraction per round, mean move mm).
     """
     from scipy.spatial import cKDTree
 
-    from facepipe.register.tps import tps_warp
+    from facepipe.geom.tps import tps_warp
 
     W0 = frame.warped
     W = W0.copy()

@@ -3,6 +3,6 @@
 Modules: ``frames`` (axis conventions and the two named rotation conventions),
 ``triangles`` (face normals, areas, vertex normals, orientation), ``topology``
 (components, boundary loops, manifoldness, ``mesh_summary``), ``align`` (similarity /
-Umeyama), ``sampling`` (bilinear image lookup). Arrays in, arrays out: no mesh classes,
+Umeyama), ``sampling`` (bilinear image lookup), ``tps`` (thin-plate-spline warps). Arrays in, arrays out: no mesh classes,
 no files; lengths are in whatever unit the caller's points are in (mm in this project).
 """

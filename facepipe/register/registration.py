@@ -65,7 +65,7 @@ from scipy.spatial import cKDTree
 
 from facepipe.register.geodesic import HeatGeodesics, exact_geodesics, geodesic_domain
 from facepipe.register.surface import SurfaceQuery, on_surface
-from facepipe.register.tps import DegenerateLandmarks, check_landmarks, tps_warp
+from facepipe.geom.tps import DegenerateLandmarks, check_landmarks, tps_warp
 
 FLAG_MISSING = 1        # no scan under the vertex: placed by the warp alone
 FLAG_DISAGREE = 2       # the candidates disagree beyond ``disagree_mm``: placed by the warp alone

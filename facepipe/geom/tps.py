@@ -1,5 +1,6 @@
-"""Thin-plate-spline warps (paper §3.1, step 1: "a thin plate spline warp [9] to the prototype
-to align all landmarks"), in any space of dimension D (R³ and the geodesic embeddings)."""
+"""Thin-plate-spline warps in any space of dimension D (R³ and the registration's geodesic
+embeddings): the registration's landmark warp (paper §3.1, step 1: "a thin plate spline warp
+[9] to the prototype to align all landmarks") and the cleanup's face-region fit use them."""
 
 from __future__ import annotations
 
