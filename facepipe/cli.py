@@ -107,10 +107,14 @@ def cmd_info(args) -> int:
 def cmd_bench(args) -> int:
     from facepipe.bench import run_all
 
-    if args.out is None:  # under the pipeline's build directory, wherever this runs from (as `run` writes)
-        from facepipe.config import load_pipeline
+    from facepipe.bench import BUILD_ENV
+    from facepipe.config import load_pipeline
 
-        out = load_pipeline(find_pipeline(args.pipeline), args.build_dir).build_dir / "bench"
+    build = load_pipeline(find_pipeline(args.pipeline), args.build_dir).build_dir
+    if args.build_dir is not None or BUILD_ENV not in os.environ:
+        os.environ[BUILD_ENV] = str(build)  # the modules measure this build (`--build-dir` included)
+    if args.out is None:  # under the pipeline's build directory, wherever this runs from (as `run` writes)
+        out = build / "bench"
     else:
         out = Path(args.out)
     if out.exists() and not out.is_dir():

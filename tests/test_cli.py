@@ -115,10 +115,17 @@ def test_bench_writes_under_the_pipeline_build_dir_from_any_directory(tmp_path, 
     import facepipe.bench
     from facepipe import PROJECT_ROOT
 
-    seen = []
-    monkeypatch.setattr(facepipe.bench, "run_all", lambda out, quick, only: seen.append(out))
+    seen, measured = [], []  # where the results go, and which build the modules measure
+
+    def run_all(out, quick, only):
+        seen.append(out)
+        measured.append(facepipe.bench.build_dir())
+
+    monkeypatch.delenv(facepipe.bench.BUILD_ENV, raising=False)
+    monkeypatch.setattr(facepipe.bench, "run_all", run_all)
     monkeypatch.chdir(tmp_path)
     assert cli.main(["bench", "--quick"]) == 0
     assert cli.main(["--build-dir", str(tmp_path / "b"), "bench", "--quick"]) == 0
     assert seen == [PROJECT_ROOT / "build/bench", tmp_path / "b/bench"]
+    assert measured == [PROJECT_ROOT / "build", tmp_path / "b"]
     assert not (tmp_path / "build").exists()

@@ -46,6 +46,21 @@ def machine() -> dict:
     return ctx
 
 
+BUILD_ENV = "FACEPIPE_BENCH_BUILD"
+
+
+def build_dir() -> Path:
+    """The build directory the benchmark modules read: ``$FACEPIPE_BENCH_BUILD`` (set by
+    ``facepipe --build-dir X bench``), else the project pipeline's build directory."""
+    env = os.environ.get(BUILD_ENV)
+    if env:
+        return Path(env)
+    from facepipe.cli import find_pipeline
+    from facepipe.config import load_pipeline
+
+    return load_pipeline(find_pipeline(None), None).build_dir
+
+
 def check_record(rec: dict, module: str) -> dict:
     """Validate one record's shape; a malformed record is a bug in its module."""
     missing = {"name", "value", "unit", "better", "context"} - set(rec)

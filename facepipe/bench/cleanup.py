@@ -29,13 +29,12 @@ expr00, expression = expr01.., identity = id..; and over all scans):
   the number does not depend on what else the machine runs; records without it fall back to
   their wall-clock ``seconds``.
 
-The build directory is the project's (``build/``) or ``$FACEPIPE_BENCH_BUILD``.
+The build directory is :func:`facepipe.bench.build_dir`'s.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
@@ -44,7 +43,8 @@ import numpy as np
 from scipy import sparse
 from scipy.spatial import cKDTree
 
-from facepipe import DATA_DIR, PROJECT_ROOT
+from facepipe import DATA_DIR
+from facepipe.bench import build_dir
 from facepipe.geom.topology import boundary_loops, connected_components, manifoldness
 from facepipe.geom.triangles import face_areas
 from facepipe.io import read_mesh
@@ -166,15 +166,6 @@ def measure_scan(scene: TrueScene, raw_path: Path, truth_path: Path, clean_path:
     }
 
 
-def _build_dir() -> Path:
-    env = os.environ.get("FACEPIPE_BENCH_BUILD")
-    if env:
-        return Path(env)
-    from facepipe.config import load_pipeline
-
-    return load_pipeline(PROJECT_ROOT / "pipeline.toml").build_dir
-
-
 def measure(build: Path, items: list[str] | None = None) -> dict[str, dict]:
     """Numbers per simulated scan in ``build`` (cleaning any scan that has no output yet)."""
     from facepipe.cleanup import clean_scan
@@ -243,7 +234,7 @@ UNITS = {"cleanup_fidelity_mean_mm": ("mm", "lower"), "cleanup_fidelity_p95_mm":
 
 def benchmarks(quick: bool = False) -> list[dict]:
     """The records of the module doc; quick: every sixth simulated scan."""
-    build = _build_dir()
+    build = build_dir()
     t0 = time.perf_counter()
     scans = sorted(p.name[:-len(".truth.npz")] for p in (build / "scans").glob("*.truth.npz"))
     if not scans:

@@ -8,8 +8,7 @@ raw model-surface vertex of the scan; classes by the true expression's largest d
 on the narrow face: neutral < 3 mm (all identity scans), moderate 3–10 mm, extreme > 10 mm.
 Eye-cap vertices have no ICT place and are left out.
 
-Inputs: the outputs of ``make model`` in the build directory (``FACEPIPE_BUILD_DIR``, else
-the registration bench's :func:`~facepipe.bench.register.bench_build`): ``pdm/shapes.npz``,
+Inputs: the outputs of ``make model`` in the build directory (:func:`facepipe.bench.build_dir`): ``pdm/shapes.npz``,
 ``pdm/history.npz`` (every iteration's shapes), ``model/model.npz``, ``scans/``.
 Writes beside the results (``build/bench/``): ``model_pdm_iterations.png`` (error per class
 per iteration), ``model_curves.png`` + ``model_curves.json`` (compactness, generalisation,
@@ -20,24 +19,15 @@ coloured by their per-vertex error, like the paper's Fig. 2).
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from facepipe.atomic import write_text
+from facepipe.bench import build_dir
 from facepipe.bench.register import CLASSES, expression_class, seen_mask, true_points
 
 SPECIFICITY_SAMPLES = 200
-
-
-def _build_dir() -> Path:
-    env = os.environ.get("FACEPIPE_BUILD_DIR")
-    if env:
-        return Path(env)
-    from facepipe.bench.register import bench_build
-
-    return bench_build()
 
 
 def load_truth(build: Path, items: list[str]) -> dict:
@@ -314,7 +304,7 @@ def benchmarks(quick: bool = False) -> list[dict]:
     principal angles, specificity, the true identity reconstruction."""
     from facepipe.pdm.modelfile import load_model
 
-    build = _build_dir()
+    build = build_dir()
     shapes_path, model_path = build / "pdm" / "shapes.npz", build / "model" / "model.npz"
     if not shapes_path.is_file() or not model_path.is_file() or not (build / "pdm" / "history.npz").is_file():
         print(f"bench: model: no {shapes_path} / {model_path} / pdm/history.npz (run `make model` first): no records")

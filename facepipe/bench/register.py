@@ -11,7 +11,7 @@ vertex displacement on the narrow face: neutral < 3 mm (all identity scans), mod
 3–10 mm, extreme > 10 mm.
 
 Inputs: the pipeline's build directory (``clean/ITEM.ply|.pp`` and ``scans/ITEM.truth.npz``,
-as ``make register`` leaves them; ``FACEPIPE_BENCH_BUILD`` overrides the folder). Methods
+as ``make register`` leaves them; ``facepipe --build-dir X bench`` or ``FACEPIPE_BENCH_BUILD`` picks another folder). Methods
 (the issue's record names; :func:`method_params` maps them to ``Params``):
 ``paper``, ``geodesic`` = the stage's default exactly as ``stages/register.toml`` configures
 it (code method ``dense``: Euclidean TPS + closest point + TPS re-warp + ARAP refinement; it
@@ -34,7 +34,6 @@ geodesic solve (the prototype's cached distances excluded: computed once per pro
 
 from __future__ import annotations
 
-import os
 import time
 from functools import lru_cache
 from pathlib import Path
@@ -43,6 +42,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facepipe import PROJECT_ROOT
+from facepipe.bench import build_dir
 from facepipe.io import read_landmarks, read_mesh
 from facepipe.register import Params, RegistrationError, load_prototype, register
 from facepipe.register.registration import ScanSide, similarity
@@ -303,16 +303,6 @@ def region_records(parts: list[dict], ctx: dict) -> list[dict]:
     return out
 
 
-def bench_build() -> Path:
-    env = os.environ.get("FACEPIPE_BENCH_BUILD")
-    if env:
-        return Path(env)
-    from facepipe.cli import find_pipeline
-    from facepipe.config import load_pipeline
-
-    return load_pipeline(find_pipeline(None), None).build_dir
-
-
 def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> dict:
     """Errors per method and class: {method: {class: [errors...]}}, times, per-scan notes."""
     proto = load_prototype(PROTO / "prototype.ply", PROTO / "prototype.pp", PROTO / "prototype.npz")
@@ -443,7 +433,7 @@ def figure(build: Path, item: str, out: Path) -> None:
 def benchmarks(quick: bool = False) -> list[dict]:
     """All methods on the cleaned sample scans (quick: every 4th expression scan and every 6th
     identity scan). Needs ``make register`` (or at least ``make cleanup``) to have run."""
-    build = bench_build()
+    build = build_dir()
     items = sorted(p.stem for p in (build / "clean").glob("*.ply") if (build / "scans" / f"{p.stem}.truth.npz").is_file())
     if not items:
         raise FileNotFoundError(f"{build}/clean has no cleaned simulated scans: run `make register` first")
@@ -491,7 +481,7 @@ def benchmarks(quick: bool = False) -> list[dict]:
 if __name__ == "__main__":      # python -m facepipe.bench.register [--quick]: the table on stdout
     import sys
 
-    build = bench_build()
+    build = build_dir()
     items = sys.argv[1].split(",") if len(sys.argv) > 1 and sys.argv[1] != "--quick" else None
     if items is None:
         items = sorted(p.stem for p in (build / "clean").glob("*.ply")
