@@ -6,6 +6,9 @@ Records: fit_s_256, fit_iteration_ms_256, fit_speedup_analytic_vs_numeric (and _
 fit_synth_pose_err_deg, fit_synth_trans_err_mm, fit_synth_light_err_deg,
 fit_synth_shape_rms_mm, fit_synth_success_pct, fit_real_nme_pct,
 fit_real_nme_landmark_only_pct, fit_nlopt_* and fit_study_* (per band set and pyramid).
+Landmark errors use the fit's own landmark definition (``FitConfig.jaw_landmarks``): with
+"contour" the synthetic images' true jaw points are marched at their true parameters
+(``true_landmarks``), not the fixed vertices of their .pts.
 The inputs are a build's synth_images/ and photos/ (``FACEPIPE_BENCH_BUILD``, default
 build/) and the synth_albedo texture there.
 """
@@ -21,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from facepipe import PROJECT_ROOT
+from facepipe.fit.contour import MARCH
 
 SUBSET5 = [36, 45, 30, 48, 54]
 ICT = PROJECT_ROOT / "data" / "ict-face" / "ict_face_lite.npz"
@@ -63,9 +67,31 @@ def synth_items(build: Path, n: int | None = None):
     return items[:n] if n else items
 
 
-def synth_errors(fm, res, truth: dict, pts68: np.ndarray) -> dict:
+def true_landmarks(fm, truth: dict, jaw: str = "contour") -> np.ndarray:
+    """The 68 landmarks (68,2) 0-based px of a synthetic image at its true parameters, by the
+    fit's landmark definition ``jaw``: "fixed" (the model's landmark vertices, = the image's
+    .pts) or "contour" (the jaw points marched to the outline, ``facepipe.fit.contour``)."""
+    from facepipe.fit.objective import Objective
+    from facepipe.render import Camera, Params
+
+    c = truth["camera"]
+    cam = Camera(int(c["width"]), int(c["height"]), float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"]),
+                 c.get("model", "pinhole"))
+    p = Params(np.array(truth["pose"], float), np.array(truth["light"], float), np.array(truth["shape"], float),
+               np.zeros(fm.render.n_texture))
+    obj = Objective(None, [], ("R", "G", "B"), cam, fm, np.zeros((68, 2)), np.arange(68), jaw=jaw)
+    return obj.landmark_residual(p)[0] - 0.5
+
+
+def synth_errors(fm, res, truth: dict, pts68: np.ndarray, jaw: str = "contour") -> dict:
+    """Recovery errors of one fit; the landmark error against the true landmarks of the fit's
+    own definition ``jaw`` (marched contour jaw points are visible by construction)."""
     p = res.params
     vis = np.array(truth.get("landmarks_visible", [True] * 68))
+    if jaw == "contour":
+        pts68 = true_landmarks(fm, truth, jaw)
+        vis = vis.copy()
+        vis[list(MARCH)] = True
     lm_err = np.linalg.norm(res.landmarks2d - 0.5 - pts68, axis=1)[vis]
     return {"rot_deg": rotation_error_deg(p.pose, truth["pose"]),
             "trans_mm": float(np.linalg.norm(p.pose[3:6] - np.array(truth["pose"][3:6]))),
@@ -101,7 +127,7 @@ def run_synth(fm, build: Path, items, cfg, subset=SUBSET5, start_offsets=None):
             pose[4] += ty
             start = Params(pose, fm_default_light(), np.zeros(fm.render.n_shape), np.zeros(fm.render.n_texture))
             res = fit_image(img, fm, cfg, None, None, start=start)
-        e = synth_errors(fm, res, truth, pts68)
+        e = synth_errors(fm, res, truth, pts68, cfg.jaw_landmarks)
         e["item"], e["result"] = item, res
         out.append(e)
     return out
@@ -120,12 +146,20 @@ def finest_iteration_ms(res, clock: str = "seconds") -> float:
     return 1e3 * sum(s[clock] for s in st) / max(ev, 1)
 
 
-def real_nme(fm, build: Path, cfg, landmark_only: bool):
-    """NME (% of the outer-eye-corner distance) of the 63 points not given, per photo."""
+def real_nme(fm, build: Path, cfg, landmark_only: bool, detail: dict | None = None):
+    """NME (% of the outer-eye-corner distance) of the 63 points not given, per photo, with the
+    fit's jaw definition (``cfg.jaw_landmarks``). ``detail`` (a dict) receives, per photo, the
+    NME of the jaw points (0-16 less the given) and of the inner points, and the same three for
+    the other jaw definition from the same fit (``fixed`` <-> ``contour``)."""
     from facepipe.fit import fit_image
+    from facepipe.fit.objective import Objective
     from facepipe.io import read_image, read_landmarks
 
     out = {}
+    others = [i for i in range(68) if i not in SUBSET5]
+    jaw = [i for i in others if i < 17]
+    inner = [i for i in others if i >= 17]
+    other_def = "fixed" if cfg.jaw_landmarks == "contour" else "contour"
     for pts in sorted((build / "photos").glob("*.pts")):
         img = read_image(pts.with_suffix(".png"))
         lm = read_landmarks(pts)
@@ -133,13 +167,17 @@ def real_nme(fm, build: Path, cfg, landmark_only: bool):
         c = replace(cfg, levels=1, schedule=("pose",), iterations=(0,), pose_rounds=0) if landmark_only else cfg
         if landmark_only:
             res = fit_image(img, fm, replace(c, light_search=False), lm, SUBSET5)
-            q = res.landmarks2d                                        # the pose from the 5 points alone
         else:
             res = fit_image(img, fm, cfg, lm, SUBSET5)
-            q = res.landmarks2d
-        others = [i for i in range(68) if i not in SUBSET5]
-        err = np.linalg.norm(q[others] - 0.5 - P[others], axis=1).mean()
-        out[pts.stem] = float(100 * err / np.linalg.norm(P[36] - P[45]))
+        iod = np.linalg.norm(P[36] - P[45])
+        e = 100 * np.linalg.norm(res.landmarks2d - 0.5 - P, axis=1) / iod
+        out[pts.stem] = float(e[others].mean())
+        if detail is not None:
+            o = Objective(None, [], res.bands, res.camera, fm, np.zeros((68, 2)), np.arange(68), jaw=other_def)
+            e2 = 100 * np.linalg.norm(o.landmark_residual(res.params)[0] - 0.5 - P, axis=1) / iod
+            detail[pts.stem] = {"jaw": float(e[jaw].mean()), "inner": float(e[inner].mean()),
+                                f"{other_def}_jaw_nme": float(e2[others].mean()),
+                                f"{other_def}_jaw_jaw": float(e2[jaw].mean())}
     return out
 
 
@@ -258,12 +296,17 @@ def benchmarks(quick: bool = False) -> list[dict]:
                     images=len(nl), lm_landmark_err_px=float(np.mean([e["landmark_px"] for e in synth[:3]]))))
     # real photos
     if (build / "photos").is_dir():
-        full = real_nme(fm, build, cfg, False)
-        lmo = real_nme(fm, build, cfg, True)
+        dfull, dlmo = {}, {}
+        full = real_nme(fm, build, cfg, False, dfull)
+        lmo = real_nme(fm, build, cfg, True, dlmo)
+
+        def regions(d):
+            return {k: float(np.mean([v[k] for v in d.values()])) for k in next(iter(d.values()))} if d else {}
         recs.append(rec("fit_real_nme_pct", np.mean(list(full.values())), "%", "lower", per_photo=full,
-                        given="5 landmarks"))
+                        given="5 landmarks", jaw_landmarks=cfg.jaw_landmarks, **regions(dfull)))
         recs.append(rec("fit_real_nme_landmark_only_pct", np.mean(list(lmo.values())), "%", "lower", per_photo=lmo,
-                        given="5 landmarks, pose from landmarks only"))
+                        given="5 landmarks, pose from landmarks only", jaw_landmarks=cfg.jaw_landmarks,
+                        **regions(dlmo)))
     # band and pyramid study
     study_items = items[:2] if quick else items[:4]
     for bands in ("I", "RGB", "HSV", "ISV", "RGBS"):

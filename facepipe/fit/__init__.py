@@ -5,6 +5,8 @@
 * ``objective``: ``r = I_model(p) - I_sample`` in the chosen bands over a fixed support,
   a 2D landmark term and Mahalanobis priors, with the normal equations from the
   renderer's analytic Jacobian or from central differences.
+* ``contour``: the jaw landmarks 0-16 on the face's visible outline (iBUG's convention) by
+  landmark marching (Zhu et al. 2015), used by the landmark term and ``landmarks2d``.
 * ``lm``: Levenberg-Marquardt (accept/reject, scaled parameters, bounds) and the plain
   ``gauss_newton_step`` (moved here from the renderer).
 * ``init``: automatic initialisation (2D landmarks, or a coarse search) and the light search.

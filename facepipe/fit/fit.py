@@ -74,6 +74,7 @@ class FitConfig:
     search_finer: int = 3            # global search: candidates refined again one level finer (0: off)
     adaptive_sigma: bool = True
     fine_sweeps: int = 1
+    jaw_landmarks: str = "contour"   # jaw points 0-16: "contour" (marched to the outline) or "fixed" vertices
 
     def __post_init__(self):
         self.schedule = tuple(self.schedule)
@@ -82,7 +83,8 @@ class FitConfig:
                   (self.size >> (self.levels - 1) >= 16, "the lowest pyramid level must be >= 16 px"),
                   (len(self.iterations) == len(self.schedule), "iterations needs one count per schedule step"),
                   (self.optimizer in ("lm", "nlopt"), "optimizer must be lm or nlopt"),
-                  (self.jacobian in ("analytic", "numeric"), "jacobian must be analytic or numeric")]
+                  (self.jacobian in ("analytic", "numeric"), "jacobian must be analytic or numeric"),
+                  (self.jaw_landmarks in ("contour", "fixed"), "jaw_landmarks must be contour or fixed")]
         for step in self.schedule:
             for s in step.split("+"):
                 checks.append((s in STEPS, f"unknown schedule step {s!r} (one of {STEPS}, joined by +)"))
@@ -99,7 +101,8 @@ class FitResult:
     iteration; stages: per schedule step (level, name, iterations, cost, seconds (wall),
     cpu_seconds (this process's CPU time, the OpenCL CPU device's threads included), stop);
     landmarks2d (68,2): model landmarks in original pixels (renderer convention, +0.5 from
-    0-based); flags: what went wrong but was survived; timings (s); bands used."""
+    0-based; with ``jaw_landmarks="contour"`` the jaw points 0-16 marched to the outline at the
+    fitted pose, ``facepipe.fit.contour``); flags: what went wrong but was survived; timings (s); bands used."""
 
     params: Params
     camera: Camera
@@ -336,7 +339,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         levels = build_levels(r, cimg, valid, ccam, cfg.levels, bands)
         pts = None if lm_pts is None or not with_landmarks else crop.to_crop(lm_pts)
         return Objective(r, levels, bands, ccam, fm, pts, lm_idx if with_landmarks else None, weights,
-                         cfg.jacobian, cfg.support_px, cfg.support, cfg.trim), ccam
+                         cfg.jacobian, cfg.support_px, cfg.support, cfg.trim, cfg.jaw_landmarks), ccam
 
     def to_crop(p: Params, crop: Crop) -> Params:
         q = Params(p.pose.copy(), p.light.copy(), p.shape.copy(), p.texture.copy())
@@ -372,7 +375,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
                         f"score {ginfo['score']:.3g})")
     elif lm_pts is not None:
         whole = Crop(0.0, 0.0, float(max(W, H)), max(W, H))          # scale 1: original pixels
-        lobj = Objective(None, [], bands, cam0, fm, lm_pts, lm_idx, weights)
+        lobj = Objective(None, [], bands, cam0, fm, lm_pts, lm_idx, weights, jaw=cfg.jaw_landmarks)
         lobj.use_photo = False
         candidates = finit.from_landmarks(lobj, base)
         p0, init_lm_cost = candidates[0]
@@ -518,11 +521,12 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     if not np.isfinite(final.cost):
         flags.append("final cost is not finite")
     orig = to_original(p, crop)
-    lm_obj = Objective(None, [], bands, cam0, fm, np.zeros((68, 2)), np.arange(68), weights)
+    lm_obj = Objective(None, [], bands, cam0, fm, np.zeros((68, 2)), np.arange(68), weights, jaw=cfg.jaw_landmarks)
     lm2d = lm_obj.landmark_residual(orig)[0]
     timings["total"] = time.perf_counter() - t_all
     res = FitResult(orig, cam0, crop, p, final.cost, costs, stages, lm2d, flags, timings, bands, n_iter, n_eval,
                     amb, tex_solved, init_lm_cost, dict(obj.calls))
     res.init, res.notes = init_how, notes
+    res.jaw_landmarks = cfg.jaw_landmarks
     res.final_parts = final.parts
     return res

@@ -6,7 +6,9 @@ linear model and the prior variances of its coefficients.
 coefficients have the prior variances ``shape_var`` (1 for the ICT-derived model). The
 landmarks are their own linear model (``landmarks_mean`` (68,3) mm, ``landmarks_modes``
 (K,68,3) mm per unit coefficient, the same coefficients as the mesh), so a landmark may
-lie outside the rendered region (the jaw line is outside the ICT ``narrow`` face).
+lie outside the rendered region. The jaw landmarks 0-16 follow iBUG's convention, the
+face's visible outline, by landmark marching (``facepipe.fit.contour``: ``contour`` holds
+their candidate lines, built once from the mean mesh).
 
 ``load_fit_model(path)`` picks the builder from the arrays in the file: the ICT-FaceKit
 layout (``data/ict-face/ict_face_lite.npz``, with the ``synth_albedo`` texture when given)
@@ -42,6 +44,7 @@ class FitModel:
     shape_var: np.ndarray
     texture_var: np.ndarray
     source: str = ""
+    contour: object = None        # facepipe.fit.contour.JawContour (None: built from the mesh)
 
     def __post_init__(self):
         K, L = self.render.n_shape, self.render.n_texture
@@ -57,6 +60,11 @@ class FitModel:
         for ok, what in checks:
             if not ok:
                 raise InputError(self.source or None, what, "FitModel")
+        if self.contour is None:
+            from facepipe.fit.contour import build_contour
+
+            self.contour = build_contour(self.render.mean, self.render.shape_modes, self.landmarks_mean,
+                                         self.landmarks_modes)
 
     @property
     def n_expression(self) -> int:
@@ -76,7 +84,7 @@ class FitModel:
             rm = RenderModel(m.mean, m.shape_modes, m.triangles, m.uv, m.texture_mean.mean(axis=2, keepdims=True),
                              m.texture_modes.mean(axis=3, keepdims=True))
             self._grey = FitModel(rm, self.landmarks_mean, self.landmarks_modes, self.n_identity, self.shape_var,
-                                  self.texture_var, self.source + " (grey)")
+                                  self.texture_var, self.source + " (grey)", self.contour)
         return self._grey
 
 

@@ -42,6 +42,7 @@ import numpy as np
 from scipy.ndimage import binary_dilation, binary_erosion
 
 from facepipe.fit import bands as bandlib
+from facepipe.fit.contour import landmark_basis
 from facepipe.render import Camera, Params, Renderer
 from facepipe.render.geometry import F_AXES, euler
 
@@ -125,7 +126,7 @@ class Objective:
     def __init__(self, renderer: Renderer, levels: list[Level], bands: tuple[str, ...], fine_camera: Camera,
                  fit_model, landmarks=None, landmark_index=None, weights: Weights | None = None,
                  jacobian: str = "analytic", support_px: int = 2, support_kind: str = "eroded",
-                 trim: float = 0.0):
+                 trim: float = 0.0, jaw: str = "contour"):
         self.r, self.levels, self.bands, self.fine_camera = renderer, levels, bands, fine_camera
         self.fm = fit_model
         self.w = weights or Weights()
@@ -138,6 +139,9 @@ class Objective:
         self.support = None
         self.device_path = renderer is not None and \
             bands == (("R", "G", "B") if renderer.model.channels == 3 else ("I",))
+        if jaw not in ("contour", "fixed"):
+            raise ValueError(f"jaw must be contour or fixed, got {jaw!r}")
+        self.jaw = jaw                   # jaw landmarks 0-16: marched to the outline, or fixed vertices
         self.lm_obs = None if landmarks is None else np.asarray(landmarks, np.float64).reshape(-1, 2)
         self.lm_idx = None if landmark_index is None else np.asarray(landmark_index, np.int64)
         self.use_photo = True
@@ -247,11 +251,17 @@ class Objective:
                                 ).reshape(-1).astype(np.float64)
 
     def landmark_residual(self, params: Params, with_jacobian: bool = False):
-        """Projected model landmarks minus observed (n,2) working px and d/dx (n,2,P)."""
+        """Projected model landmarks minus observed (n,2) working px and d/dx (n,2,P). The jaw
+        points (``jaw="contour"``) are marched to the outline at ``params`` (``facepipe.fit.contour``;
+        the Jacobian is that of the chosen vertices)."""
         fm, cam = self.fm, self.fine_camera
         idx = self.lm_idx
         k = params.shape.size
-        X = fm.landmarks_mean[idx] + np.tensordot(params.shape, fm.landmarks_modes[:k, idx], axes=1)
+        if self.jaw == "contour":
+            Lm, Lmodes = landmark_basis(fm, params.pose, params.shape, idx, cam.is_weak)
+        else:
+            Lm, Lmodes = fm.landmarks_mean[idx], fm.landmarks_modes[:k, idx]
+        X = Lm + np.tensordot(params.shape, Lmodes, axes=1)
         R0, dR = euler(params.pose[:3])
         R = R0 @ F_AXES
         Y = X @ R.T + params.pose[3:6]
@@ -270,7 +280,7 @@ class Objective:
             dY[:, :, j] = X @ (dR[j] @ F_AXES).T
         dY[:, :, 3:6] = np.eye(3)[None]
         if k:
-            dY[:, :, 14:14 + k] = np.einsum("knd,ed->nek", fm.landmarks_modes[:k, idx], R)
+            dY[:, :, 14:14 + k] = np.einsum("knd,ed->nek", Lmodes, R)
         J = np.zeros((n, 2, P))
         if cam.is_weak:
             J[:, 0] = f * dY[:, 0]

@@ -50,6 +50,7 @@ def params_dict(res: FitResult, extra: dict | None = None) -> dict:
         "notes": getattr(res, "notes", []),
         "flagged": bool(res.flags), "landmarks2d": res.landmarks2d + 0.5,   # renderer px -> iBUG 1-based
         "landmarks2d_convention": "iBUG .pts: 1-based pixel coordinates of the original image",
+        "landmarks2d_jaw": getattr(res, "jaw_landmarks", "fixed"),   # contour: jaw 0-16 on the outline
         **(extra or {}),
     })
 

@@ -31,7 +31,7 @@ def config(params: dict):
 
     keys = ("size", "levels", "bands", "schedule", "iterations", "max_sweeps", "fine_sweeps", "sweep_rtol", "optimizer",
             "jacobian", "focal_factor", "crop_margin", "support", "support_px", "trim", "pose_rounds", "sigma_landmarks_px",
-            "texture_min_ambient_ratio", "adaptive_sigma")
+            "texture_min_ambient_ratio", "adaptive_sigma", "jaw_landmarks")
     return FitConfig(**{k: params[k] for k in keys if k in params})
 
 
