@@ -9,8 +9,8 @@ fit_real_nme_landmark_only_pct, fit_nlopt_* and fit_study_* (per band set and py
 Landmark errors use the fit's own landmark definition (``FitConfig.jaw_landmarks``): with
 "contour" the synthetic images' true jaw points are marched at their true parameters
 (``true_landmarks``), not the fixed vertices of their .pts.
-The inputs are a build's synth_images/ and photos/ (``FACEPIPE_BENCH_BUILD``, default
-build/) and the synth_albedo texture there.
+The inputs are a build's synth_images/ and photos/ (:func:`facepipe.bench.build_dir`) and
+the synth_albedo texture there.
 """
 
 from __future__ import annotations
@@ -24,14 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from facepipe import PROJECT_ROOT
+from facepipe.bench import build_dir
 from facepipe.fit.contour import MARCH
 
 SUBSET5 = [36, 45, 30, 48, 54]
 ICT = PROJECT_ROOT / "data" / "ict-face" / "ict_face_lite.npz"
-
-
-def build_dir() -> Path:
-    return Path(os.environ.get("FACEPIPE_BENCH_BUILD", PROJECT_ROOT / "build"))
 
 
 def load_model(build: Path, n_identity: int = 8):
