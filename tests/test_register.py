@@ -321,3 +321,46 @@ def test_arap_refinement_recovers_a_bump_with_either_weighting(proto, weighting)
                              solver=ArapSolver(truth, proto.faces, weighting))
     err = np.linalg.norm(Y - truth, axis=1)
     assert err.max() < 0.3 and err.mean() < 0.05, (err.mean(), err.max())
+
+
+def test_prototype_on_its_own_cut_surface_is_not_pulled_onto_the_cut(proto):
+    """The prototype's own surface (upsampled once), its far cheek cut off like a
+    single-view scan's, under a similarity, exact landmarks: every vertex must come back
+    (the ones beyond the cut not snapped onto it but carried by the deformation, those well
+    beyond it flagged missing). The earlier
+    border rule snapped the vertices within 2.5 mm beyond the cut onto the cut edge,
+    up to 2.5 mm inwards (and that inward pull spread into the refinement)."""
+    V, F = igl.upsample(proto.vertices, proto.faces.astype(np.int64), 1)
+    V, F = np.asarray(V), np.asarray(F, np.int64)
+    xcut = max(proto.vertices[proto.landmarks[n], 0] for n in CANON) + 10.0
+    F = F[(V[F, 0] < xcut).all(1)]
+    used = np.unique(F)
+    remap = -np.ones(len(V), np.int64)
+    remap[used] = np.arange(len(used))
+    ang = np.radians(20.0)
+    R = np.array([[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]])
+    s, t = 1.08, np.array([4.0, -7.0, 300.0])
+    truth = proto.vertices @ R.T * s + t
+    lm = {n: truth[proto.landmarks[n]] for n in CANON}
+    beyond = proto.vertices[:, 0] > xcut + 3.0       # over missing_mm / 2 beyond the cut (scale 1.08)
+    reg = register(V[used] @ R.T * s + t, remap[F], lm, proto, Params(method="dense"))
+    err = np.linalg.norm(reg.vertices - truth, axis=1)
+    assert err.max() < 0.2, err.max()
+    assert ((reg.flags & FLAG_MISSING) > 0)[beyond].all()
+    old = register(V[used] @ R.T * s + t, remap[F], lm, proto, Params(method="dense", border="face"))
+    assert np.linalg.norm(old.vertices - truth, axis=1).max() > 1.0      # the case separates the rules
+
+
+def test_beyond_boundary_on_a_flat_square():
+    """Closest points clamped onto the boundary count only for points off it sideways."""
+    from facepipe.register.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
+    V = np.array([[0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0]], float)
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    opp = boundary_opposite(F)
+    assert opp.sum() == 4 and not opp[0, 1] and not opp[1, 2]        # the diagonal is shared
+    q = SurfaceQuery(V, F)
+    P = np.array([[5, 5, 2.0], [12, 5, 0.5], [5, -3, 0.0], [10, 5, 1.0], [2, 9.5, -1.0]])
+    _, tri, bary = q.query(P)
+    C = on_surface(V, F, tri, bary)
+    n = np.tile([0, 0, 1.0], (len(F), 1))
+    assert beyond_boundary(P, C, tri, bary, opp, n).tolist() == [False, True, True, False, False]

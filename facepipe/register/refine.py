@@ -34,7 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from facepipe.register.surface import SurfaceQuery, on_surface
+from facepipe.register.surface import SurfaceQuery, beyond_boundary, on_surface
 
 
 @dataclass
@@ -177,13 +177,18 @@ def tukey(r: np.ndarray, c: float) -> np.ndarray:
 
 def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_border_face: np.ndarray,
                 rest: np.ndarray, faces: np.ndarray, Y0: np.ndarray, lm_idx: np.ndarray, lm_pos: np.ndarray,
-                params: RefineParams, exclude: np.ndarray | None = None, solver: ArapSolver | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                params: RefineParams, exclude: np.ndarray | None = None, solver: ArapSolver | None = None,
+                boundary_opposite: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Deform the prototype (rest (P,3) mm, faces (T,3)) from ``Y0`` (P,3) onto the scan.
 
     scan_query: the scan's surface queries; scan_face_normals (M,3) unit; scan_border_face
     (M,) bool. lm_idx (K,) prototype vertices with scan positions lm_pos (K,3) (soft).
-    exclude (P,) bool: vertices never given a data term. Returns (Y (P,3) the deformed
+    exclude (P,) bool: vertices never given a data term. boundary_opposite (M,3) bool
+    (:func:`~facepipe.register.surface.boundary_opposite` of the scan): when given, a vertex
+    has no data term where its closest point is clamped onto the scan's boundary with the
+    vertex beyond it (:func:`~facepipe.register.surface.beyond_boundary`: the surface ends
+    there, and the clamped point would pull the vertex inwards, towards the scan's middle);
+    when None, where the closest point is on a border triangle more than 1 mm away. Returns (Y (P,3) the deformed
     prototype (not snapped), final data weights (P,), closest points (P,3), their
     triangles (P,)).
     """
@@ -201,7 +206,10 @@ def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_bo
             d = np.sqrt(d2)
             w = tukey(d, params.robust_mm)
             w[(n_s * n_p).sum(1) < cos_max] = 0.0
-            w[scan_border_face[tri] & (d > 1.0)] = 0.0
+            if boundary_opposite is not None:
+                w[beyond_boundary(Y, C, tri, bary, boundary_opposite, scan_face_normals)] = 0.0
+            else:
+                w[scan_border_face[tri] & (d > 1.0)] = 0.0
             w[excl] = 0.0
             if params.area_weights:
                 w = w * S.area

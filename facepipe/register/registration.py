@@ -64,7 +64,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facepipe.register.geodesic import HeatGeodesics, exact_geodesics, geodesic_domain
-from facepipe.register.surface import SurfaceQuery, on_surface
+from facepipe.register.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
 from facepipe.geom.tps import DegenerateLandmarks, check_landmarks, tps_warp
 
 FLAG_MISSING = 1        # no scan under the vertex: placed by the warp alone
@@ -136,6 +136,7 @@ class Params:
     rest_landmarks: tuple[str, ...] = ("36", "39", "42", "45", "30", "31", "35", "33")
     arap_weights: str = "cotan"
     arap_area_weights: bool = True
+    border: str = "beyond"
 
 
 @dataclass
@@ -320,6 +321,7 @@ class ScanSide:
             bnd[np.asarray(edges).reshape(-1)] = True
         self.border_vertex = np.asarray(bnd, bool)
         self.border_face = self.border_vertex[self.F].any(1)
+        self.boundary_opposite = boundary_opposite(self.F)
         self.components = np.asarray(igl.vertex_components(self.F), np.int64) if hasattr(igl, "vertex_components") \
             else _components(self.F, len(self.V))
 
@@ -589,10 +591,25 @@ def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: 
 
 def _missing_flags(scan: ScanSide, d2: np.ndarray, tri: np.ndarray, params: Params) -> np.ndarray:
     """FLAG_MISSING where the warped vertex is farther than ``missing_mm`` from the scan or
-    its closest point lies on a border triangle (the scan ends there)."""
+    its closest point lies on a border triangle (the scan ends there) more than
+    ``missing_mm / 2`` away."""
     far = np.sqrt(d2) > params.missing_mm
     edge = scan.border_face[tri] & (np.sqrt(d2) > 0.5 * params.missing_mm)
     return np.where(far | edge, FLAG_MISSING, 0).astype(np.uint8)
+
+
+def _beyond(scan: ScanSide, points: np.ndarray, tri: np.ndarray, bary: np.ndarray, params: Params) -> np.ndarray:
+    """(P,) bool, ``params.border == "beyond"``: the vertices ``points`` (P,3) whose closest
+    scan point (``tri``, ``bary``) is clamped onto the scan's boundary with the vertex off it
+    sideways (:func:`~facepipe.register.surface.beyond_boundary`). Their closest point is
+    no correspondence (the true point lies where the scan does not reach, or the vertex is
+    a little off along the surface): snapping them pulls them inwards, towards the scan's
+    middle, so they are not snapped, and carry no data term in the refinement. All False
+    for ``border = "face"`` (before: they were snapped)."""
+    if params.border != "beyond":
+        return np.zeros(len(points), bool)
+    C = on_surface(scan.V, scan.F, tri, bary)
+    return beyond_boundary(points, C, tri, bary, scan.boundary_opposite, scan.face_normals())
 
 
 def _confidence(flags: np.ndarray, spread: np.ndarray, params: Params) -> np.ndarray:
@@ -630,12 +647,15 @@ def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start
     rp = RefineParams(schedule=tuple(params.arap_schedule), iterations=params.arap_iterations,
                       landmark_weight=params.arap_landmark_weight, prior_weight=params.arap_prior_weight,
                       robust_mm=params.arap_robust_mm, area_weights=params.arap_area_weights)
+    beyond = params.border == "beyond"
     Y, _, C, tri = arap_refine(scan.query, scan.face_normals(), scan.border_face, rest, proto.faces, start, li, lp,
-                               rp, solver=proto.arap_solver(rest, params.arap_weights))
-    d2 = ((Y - C) ** 2).sum(1)
+                               rp, solver=proto.arap_solver(rest, params.arap_weights),
+                               boundary_opposite=scan.boundary_opposite if beyond else None)
+    d2, tri, bary = scan.query.query(Y)
+    C = on_surface(scan.V, scan.F, tri, bary)
     miss = _missing_flags(scan, d2, tri, params)
     flags = (flags & FLAG_DISAGREE) | miss
-    X = np.where(flags[:, None] > 0, Y, C)
+    X = np.where(((flags > 0) | _beyond(scan, Y, tri, bary, params))[:, None], Y, C)
     return X, flags
 
 
@@ -671,9 +691,10 @@ def _geodesic(scan, proto, used, scan_lm, params: Params, W, Ce, cands, cache, t
         dst = np.concatenate([lm_dst, Y[sel]])
         W = tps_warp(src, dst, params.refine_smoothing)(proto.vertices)
         d2, tri, bary = scan.query.query(W)
-        Y = on_surface(scan.V, scan.F, tri, bary)
+        off = _beyond(scan, W, tri, bary, params)
+        Y = np.where(off[:, None], W, on_surface(scan.V, scan.F, tri, bary))
         flags = _missing_flags(scan, d2, tri, params)
-        good = (flags == 0) & (np.linalg.norm(Y - X, axis=1) < params.agree_mm) | ((flags == 0) & (n_agree == 0))
+        good = ~off & ((flags == 0) & (np.linalg.norm(Y - X, axis=1) < params.agree_mm) | ((flags == 0) & (n_agree == 0)))
     flags = flags | np.where(spread > params.disagree_mm, FLAG_DISAGREE, 0).astype(np.uint8)
     Y = np.where((flags & FLAG_MISSING)[:, None] > 0, W, Y)
     return Y, spread, flags, W

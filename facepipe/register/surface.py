@@ -53,3 +53,27 @@ def barycentric(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
 def on_surface(vertices: np.ndarray, faces: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
     """Points (Q,3) at barycentrics ``bary`` (Q,3) in triangles ``tri`` (Q,) of a mesh (N,3)/(M,3)."""
     return np.einsum("qk,qkd->qd", bary, np.asarray(vertices)[np.asarray(faces)[tri]])
+
+
+def boundary_opposite(faces: np.ndarray) -> np.ndarray:
+    """(M,3) bool: whether the edge opposite corner k of each triangle (faces (M,3)) is on the
+    mesh boundary (no other triangle shares it)."""
+    F = np.asarray(faces, np.int64)
+    e = np.sort(np.stack([F[:, [1, 2]], F[:, [2, 0]], F[:, [0, 1]]], 1).reshape(-1, 2), 1)   # opposite corners 0,1,2
+    _, inv, cnt = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+    return (cnt[inv.reshape(-1)] == 1).reshape(-1, 3)
+
+
+def beyond_boundary(points: np.ndarray, closest: np.ndarray, tri: np.ndarray, bary: np.ndarray,
+                    opposite: np.ndarray, face_normals: np.ndarray, tol_mm: float = 1e-3) -> np.ndarray:
+    """(Q,) bool: the closest surface point of each of ``points`` (Q,3) lies on the mesh's
+    boundary (``closest`` (Q,3) in triangles ``tri`` (Q,) at ``bary`` (Q,3); ``opposite``
+    from :func:`boundary_opposite`) and the point is off that boundary sideways (its offset
+    from the closest point has a component along the triangle's plane over ``tol_mm``): the
+    point is beyond the end of the surface, where the surface does not continue, so the
+    closest point is not its correspondence but an inward-biased clamp onto the border."""
+    on_edge = ((bary <= 1e-7) & opposite[tri]).any(1)
+    d = np.asarray(points, np.float64) - closest
+    n = face_normals[tri]
+    tang = d - (d * n).sum(1, keepdims=True) * n
+    return on_edge & (np.linalg.norm(tang, axis=1) > tol_mm)
