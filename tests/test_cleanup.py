@@ -257,6 +257,22 @@ def test_region_drops_points_beyond_the_prototype_border():
     assert np.allclose(d, [0.0, 0.0, 6.0, 6.0], atol=1e-6)
 
 
+def test_landmark_snap_moves_along_the_normal_only():
+    """A landmark beside a surface that bridges it (an eye corner under the smoothed surface)
+    is moved onto the surface's plane, not slid sideways to the nearest edge; ``closest``
+    is the closest surface point."""
+    from facepipe.cleanup.pipeline import snap_landmarks
+
+    V, F = grid_mesh(11, 2.0)                                     # a 20 x 20 mm patch at z = 0
+    pts = np.array([[10.0, 10.0, 1.5], [24.0, 10.0, -1.0]])       # over the inside; 4 mm beside the border
+    d, q = snap_landmarks(pts, V, F, "normal")
+    assert np.allclose(q, [[10.0, 10.0, 0.0], [24.0, 10.0, 0.0]], atol=1e-9) and np.allclose(d, [1.5, 1.0])
+    d, q = snap_landmarks(pts, V, F, "closest")
+    assert np.allclose(q, [[10.0, 10.0, 0.0], [20.0, 10.0, 0.0]], atol=1e-9)
+    with pytest.raises(ValueError, match="landmark_snap"):
+        snap_landmarks(pts, V, F, "nearest")
+
+
 def test_crop_keeps_the_face_and_drops_what_is_far():
     from facepipe.cleanup.pipeline import CleanupParams as P, crop_mask, crop_reach_mm
 

@@ -14,7 +14,7 @@ from the scan and its landmarks:
 4. lips separated along the contact crease between the prototype's inner mouth corners
    (:mod:`facepipe.cleanup.lips`);
 5. smoothing and isotropic remeshing (:mod:`facepipe.cleanup.remesh`);
-6. landmarks snapped to the cleaned surface, and a record of what was done.
+6. landmarks snapped to the cleaned surface (along its normal), and a record of what was done.
 
 The output stays in the scan's coordinate frame, only scaled to millimetres.
 """
@@ -40,7 +40,7 @@ from facepipe.cleanup.surface import (cell_faces, fair_fit, fix_pinches, make_gr
 from facepipe.errors import InputError
 from facepipe.io import Mesh
 from facepipe.geom.topology import mesh_summary
-from facepipe.geom.triangles import vertex_normals
+from facepipe.geom.triangles import face_normals, vertex_normals
 
 
 @dataclass(frozen=True)
@@ -79,6 +79,7 @@ class CleanupParams:
     crease_probe_mm: float = 3.0        # the crease's valley measure looks this far up and down
     cut_at_inner_corners: bool = True   # the slit ends at the warped prototype's inner mouth corners (60, 64), not at 48/54
     snap_cut: bool = True               # the cut's edges are moved onto the crease polyline
+    landmark_snap: str = "normal"       # landmarks onto the cleaned surface: along its normal only, or "closest" point
     mouth_margin_mm: float = 4.0        # the lips and this margin around them always carry surface
     target_vertices: int = 10000        # working resolution of the cleaned mesh
     remesh_iterations: int = 3          # isotropic remeshing iterations
@@ -105,6 +106,25 @@ def _closest(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> tuple[np.ndarr
 
     d2, _, c = igl.point_mesh_squared_distance(np.asarray(points, np.float64), V, F.astype(np.int64))
     return np.sqrt(d2), c
+
+
+def snap_landmarks(points: np.ndarray, V: np.ndarray, F: np.ndarray, how: str) -> tuple[np.ndarray, np.ndarray]:
+    """Landmarks (K,3) mm onto the surface (V (N,3), F (M,3)): ``"closest"`` surface point, or
+    ``"normal"``: only the closest point's offset along its triangle's normal, so a landmark on
+    a concave feature the smoothed surface bridges (an eye corner) moves onto the surface's
+    tangent plane instead of sliding sideways to where the bridge is nearest. Returns the
+    distances moved (K,) mm and the snapped points (K,3)."""
+    import igl
+
+    p = np.asarray(points, np.float64)
+    d2, tri, c = igl.point_mesh_squared_distance(p, V, F.astype(np.int64))
+    if how == "closest":
+        return np.sqrt(d2), c
+    if how != "normal":
+        raise ValueError(f"landmark_snap must be 'normal' or 'closest', not {how!r}")
+    n = face_normals(V, F[tri])  # unit; a zero-area triangle's (0,0,0) leaves its landmark in place
+    snapped = p + np.einsum("ij,ij->i", c - p, n)[:, None] * n
+    return np.linalg.norm(snapped - p, axis=1), snapped
 
 
 def beyond_border_mm(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -375,7 +395,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     if C is not None:
         _, k = cKDTree(V[used]).query(out_V)
         colors = C[used][k]
-    d_after, snapped = _closest(np.array([lm[n] for n in names]), out_V, RF)
+    d_after, snapped = snap_landmarks(np.array([lm[n] for n in names]), out_V, RF, p.landmark_snap)
     out_lm = {n: snapped[i] for i, n in enumerate(names)}
     summary = mesh_summary(out_V, RF)
     if summary["components"] != 1:
