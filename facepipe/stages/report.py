@@ -121,8 +121,10 @@ def _register_section(path) -> Section | None:
     if not records:
         return None
     rows = []
-    for m in ("paper", "geodesic", "euclidean", "single_embedding", "single_embedding_worst", "rigid_icp", "nicp",
-              "geodesic_embeddings", "geodesic_no_refine", "geodesic_prior02"):
+    issue_rows = ("paper", "geodesic", "euclidean", "single_embedding", "single_embedding_worst", "rigid_icp", "nicp")
+    ablations = sorted(n[len("register_"):-len("_s_per_scan")] for n in records
+                       if n.endswith("_s_per_scan") and n[len("register_"):-len("_s_per_scan")] not in issue_rows)
+    for m in [m for m in issue_rows if f"register_{m}_s_per_scan" in records] + ablations:
         row = [m] + [records.get(f"register_{m}_{c}_{k}_mm", float("nan")) for c in ("neutral", "moderate", "extreme")
                      for k in ("mean", "p95")] + [records.get(f"register_{m}_s_per_scan", float("nan"))]
         rows.append(row)
@@ -132,7 +134,8 @@ def _register_section(path) -> Section | None:
                    "`geodesic` is the stage's default (code method `dense`: Euclidean TPS + closest point + TPS "
                    "re-warp + ARAP refinement; it computes no geodesics). The geodesic-embedding candidates are "
                    "measured and off by default: `geodesic_embeddings` is the same refinement started from them "
-                   "(conditioning-gated); `geodesic_no_refine` and `geodesic_prior02` are the other ablations.",
+                   "(conditioning-gated); the other `geodesic_*` rows are ablations of the default "
+                   "(facepipe/bench/register.py says what each changes).",
                    [("one extreme scan: a geodesic embedding; Euclidean-only, paper and project results by error",
                      fig)] if fig.is_file() else [],
                    ["method", "neutral mean", "neutral p95", "moderate mean", "moderate p95", "extreme mean",
