@@ -349,9 +349,13 @@ def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> di
             scan = ScanSide(mesh.vertices, mesh.faces, params)
             from facepipe.register.registration import select_landmarks
             used, _ = select_landmarks(scan, lm, proto, params, [])
-            Y = nicp(mesh.vertices, mesh.faces, lm, proto, used)
-            secs["nicp"].append(time.perf_counter() - t0)
-            errs["nicp"][cls].append(score(Y, X, seen))
+            try:
+                Y = nicp(mesh.vertices, mesh.faces, lm, proto, used)
+            except (RuntimeError, ValueError, np.linalg.LinAlgError) as e:  # trimesh's solve: "exactly singular"
+                failed["nicp"].append(f"{item}: {e}")
+            else:
+                secs["nicp"].append(time.perf_counter() - t0)
+                errs["nicp"][cls].append(score(Y, X, seen))
         if log:
             log(item, cls, {m: round(float(errs[m][cls][-1].mean()), 2) for m in errs if errs[m][cls]})
     return {"errors": errs, "seconds": secs, "classes": classes, "flagged_seen": flagged, "failed": failed,
