@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pyopencl as cl
+import pytest
 
 from facepipe import cli
 from facepipe.device import ENV_VAR
@@ -129,3 +130,25 @@ def test_bench_writes_under_the_pipeline_build_dir_from_any_directory(tmp_path, 
     assert seen == [PROJECT_ROOT / "build/bench", tmp_path / "b/bench"]
     assert measured == [PROJECT_ROOT / "build", tmp_path / "b"]
     assert not (tmp_path / "build").exists()
+
+
+def test_a_failing_benchmark_module_costs_only_its_own_records(tmp_path, monkeypatch, capsys):
+    import json
+    import sys
+    import types
+
+    import facepipe.bench
+    from facepipe.errors import FacepipeError
+
+    def broken(quick):
+        raise RuntimeError("Factor is exactly singular")
+
+    rec = {"name": "good_ms", "value": 1.0, "unit": "ms", "better": "lower", "context": {}}
+    monkeypatch.setitem(sys.modules, "facepipe.bench.fake_bad", types.SimpleNamespace(benchmarks=broken))
+    monkeypatch.setitem(sys.modules, "facepipe.bench.fake_good",
+                        types.SimpleNamespace(benchmarks=lambda quick: [dict(rec)]))
+    with pytest.raises(FacepipeError, match="fake_bad.*exactly singular"):
+        facepipe.bench.run_all(tmp_path, only=["fake_bad", "fake_good"])
+    assert [r["name"] for r in json.loads((tmp_path / "results.json").read_text())] == ["good_ms"]
+    assert "module fake_bad failed" in (tmp_path / "results.md").read_text()
+    assert "Traceback" in capsys.readouterr().err

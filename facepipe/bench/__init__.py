@@ -13,9 +13,11 @@ import os
 import platform
 import pkgutil
 import time
+import traceback
 from pathlib import Path
 
 from facepipe.atomic import write_text
+from facepipe.errors import FacepipeError
 
 BETTER = ("lower", "higher")
 
@@ -79,22 +81,43 @@ def table(records: list[dict]) -> str:
 
 
 def run_all(out_dir: Path, quick: bool = False, only: list[str] | None = None) -> list[dict]:
-    """Run the benchmark modules, write ``results.json`` and ``results.md``; return the records."""
+    """Run the benchmark modules, write ``results.json`` and ``results.md``; return the records.
+
+    The files are rewritten after every module, so a module that fails (its traceback is
+    printed) loses only its own records: the others still run, and the run then ends with
+    a :class:`~facepipe.errors.FacepipeError` naming the failed modules.
+    """
     shared = machine()
-    records = []
+    records: list[dict] = []
+    failed: dict[str, str] = {}
+    out_dir.mkdir(parents=True, exist_ok=True)
     for name in only or modules():
         start = time.time()
         print(f"bench: {name} ...", flush=True)
-        module = importlib.import_module(f"facepipe.bench.{name}")
-        for rec in module.benchmarks(quick=quick):
-            check_record(rec, name)
-            rec["context"] = {**shared, **rec["context"], "module": name, "quick": quick}
-            records.append(rec)
-        print(f"bench: {name} done in {time.time() - start:.1f} s", flush=True)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_text(out_dir / "results.json", json.dumps(records, indent=1))
-    md = f"# facepipe benchmarks\n\nmachine: {shared['cpu']}, {shared['cores']} cores; device: {shared['device']}\n\n"
-    write_text(out_dir / "results.md", md + table(records) + "\n")
+        try:
+            module = importlib.import_module(f"facepipe.bench.{name}")
+            new = [check_record(rec, name) for rec in module.benchmarks(quick=quick)]
+        except Exception as exc:  # one module's failure must not cost the others' results
+            traceback.print_exc()
+            failed[name] = f"{type(exc).__name__}: {exc}"
+            print(f"bench: {name} FAILED after {time.time() - start:.1f} s", flush=True)
+        else:
+            for rec in new:
+                rec["context"] = {**shared, **rec["context"], "module": name, "quick": quick}
+            records += new
+            print(f"bench: {name} done in {time.time() - start:.1f} s", flush=True)
+        _write_results(out_dir, shared, records, failed)
     print(table(records))
     print(f"\nwrote {out_dir / 'results.json'} and {out_dir / 'results.md'}")
+    if failed:
+        raise FacepipeError("benchmark module(s) failed: " + "; ".join(f"{n} ({e})" for n, e in failed.items())
+                            + f"; the other modules' records are in {out_dir / 'results.json'}")
     return records
+
+
+def _write_results(out_dir: Path, shared: dict, records: list[dict], failed: dict[str, str]) -> None:
+    write_text(out_dir / "results.json", json.dumps(records, indent=1))
+    md = f"# facepipe benchmarks\n\nmachine: {shared['cpu']}, {shared['cores']} cores; device: {shared['device']}\n\n"
+    if failed:
+        md += "".join(f"**module {n} failed**: {e}\n\n" for n, e in failed.items())
+    write_text(out_dir / "results.md", md + table(records) + "\n")
