@@ -15,6 +15,7 @@ from facepipe.cleanup import CleanupParams, clean_scan
 from facepipe.cleanup import lips, region, repair, surface
 from facepipe.errors import InputError
 from facepipe.geom.topology import boundary_loops, connected_components, manifoldness
+from facepipe.geom.triangles import face_areas
 from facepipe.io import Mesh, read_landmarks, read_mesh, write_landmarks, write_mesh
 from facepipe.io.ict import load_ict
 from facepipe.synth.closure import Closure
@@ -109,6 +110,7 @@ def test_real_like_scan_becomes_one_clean_surface_in_mm(real_like, real_clean):
     assert out.vertices[:, 2].max() < lm["30"][2] * 1000 + 5
     assert rep["repaired"]["meshing_merge_close_vertices"] > 0
     assert rep["repaired"]["spike_faces"] > 0
+    assert face_areas(out.vertices, out.faces).min() > 1e-3     # no triangle collapsed (the cut's snap)
     assert 0.0 < rep["cpu_seconds"] and 0.0 < rep["seconds"]     # the bench's speed reads cpu_seconds
 
 
@@ -143,6 +145,19 @@ def test_cut_edges_lie_on_the_crease_polyline():
     d = poly[2] - poly[1]
     t = (pts[2] - poly[1]) @ d / (d @ d)
     assert np.allclose(out[2], poly[1] + t * d)
+
+
+def test_snapping_the_cut_never_collapses_a_triangle():
+    """Two edge vertices that would land on the same crease point (past its end) keep the
+    triangle between them: the move that would collapse or flip it is taken back."""
+    V, F = grid_mesh(5, 1.0)                                     # 4 x 4 mm patch, vertices on a 1 mm grid
+    path = np.array([5, 6, 7])                                   # three vertices of the row y = 1
+    targets = np.array([[1.0, 1.3, 0.0], [1.0, 1.3, 0.0], [2.0, 1.3, 0.0]])  # 5 and 6 onto one point
+    out = lips.move_keeping_triangles(V, F, path, targets)
+    assert face_areas(out, F).min() > 0.05
+    assert np.allclose(out[7], targets[2])                       # the harmless move is made
+    assert not np.allclose(out[5], out[6])
+    assert np.allclose(lips.move_keeping_triangles(V, F, path[2:], targets[2:])[7], targets[2])
 
 
 # ----------------------------------------------------------------------------- steps

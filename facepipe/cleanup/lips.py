@@ -180,6 +180,33 @@ def onto_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
     return c[np.arange(len(q)), k]
 
 
+def move_keeping_triangles(vertices: np.ndarray, faces: np.ndarray, index: np.ndarray, targets: np.ndarray,
+                           min_ratio: float = 0.1) -> np.ndarray:
+    """``vertices`` (N,3) with ``vertices[index]`` moved to ``targets`` (K,3), except the moves
+    that would collapse or flip a triangle of ``faces`` (M,3): a triangle whose area falls below
+    ``min_ratio`` of its area before, or whose normal turns by more than 90°, gets its moved
+    corners put back (repeated until none does). Two path vertices that snap onto the same
+    point of the crease (past its end) would otherwise leave a zero-area triangle."""
+    from facepipe.geom.triangles import face_cross
+
+    before = face_cross(vertices, faces)
+    area0 = np.linalg.norm(before, axis=1)
+    moved = np.zeros(len(vertices), bool)
+    moved[index] = True
+    touched = moved[faces].any(1)
+    out = vertices.copy()
+    out[index] = targets
+    while True:
+        after = face_cross(out, faces)
+        bad = touched & ((np.linalg.norm(after, axis=1) < min_ratio * area0)
+                         | (np.einsum("ij,ij->i", after, before) <= 0.0))
+        back = np.unique(faces[bad][moved[faces[bad]]])
+        if not len(back):
+            return out
+        out[back] = vertices[back]
+        moved[back] = False
+
+
 def _edge_graph(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, sparse.csr_matrix]:
     e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
     e = np.unique(e, axis=0)

@@ -382,8 +382,19 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
             if p.snap_cut:
                 # the cut's edges onto the crease itself (the mesh path zigzags along edges
                 # about it, and smoothing has lifted the mesh out of the crease's bottom)
-                RV[vpath] = lipsmod.onto_polyline(RV[vpath], polyline)
-                RV[n_before:] = RV[orig]
+                # (the slit's twin vertices move with theirs; no move may collapse a triangle)
+                goal = RV.copy()
+                goal[vpath] = lipsmod.onto_polyline(RV[vpath], polyline)
+                dup = np.arange(n_before, len(RV))
+                goal[dup] = goal[orig]
+                moved = np.concatenate([vpath, dup])
+                while True:
+                    new = lipsmod.move_keeping_triangles(RV, RF, moved, goal[moved])
+                    apart = ~(new[orig] == new[dup]).all(1)   # one twin moved, the other taken back
+                    if not apart.any():
+                        break
+                    moved = np.setdiff1d(moved, np.concatenate([orig[apart], dup[apart]]))
+                RV = new
             cut_len = float(np.linalg.norm(np.diff(RV[vpath], axis=0), axis=1).sum())
         else:
             warnings.append("the lip crease could not be traced on the mesh: lips not separated")
