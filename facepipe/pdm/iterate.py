@@ -46,21 +46,8 @@ surface under them and the candidates agreed) and a per-scan registration qualit
    With a reference, the PCA's missing vertices start from step 0's fill every iteration
    (EM), so a model fill is never learned back as data. Each iteration is a function of
    (x₀, the PDM of the previous placements) only: a fixed-point iteration, not a drift
-   towards the model.
-
-   Measured on the sample (2-core VM, the registration stage's outputs of main 5c863a4,
-   seen-vertex error against the truth, neutral / moderate / extreme mean mm; step 0:
-   1.911 / 2.086 / 2.824): the earlier form — the *previous iteration's* shapes pulled
-   half-way to the model and snapped to the closest point, untrusted vertices re-placed
-   from the model, fills learned back — drifted (8 iterations: 2.039 / 2.050 / 2.986,
-   first iteration extreme 3.019, not converged); this form converges in 5 iterations
-   (changes 0.55, 0.51, 0.23, 0.11, 0.05 mm) at 1.890 / 2.053 / 2.787, first iteration
-   1.910 / 2.077 / 2.818. Measured by leaving one piece out (with the crude PDM pulling
-   every scan): fills learned back 1.900 / 2.052 / 2.795, no shrinkage 1.898 / 2.057 /
-   2.789, untrusted re-placed 1.905 / 2.054 / 2.788; one μ for every scan: first
-   iteration extreme 2.954; the crude PDM pulling the scans outside it: first iteration
-   extreme 2.847 (it holds few extreme expressions). After convergence the error may
-   wobble by a few µm–0.02 mm between iterations (a fixed-point iteration, not a descent).
+   towards the model. After convergence the placements may still move by a few µm–0.02 mm
+   between iterations (a fixed-point iteration, not a descent).
 4. Repeat 1–3 with the PDM of all scans until the mean vertex change between two
    iterations is below ``tol_mm``. A scan whose trusted vertices stay further than
    ``poor_rms_mm`` (RMS) from their fit by the final PDM of all scans is flagged as poorly
