@@ -101,11 +101,14 @@ class CleanResult:
     report: dict[str, Any] = field(default_factory=dict)
 
 
-def _closest(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _closest(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest surface points of ``points`` (K,3) on the mesh V (N,3), F (M,3): distances (K,),
+    the points (K,3) and the unit normals (K,3) of their triangles (zero-area: (0,0,0))."""
     import igl
 
-    d2, _, c = igl.point_mesh_squared_distance(np.asarray(points, np.float64), V, F.astype(np.int64))
-    return np.sqrt(d2), c
+    q = np.asarray(points, np.float64)
+    d2, tri, c = igl.point_mesh_squared_distance(q, np.asarray(V, np.float64), np.asarray(F, np.int64))
+    return np.sqrt(d2), c, face_normals(V, np.asarray(F)[tri])
 
 
 def snap_landmarks(points: np.ndarray, V: np.ndarray, F: np.ndarray, how: str) -> tuple[np.ndarray, np.ndarray]:
@@ -114,16 +117,13 @@ def snap_landmarks(points: np.ndarray, V: np.ndarray, F: np.ndarray, how: str) -
     a concave feature the smoothed surface bridges (an eye corner) moves onto the surface's
     tangent plane instead of sliding sideways to where the bridge is nearest. Returns the
     distances moved (K,) mm and the snapped points (K,3)."""
-    import igl
-
-    p = np.asarray(points, np.float64)
-    d2, tri, c = igl.point_mesh_squared_distance(p, V, F.astype(np.int64))
-    if how == "closest":
-        return np.sqrt(d2), c
-    if how != "normal":
+    if how not in ("closest", "normal"):
         raise ValueError(f"landmark_snap must be 'normal' or 'closest', not {how!r}")
-    n = face_normals(V, F[tri])  # unit; a zero-area triangle's (0,0,0) leaves its landmark in place
-    snapped = p + np.einsum("ij,ij->i", c - p, n)[:, None] * n
+    p = np.asarray(points, np.float64)
+    d, c, n = _closest(p, V, F)
+    if how == "closest":
+        return d, c
+    snapped = p + np.einsum("ij,ij->i", c - p, n)[:, None] * n   # a zero-area triangle: left in place
     return np.linalg.norm(snapped - p, axis=1), snapped
 
 
@@ -131,15 +131,10 @@ def beyond_border_mm(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     """Sideways distance (N,) mm of face-frame points (N,3) beyond the border of the surface
     (vertices (P,3), faces (T,3)): the part of each point's offset from its closest surface
     point that lies in that triangle's plane (zero for a point straight over the inside)."""
-    import igl
-
     q = np.asarray(points, np.float64)
     if not len(q):
         return np.zeros(0)
-    _, tri, c = igl.point_mesh_squared_distance(q, np.asarray(vertices, np.float64), faces.astype(np.int64))
-    T = vertices[faces[tri]]
-    n = np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    _, c, n = _closest(q, vertices, faces)
     off = q - c
     return np.linalg.norm(off - (off * n).sum(1, keepdims=True) * n, axis=1)
 
@@ -216,7 +211,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     if len(Fk) == 0:
         raise InputError(path, "no piece of the scan is large enough to be a face", item)
     names = list(lm)
-    d_lm, _ = _closest(np.array([lm[n] for n in names]), V, Fk)
+    d_lm, _, _ = _closest(np.array([lm[n] for n in names]), V, Fk)
     before = {n: float(d) for n, d in zip(names, d_lm)}
     if np.median(d_lm) > p.landmark_max_mm:
         raise InputError(path, f"no surface near the landmarks (median distance {np.median(d_lm):.1f} mm, "
