@@ -61,7 +61,8 @@ def _runner(args):
         if scheduler:
             raise FacepipeError("--workers N starts a local cluster; with --scheduler the workers are the scheduler's")
         jobs = args.workers
-    return Runner(pipeline, jobs=jobs, executor=executor, scheduler=scheduler)
+    only = [i for arg in getattr(args, "items", None) or [] for i in arg.split(",") if i] or None
+    return Runner(pipeline, jobs=jobs, executor=executor, scheduler=scheduler, only_items=only)
 
 
 def cmd_run(args) -> int:
@@ -86,6 +87,16 @@ def cmd_status(args) -> int:
             print(f"{'':<{width}}    {i['state']:<8} {i['item']}: {i['reason']}")
         if not args.verbose and len(shown) > 5:
             print(f"{'':<{width}}    ... {len(shown) - 5} more (facepipe status -v)")
+    return 0
+
+
+def cmd_prune(args) -> int:
+    found = _runner(args).prune(dry_run=args.dry_run)
+    verb = "would remove" if args.dry_run else "removed"
+    for stage, item, files in found:
+        print(f"{stage}/{item}: {verb} {len(files)} file(s)" + "".join(f"\n    {f}" for f in files if args.verbose))
+    n = sum(len(files) for _s, _i, files in found)
+    print(f"{len(found)} item(s) no longer in the pipeline; {verb} {n} file(s)")
     return 0
 
 
@@ -214,6 +225,9 @@ def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
         p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="run the items on this Dask scheduler's workers")
         p.add_argument("--workers", type=int, metavar="N", help="--executor dask: start a local cluster of N worker processes")
         p.add_argument("--force", action="store_true", help="rerun the named stages even when up to date")
+        p.add_argument("--items", action="append", metavar="ID[,ID...]",
+                       help="only these items (scans, images) of the per-item stages; per = \"all\" stages are "
+                            "not run (with --force: rerun just these items)")
         p.add_argument("--dry-run", action="store_true", help="only say what would run, and why")
 
     p = sub.add_parser("run", help="run what is stale, in dependency order")
@@ -224,6 +238,12 @@ def build_parser(stage_names: list[str]) -> argparse.ArgumentParser:
     p = sub.add_parser("status", help="per stage: done / stale / failed / missing items, with reasons")
     p.add_argument("-v", "--verbose", action="store_true", help="list every item that is not done")
     p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("prune", help="remove the outputs, manifests, logs and failure records of items the "
+                                     "pipeline no longer has (a scan removed from its dataset, a removed stage)")
+    p.add_argument("--dry-run", action="store_true", help="only list what would be removed")
+    p.add_argument("-v", "--verbose", action="store_true", help="list every file")
+    p.set_defaults(func=cmd_prune)
 
     p = sub.add_parser("info", help="OpenCL platforms and devices, and which one the pipeline uses")
     p.set_defaults(func=cmd_info)

@@ -553,11 +553,15 @@ class Runner:
     address, or None to start a local cluster of ``jobs`` worker processes for the run).
     ``retries``: how often an item whose worker died is run again before it is
     quarantined (default: the pipeline's ``[pipeline] worker_retries``).
+    ``only_items``: restrict the per-item stages to these item ids (``run --items``);
+    ``per = "all"`` stages built from per-item outputs are then not run (``--force``
+    reruns only the named items).
     """
 
     def __init__(self, pipeline: Pipeline, jobs: int = 1, out=sys.stderr, executor: str | None = None,
-                 scheduler: str | None = None, retries: int | None = None):
+                 scheduler: str | None = None, retries: int | None = None, only_items: Iterable[str] | None = None):
         self.p = pipeline
+        self.only_items = set(only_items) if only_items else None  # run just these items of per-item stages
         self.build = BuildDir(pipeline.build_dir)
         self.build.check_is_dir()
         self.jobs = max(1, jobs)
@@ -596,7 +600,18 @@ class Runner:
         for item in items:
             if not isinstance(item, str) or not ITEM_ID.match(item) or item == ALL:
                 raise ConfigError(spec.path, "items", f"bad item id {item!r}: use letters, digits, '.', '_', '-'")
+        if self.only_items is not None:
+            items = [i for i in items if i in self.only_items]
         return items
+
+    def possible_items(self, stage: str) -> set[str]:
+        """Every item ``stage`` has with the datasets as they are now, whether its upstream items are done or not."""
+        spec = self.p.stages[stage]
+        if spec.per == "all":
+            return {ALL}
+        if spec.items[0] == "stage":
+            return set().union(*(self.possible_items(s) for s in spec.item_stages))
+        return set(self.item_list(spec))
 
     def _outputs(self, spec: StageSpec, item: str) -> dict[str, Path]:
         """Final output paths: the templates' ``build/`` is the pipeline's build directory."""
@@ -738,6 +753,9 @@ class Runner:
         """
         order = self.p.closure(targets) if targets else list(self.p.stages)
         forced = set(targets or order) if force else set()
+        if self.only_items is not None:
+            self._check_only_items(order)
+            forced = {s for s in forced if self.p.stages[s].per == "item"}
         self.build.check_writable()
         with _sigterm_raises(), BuildLock(self.build.state / "lock"):
             removed = self.clean_temporaries()
@@ -764,7 +782,29 @@ class Runner:
             return EXIT_FAILED_ITEMS
         return 0
 
+    def _reduces_items(self, stage: str) -> bool:
+        """True for a ``per = "all"`` stage that is built from per-item stages' outputs (directly or further up)."""
+        return self.p.stages[stage].per == "all" and any(
+            self.p.stages[s].per == "item" for s in self.p.closure([stage]) if s != stage)
+
+    def _check_only_items(self, order: list[str]) -> None:
+        """Every ``--items`` id must be an item of some per-item stage of the run, or it is a typo."""
+        saved, self.only_items = self.only_items, None
+        try:
+            known = set().union(*(self.possible_items(s) for s in order if self.p.stages[s].per == "item"))
+        finally:
+            self.only_items = saved
+        unknown = sorted(self.only_items - known)
+        if unknown:
+            stages = ", ".join(s for s in order if self.p.stages[s].per == "item") or "none"
+            raise FacepipeError(f"--items: no per-item stage of this run ({stages}) has item(s) "
+                                f"{', '.join(unknown)}; it has e.g. {', '.join(sorted(known)[:6])}")
+
     def _run_stage(self, stage: str, force: bool, dry_run: bool) -> int:
+        if self.only_items is not None and self._reduces_items(stage):
+            print(f"{stage}: not run (--items: a per = \"all\" stage is built from every item; "
+                  "run it without --items)", file=self.out)
+            return 0
         plans = self.plan_stage(stage, force)
         todo = [pl for pl in plans if pl.state == "run"]
         blocked = [pl for pl in plans if pl.state == "blocked"]
@@ -952,6 +992,48 @@ class Runner:
             if blind_breaks > self.retries + 1:
                 raise RunStopped(f"worker processes keep dying without holding an item "
                                  f"({', '.join(describe_exit(c) for c in codes.values())}); the run stopped")
+
+    # -- pruning
+
+    def orphans(self) -> list[tuple[str, str, list[Path]]]:
+        """Items with state in the build directory that the pipeline no longer has: (stage, item, files).
+
+        An item is an orphan when its stage left the pipeline or its id is not among
+        :meth:`possible_items` (a scan removed from the dataset). ``files``: its outputs
+        as its manifest records them, the manifest, failure record and log, where they exist.
+        """
+        kept = set()  # outputs a current item records: never removed, whatever an orphan's manifest says
+        found: dict[tuple[str, str], list[Path]] = {}
+        for kind in ("manifest", "failed"):
+            for record in sorted((self.build.state / kind).glob("*/*.json")):
+                stage, item = record.parent.name, record.stem
+                current = stage in self.p.stages and item in self.possible_items(stage)
+                manifest = read_record(record) if kind == "manifest" else None
+                outputs = [self.build.root / rel for rel in (manifest or {}).get("outputs", {}).values()]
+                if current:
+                    kept.update(outputs)
+                    continue
+                files = found.setdefault((stage, item), [])
+                files += outputs + [record]
+        result = []
+        for (stage, item), files in found.items():
+            files = [f for f in dict.fromkeys(files + [self.build.log(stage, item)])
+                     if f not in kept and f.is_file() and f.resolve().is_relative_to(self.build.root.resolve())]
+            result.append((stage, item, files))
+        return result
+
+    def prune(self, dry_run: bool = False) -> list[tuple[str, str, list[Path]]]:
+        """Remove the files of :meth:`orphans` (under the build lock); returns what was (or would be) removed."""
+        if not self.build.state.is_dir():
+            return []
+        with BuildLock(self.build.state / "lock"):
+            found = self.orphans()
+            if not dry_run:
+                for _stage, _item, files in found:
+                    for f in files:
+                        with contextlib.suppress(FileNotFoundError):
+                            f.unlink()
+        return found
 
     # -- status
 

@@ -54,6 +54,22 @@ def test_rerun_does_no_work(built):
     assert "up to date" in again.stderr
 
 
+def test_forced_rerun_of_one_scan_changes_nothing_downstream(built):
+    """Cleanup and registration are deterministic and their records hold no times or paths:
+    rerunning one scan through both writes the same bytes, so the reduce stages stay up to date."""
+    build, _ = built
+    item = sorted(p.stem for p in (build / ".facepipe/manifest/register").glob("*.json"))[0]
+    before = {p: p.read_bytes() for p in (build / "clean").glob(f"{item}.*")} | \
+             {p: p.read_bytes() for p in (build / "register").glob(f"{item}.*")}
+    forced = facepipe(build, "run", "cleanup", "register", "--items", item, "--force")
+    assert forced.returncode == 0, forced.stderr
+    assert "cleanup: ran 1," in forced.stderr and "register: ran 1," in forced.stderr, forced.stderr
+    assert {p: p.read_bytes() for p in before} == before, "a rerun of the same scan wrote other bytes"
+    again = facepipe(build, "run", "-j", "2")
+    assert again.returncode == 0, again.stderr
+    assert " ran " not in again.stderr, again.stderr
+
+
 def test_changed_param_reruns_only_what_it_affects(built):
     build, _ = built
     pipeline = load_pipeline(PROJECT_ROOT / "pipeline.toml")

@@ -7,6 +7,7 @@ or three stage files and a stage module whose items record each execution in
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
@@ -681,3 +682,52 @@ def test_one_worker_pool_serves_every_stage_of_a_run(tmp_path):
     # workers start on demand, so stage one may have used one of the two; stage two reuses them
     assert pids("again") & pids("upper") and len(pids("again") | pids("upper")) <= 2
     assert str(os.getpid()) not in pids("again")
+
+
+def test_items_restricts_the_per_item_stages_and_force_reruns_just_them(tmp_path):
+    make_project(tmp_path)
+    run(tmp_path)
+    n = len(runs(tmp_path))
+    pipeline = load_pipeline(tmp_path / "pipeline.toml")
+    out = io.StringIO()
+    assert Runner(pipeline, out=out, only_items=["t1", "t3"]).run(force=True) == 0
+    assert sorted(runs(tmp_path)[n:]) == ["upper/t1", "upper/t3"], "only the named items rerun; the reduce does not"
+    assert 'combine: not run (--items' in out.getvalue()
+    assert run(tmp_path) == 0 and len(runs(tmp_path)) == n + 2, "the forced reruns left everything up to date"
+
+    (tmp_path / "inputs/t0.txt").write_text("changed")
+    (tmp_path / "inputs/t2.txt").write_text("changed too")
+    assert Runner(load_pipeline(tmp_path / "pipeline.toml"), out=io.StringIO(), only_items=["t2"]).run() == 0
+    assert runs(tmp_path)[n + 2:] == ["upper/t2"], "a stale item outside --items waits for a full run"
+    with pytest.raises(FacepipeError, match=r"--items: .*t7"):
+        Runner(load_pipeline(tmp_path / "pipeline.toml"), out=io.StringIO(), only_items=["t7"]).run()
+
+
+def test_prune_removes_what_items_no_longer_in_the_dataset_left_and_nothing_else(tmp_path):
+    make_project(tmp_path)
+    (tmp_path / "inputs/t2.txt").write_text("please FAIL")
+    assert run(tmp_path) == EXIT_FAILED_ITEMS
+    build = tmp_path / "build"
+    (tmp_path / "inputs/t2.txt").unlink()
+    (tmp_path / "inputs/t3.txt").unlink()
+    assert run(tmp_path) == 0
+    before = sorted(p for p in build.rglob("*") if p.is_file())
+    assert build / "upper/t3.txt" in before, "an output of a removed scan stays until pruned"
+
+    runner = Runner(load_pipeline(tmp_path / "pipeline.toml"), out=io.StringIO())
+    listed = {(stage, item): files for stage, item, files in runner.prune(dry_run=True)}
+    assert sorted(before) == sorted(p for p in build.rglob("*") if p.is_file()), "--dry-run removes nothing"
+    assert set(listed) == {("upper", "t2"), ("upper", "t3")}
+    assert build / "upper/t3.txt" in listed[("upper", "t3")]
+    assert build / ".facepipe/failed/upper/t2.json" in listed[("upper", "t2")]
+
+    runner.prune()
+    after = sorted(p for p in build.rglob("*") if p.is_file())
+    removed = set(before) - set(after)
+    assert removed == {f for files in listed.values() for f in files}
+    assert not (build / "upper/t3.txt").exists() and not (build / ".facepipe/manifest/upper/t3.json").exists()
+    assert not (build / "logs/upper/t3.log").exists()
+    assert (build / "upper/t0.txt").is_file() and (build / "combine/all.txt").is_file()
+    n = len(runs(tmp_path))
+    assert run(tmp_path) == 0 and len(runs(tmp_path)) == n, "pruning leaves the current items up to date"
+    assert Runner(load_pipeline(tmp_path / "pipeline.toml"), out=io.StringIO()).prune() == []

@@ -25,9 +25,9 @@ expr00, expression = expr01.., identity = id..; and over all scans):
   ``cleanup_lip_cut_inner_boundary_mm`` (mean distance from the slit's edges to the posed
   inner-lip boundary loop), which no cut of the outer surface the scanner saw can reach;
 - ``cleanup_s_per_100k_vertices``: cleanup seconds per 10⁵ input vertices (one core): the
-  process's CPU time (``cpu_seconds`` in the record; the cleanup runs on one thread), so that
-  the number does not depend on what else the machine runs; records without it fall back to
-  their wall-clock ``seconds``.
+  process's CPU time (``cpu_seconds``, which the stage keeps in the item's manifest; the
+  cleanup runs on one thread), so that the number does not depend on what else the machine
+  runs; without it, the wall-clock ``seconds``.
 
 The build directory is :func:`facepipe.bench.build_dir`'s.
 """
@@ -170,6 +170,7 @@ def measure(build: Path, items: list[str] | None = None) -> dict[str, dict]:
     """Numbers per simulated scan in ``build`` (cleaning any scan that has no output yet)."""
     from facepipe.cleanup import clean_scan
     from facepipe.io import read_landmarks, write_json, write_mesh
+    from facepipe.runner import BuildDir, read_record
 
     scans = sorted(p.name[:-len(".truth.npz")] for p in (build / "scans").glob("*.truth.npz"))
     if items is not None:
@@ -180,8 +181,9 @@ def measure(build: Path, items: list[str] | None = None) -> dict[str, dict]:
         raw = build / "scans" / f"{item}.ply"
         clean = build / "clean" / f"{item}.ply"
         rec_path = clean.with_suffix(".json")
-        if clean.is_file() and rec_path.is_file():
-            record = json.loads(rec_path.read_text())
+        if clean.is_file() and rec_path.is_file():  # the stage's record; its times are in the item's manifest
+            manifest = read_record(BuildDir(build).manifest("cleanup", item)) or {}
+            record = {**json.loads(rec_path.read_text()), **manifest.get("numbers", {})}
         else:
             tmp = build / "bench" / "clean"
             tmp.mkdir(parents=True, exist_ok=True)

@@ -16,6 +16,8 @@ def run(ctx):
         ctx.log.info(note)
     write_mesh(ctx.outputs["mesh"], mesh, binary=True)
     write_landmarks(ctx.outputs["landmarks"], landmarks, mesh_name=ctx.final_outputs["mesh"].name)
-    write_json(ctx.outputs["record"], {"source": str(ctx.inputs["scan"]), **record})
-    return {"seconds": record["seconds"], "n_missing": record["n_missing"], "n_disagree": record["n_disagree"],
+    record = dict(record)
+    seconds = record.pop("seconds")  # into the manifest: the record (read by pdm) is the same on every rerun
+    write_json(ctx.outputs["record"], record)
+    return {"seconds": seconds, "n_missing": record["n_missing"], "n_disagree": record["n_disagree"],
             "landmarks_missing": len(reg.missing)}

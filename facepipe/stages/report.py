@@ -159,14 +159,14 @@ def _cleanup_section(ctx) -> Section:
         before = np.median(list(r["landmark_distance_before_mm"].values()))
         after = np.median(list(r["landmark_distance_after_mm"].values()))
         rows.append([item, r["vertices_in"], r["vertices_out"], r["pieces"], r["components"], r["boundary_loops"],
-                     r["mouth"], r["lip_cut_length_mm"], r["filled_area_mm2"], before, after, r["seconds"]])
+                     r["mouth"], r["lip_cut_length_mm"], r["filled_area_mm2"], before, after])
     return Section("Scan cleanup (paper section 2)",
                    "Face region from the landmarks (the prototype warped onto them), repaired, holes and shadow gaps "
                    "filled by a faired fit, lips cut apart along their crease, remeshed. Landmark distances: median "
                    "distance (mm) of the landmarks to the raw and to the cleaned surface (after snapping). The "
                    "numbers against the truth are in the benchmarks (cleanup_*).", figures,
                    ["scan", "vertices in", "vertices out", "pieces in", "components", "boundary loops", "mouth",
-                    "lip cut (mm)", "filled (mm²)", "landmarks raw (mm)", "landmarks clean (mm)", "seconds"], rows)
+                    "lip cut (mm)", "filled (mm²)", "landmarks raw (mm)", "landmarks clean (mm)"], rows)
 
 
 def _model_section(ctx) -> list[Section]:
