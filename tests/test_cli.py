@@ -152,3 +152,13 @@ def test_a_failing_benchmark_module_costs_only_its_own_records(tmp_path, monkeyp
     assert [r["name"] for r in json.loads((tmp_path / "results.json").read_text())] == ["good_ms"]
     assert "module fake_bad failed" in (tmp_path / "results.md").read_text()
     assert "Traceback" in capsys.readouterr().err
+
+
+def test_fit_before_the_model_is_built_says_what_to_run(tmp_path, capsys):
+    from facepipe import PROJECT_ROOT
+
+    photo = PROJECT_ROOT / "data/photos/einstein.jpg"
+    code = cli.main(["--build-dir", str(tmp_path / "build"), "fit", str(photo), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and "model.npz: the pipeline's model is not built yet; run `make model`" in err, err
+    assert not (tmp_path / "out").exists()

@@ -122,12 +122,14 @@ def cli_fit(args) -> int:
         ref = spec.inputs["model"]
         model = (pl.entries[ref.ref].path if ref.kind == "dataset" else
                  pl.build_dir / pl.stages[ref.ref].outputs[ref.field].format(item="all")[len("build/"):])
+        if not Path(model).is_file():
+            raise FacepipeError(f"{model}: the pipeline's model is not built yet; run `make model` "
+                                "(`facepipe run model`) or give --model")
         if texture is None and "texture" in spec.inputs:
             t = spec.inputs["texture"]
             texture = pl.build_dir / pl.stages[t.ref].outputs[t.field][len("build/"):]
-            if not Path(texture).is_file():
-                raise FacepipeError(f"{texture}: the model's texture is missing; run `facepipe run synth_albedo` "
-                                    "or give --texture")
+            if not Path(texture).is_file():  # only an ICT model reads it; a trained model has its own texture
+                texture = None
     if args.jacobian:
         params["jacobian"] = args.jacobian
     params["landmark_subset"] = args.landmark_subset or "all"
