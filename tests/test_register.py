@@ -364,3 +364,68 @@ def test_beyond_boundary_on_a_flat_square():
     C = on_surface(V, F, tri, bary)
     n = np.tile([0, 0, 1.0], (len(F), 1))
     assert beyond_boundary(P, C, tri, bary, opp, n).tolist() == [False, True, True, False, False]
+
+
+def _grid(n: int, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """A flat n×n vertex grid (spacing h mm) of right triangles."""
+    x, y = np.meshgrid(np.arange(n) * h, np.arange(n) * h)
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+    g = np.arange(n * n).reshape(n, n)
+    F = np.concatenate([np.stack([g[:-1, :-1], g[:-1, 1:], g[1:, 1:]], -1).reshape(-1, 3),
+                        np.stack([g[:-1, :-1], g[1:, 1:], g[1:, :-1]], -1).reshape(-1, 3)])
+    return V, F
+
+
+def test_scan_to_prototype_term_assembles_its_energy():
+    """The symmetric term's sparse system (A, rhs) is the quadratic of its energy at the
+    current correspondences: xᵀAx − 2 rhs·x + c equals Σ_k b_k [(m·(ŷ − q))² + ε|ŷ − q|²]
+    for any shape x (samples beyond the prototype's border left out)."""
+    from facepipe.register.refine import ScanToPrototype
+    from facepipe.register.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
+
+    PV, PF = _grid(6, 5.0)
+    SV, SF = _grid(13, 2.5)                  # reaches 5 mm beyond the prototype on two sides
+    SV[:, 2] = 0.3 * np.sin(SV[:, 0] / 7.0)
+    term = ScanToPrototype(SV, SF, PF, proto_mean_area=25.0, samples=60, weight=1.0)
+    Y = PV + np.array([0.0, 0.0, 0.5])
+    A, rhs = term.system(Y, robust_mm=1e6, cos_max=-1.0, point_weight=0.1)
+    # the correspondences the system was built on
+    _, tri, bary = SurfaceQuery(Y, PF).query(term.Q)
+    fn = np.tile([0, 0, 1.0], (len(PF), 1))
+    keep = ~beyond_boundary(term.Q, on_surface(Y, PF, tri, bary), tri, bary, boundary_opposite(PF), fn)
+    Q0 = (term.b * keep * ((term.Q * term.N).sum(1) ** 2 + 0.1 * (term.Q ** 2).sum(1))).sum()
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        X = Y + rng.normal(0, 0.3, Y.shape)
+        C = on_surface(X, PF, tri, bary)
+        d = C - term.Q
+        E = (term.b * keep * ((d * term.N).sum(1) ** 2 + 0.1 * (d ** 2).sum(1))).sum()
+        x = X.ravel()
+        quad = x @ (A @ x) - 2 * rhs @ x
+        assert quad + Q0 == pytest.approx(E, rel=1e-9, abs=1e-9)
+    assert 10 < keep.sum() < len(keep)          # samples inside the prototype, and some beyond its border
+
+
+def test_symmetric_term_covers_a_ridge_the_prototype_vertices_straddle():
+    """A narrow ridge (4 mm high) on a flat scan runs between two vertex columns of a coarse
+    prototype grid (5 mm spacing): with the one-sided term the prototype's vertices sit on
+    the ridge's flanks and its edges cut under the crest; the scan-to-prototype term pulls the
+    surface up over the crest (the crest's distance to the deformed prototype falls)."""
+    from facepipe.register.refine import ArapSolver, RefineParams, arap_refine
+    from facepipe.register.surface import SurfaceQuery, boundary_opposite
+
+    PV, PF = _grid(13, 5.0)
+    SV, SF = _grid(61, 1.0)
+    SV[:, 2] = 4.0 * np.exp(-((SV[:, 0] - 32.5) ** 2) / (2 * 2.5 ** 2))
+    fn = np.cross(SV[SF[:, 1]] - SV[SF[:, 0]], SV[SF[:, 2]] - SV[SF[:, 0]])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    q = SurfaceQuery(SV, SF)
+    li = np.array([0, 12, 156, 168])                     # the corners, where they are
+    crest = (np.abs(SV[:, 0] - 32.5) < 1.01) & (np.abs(SV[:, 1] - 30.0) < 20.0)
+    gap = {}
+    for sym in (0.0, 1.0):
+        Y, *_ = arap_refine(q, fn, np.zeros(len(SF), bool), PV, PF, PV.copy(), li, PV[li],
+                            RefineParams(prior_weight=0.0, area_weights=True, symmetric_weight=sym),
+                            solver=ArapSolver(PV, PF, "cotan"), boundary_opposite=boundary_opposite(SF))
+        gap[sym] = float(np.sqrt(SurfaceQuery(Y, PF).query(SV[crest])[0]).mean())
+    assert gap[1.0] < 0.85 * gap[0.0], gap

@@ -21,7 +21,8 @@ the landmark-similarity-aligned prototype, with the same landmarks; settings in 
 context), and the ablations (:data:`ABLATIONS`): ``geodesic_embeddings`` (code method
 ``geodesic``: the stage's configuration started from the conditioning-gated
 geodesic-embedding candidates), ``geodesic_no_refine`` (no ARAP refinement) and
-``geodesic_prior02`` (the refinement's first pull towards its start, 0.2) and
+``geodesic_prior02`` (the refinement's first pull towards its start, 0.2),
+``geodesic_one_sided`` (the day-3 starting default: no scan-to-prototype term, landmark weight 5) and
 ``geodesic_border_face`` (the earlier border rule: closest points on a border triangle within
 1 mm / 2.5 mm still used, i.e. vertices beyond the scan's border snapped inwards onto it) and
 ``geodesic_rest13`` (the day-2 starting default, border rule ``face`` included: rest shape aligned on all 13 landmarks,
@@ -57,12 +58,15 @@ METHODS = ("paper", "geodesic", "euclidean", "single_embedding", "rigid_icp", "n
 ABLATIONS = {"geodesic_embeddings": {"method": "geodesic"},       # started from the gated embeddings
              "geodesic_border_face": {"border": "face"},           # before: near-border closest points snapped inwards
              "geodesic_no_refine": {"refine": "none"},            # TPS + closest point + TPS re-warp only
+             # day-3 starting default: one-sided closest-point term, landmark weight 5
+             "geodesic_one_sided": {"arap_symmetric_weight": 0.0, "arap_landmark_weight": 5.0},
              "geodesic_prior02": {"arap_prior_weight": 0.2},      # the refinement's pull to its start, day 1
              # the day-2 starting default: rest shape aligned on all 13 landmarks, pull 0.05, uniform
              # edge weights, unweighted data terms
              "geodesic_rest13": {"rest_landmarks": ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51",
                                                     "57", "8"), "arap_prior_weight": 0.05,
-                                 "arap_weights": "uniform", "arap_area_weights": False, "border": "face"}}
+                                 "arap_weights": "uniform", "arap_area_weights": False, "border": "face",
+                                 "arap_symmetric_weight": 0.0, "arap_landmark_weight": 5.0}}
 ALL_METHODS = METHODS + tuple(ABLATIONS)
 STAGE_FILE = PROJECT_ROOT / "stages" / "register.toml"
 NICP_STEPS = [[0.02, 10, 0.5, 10], [0.007, 5, 0.5, 10], [0.002, 2.5, 0.5, 10], [0.001, 0.5, 0.5, 10]]

@@ -8,6 +8,7 @@ stiffness schedule. Energy (all lengths mm) over the deformed prototype vertices
     E(Y, R) = Σ_i a_i ρ_i [ (n_i·(y_i − c_i))² + ε |y_i − c_i|² ]        closest points c_i
             + λ Σ_(i,j) w_ij |(y_i − y_j) − ½(R_i + R_j)(x_i − x_j)|²     ARAP on the rest shape x
             + μ Σ_l |y_l − L_l|²                                           landmarks, soft
+            + Σ_k b_k ρ_k [ (m_k·(ŷ_k − q_k))² + ε |ŷ_k − q_k|² ]         scan samples q_k (symmetric)
 
 a_i: the vertex's Voronoi area (``area_weights``; else 1) and w_ij the edge's intrinsic
 Delaunay cotangent weight (``ArapSolver(weighting="cotan")``; else 1), both scaled to mean 1,
@@ -23,6 +24,13 @@ different size is not a stretch). The local step (R_i per vertex, SVD of the one
 covariance) and the global step (one sparse 3P×3P solve, SuperLU) alternate; λ falls
 through ``schedule``. Vertices with no data (no scan under them) are placed by the
 deformation alone: ARAP carries them along with their registered neighbours.
+
+The last line is the symmetric (scan-to-prototype) data term (``symmetric_weight`` > 0,
+:class:`ScanToPrototype`): ŷ_k is the closest point of scan sample q_k on the deformed
+prototype's surface (barycentric in its triangle, so linear in Y), m_k the scan's normal
+there, b_k the sample's scan area on the prototype term's scale. With the one-sided term
+alone a prototype that slid or shrank along the scan still lies on it; the scan samples
+left uncovered then pull it back over them.
 """
 
 from __future__ import annotations
@@ -42,7 +50,9 @@ class RefineParams:
     """schedule: ARAP stiffnesses λ, coarse to fine (per edge, relative to a data vertex's weight 1);
     iterations: alternations per stiffness. landmark_weight: μ. robust_mm: Tukey scale of
     the closest-point distance. max_angle_deg: normal compatibility. point_weight: ε.
-    area_weights: weight each vertex's closest-point term by its Voronoi area (a_i)."""
+    area_weights: weight each vertex's closest-point term by its Voronoi area (a_i).
+    symmetric_weight: weight of the scan-to-prototype term relative to the prototype-to-scan
+    one (0: off); symmetric_samples: scan vertices used as its samples."""
 
     schedule: tuple[float, ...] = (30.0, 10.0, 4.0, 2.0, 1.0)
     iterations: int = 3
@@ -52,6 +62,8 @@ class RefineParams:
     point_weight: float = 0.1
     prior_weight: float = 0.05
     area_weights: bool = False
+    symmetric_weight: float = 0.0
+    symmetric_samples: int = 2000
 
 
 def edges_of(faces: np.ndarray) -> np.ndarray:
@@ -138,7 +150,8 @@ class ArapSolver:
     def solve(self, R: np.ndarray, stiffness: float, data_w: np.ndarray, targets: np.ndarray,
               normals: np.ndarray, point_weight: float, lm_idx: np.ndarray, lm_pos: np.ndarray,
               lm_weight: float, prior: np.ndarray | None = None, prior_weight: float = 0.0,
-              x0: np.ndarray | None = None) -> np.ndarray:
+              x0: np.ndarray | None = None,
+              extra: tuple[sp.spmatrix, np.ndarray] | None = None) -> np.ndarray:
         """Global step: the Y (P,3) minimising the energy for fixed rotations R (P,3,3);
         ``prior`` (P,3) pulled towards with ``prior_weight``; ``x0`` (P,3): start of the
         iterative solve (None: a direct sparse solve)."""
@@ -159,6 +172,9 @@ class ArapSolver:
         D = sp.coo_matrix((blk.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * self.P, 3 * self.P))
         A = (stiffness * self.L3 + D + 1e-9 * sp.identity(3 * self.P)).tocsr()
         rhs = (stiffness * b + rhs_d).ravel()
+        if extra is not None:
+            A = (A + extra[0]).tocsr()
+            rhs = rhs + extra[1]
         if x0 is None:
             return spla.spsolve(A.tocsc(), rhs).reshape(self.P, 3)
         # symmetric positive definite: conjugate gradients from the current shape (Jacobi
@@ -168,6 +184,67 @@ class ArapSolver:
         if info != 0:
             y = spla.spsolve(A.tocsc(), rhs)
         return y.reshape(self.P, 3)
+
+
+class ScanToPrototype:
+    """The symmetric data term of the refinement: scan points pulling the deformed prototype.
+
+    The prototype-to-scan term alone lets the prototype slide along the scan and leave parts
+    of it uncovered (a shrunk prototype still lies on the scan); this term asks every scan
+    sample (``samples`` scan vertices, evenly spread over the vertex list) to have the deformed
+    prototype's surface near it: Σ_k b_k [(m_k·(Σ_a β_ka y_a − q_k))² + ε |Σ_a β_ka y_a − q_k|²],
+    q_k the scan sample (mm), m_k its unit normal, β_k the barycentrics of its closest point
+    on the deformed prototype's triangle. b_k: the sample's Voronoi area in units of the
+    prototype's mean vertex area (so both data terms are surface integrals on one scale),
+    times ``weight``, a Tukey weight of the distance and 0 where the normals are incompatible
+    or where the closest point is clamped onto the prototype's boundary with the sample
+    beyond it (the scan reaches farther than the prototype: no correspondence there)."""
+
+    def __init__(self, scan_V: np.ndarray, scan_F: np.ndarray, proto_F: np.ndarray, proto_mean_area: float,
+                 samples: int, weight: float):
+        from facepipe.register.surface import boundary_opposite
+        V = np.asarray(scan_V, np.float64)
+        F = np.asarray(scan_F, np.int64)
+        area = sp.csr_matrix(igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI)).diagonal()
+        used = np.zeros(len(V), bool)
+        used[F.reshape(-1)] = True
+        idx = np.flatnonzero(used)
+        step = max(1, len(idx) // max(1, samples))
+        keep = idx[::step]
+        # each kept sample stands for the area of the `step` vertices around it in the list
+        self.Q = V[keep]
+        self.N = vertex_normals(V, F)[keep]
+        self.b = weight * area[keep] * (area[idx].sum() / area[keep].sum()) / proto_mean_area
+        self.PF = np.asarray(proto_F, np.int64)
+        self.opposite = boundary_opposite(self.PF)
+
+    def system(self, Y: np.ndarray, robust_mm: float, cos_max: float, point_weight: float):
+        """(A (3P,3P) sparse, rhs (3P,)) of the term at the current deformed prototype Y (P,3),
+        in the interleaved x,y,z layout of :meth:`ArapSolver.solve`."""
+        from facepipe.register.surface import SurfaceQuery, beyond_boundary, on_surface
+        P = len(Y)
+        q = SurfaceQuery(Y, self.PF)
+        d2, tri, bary = q.query(self.Q)
+        C = on_surface(Y, self.PF, tri, bary)
+        fn = np.cross(Y[self.PF[:, 1]] - Y[self.PF[:, 0]], Y[self.PF[:, 2]] - Y[self.PF[:, 0]])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+        w = self.b * tukey(np.sqrt(d2), robust_mm)
+        w[(fn[tri] * self.N).sum(1) < cos_max] = 0.0
+        w[beyond_boundary(self.Q, C, tri, bary, self.opposite, fn)] = 0.0
+        k = np.flatnonzero(w > 0)
+        v, be, n, wk, qk = self.PF[tri[k]], bary[k], self.N[k], w[k], self.Q[k]
+        blk = wk[:, None, None] * (np.einsum("ka,kb->kab", n, n) + point_weight * np.eye(3)[None])   # (K,3,3)
+        bb = np.einsum("ka,kc->kac", be, be)                                                         # (K,3,3)
+        vals = np.einsum("kac,krs->kacrs", bb, blk)                                                  # (K,a,c,r,s)
+        r_idx = 3 * v[:, :, None, None, None] + np.arange(3)[None, None, None, :, None]
+        c_idx = 3 * v[:, None, :, None, None] + np.arange(3)[None, None, None, None, :]
+        r_idx, c_idx = np.broadcast_arrays(r_idx, c_idx, vals)[:2]
+        A = sp.coo_matrix((vals.ravel(), (r_idx.ravel(), c_idx.ravel())), shape=(3 * P, 3 * P)).tocsr()
+        bq = np.einsum("krs,ks->kr", blk, qk)                                                        # (K,3)
+        rhs = np.zeros((P, 3))
+        for a in range(3):
+            np.add.at(rhs, v[:, a], be[:, a:a + 1] * bq)
+        return A, rhs.ravel()
 
 
 def tukey(r: np.ndarray, c: float) -> np.ndarray:
@@ -197,6 +274,10 @@ def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_bo
     cos_max = np.cos(np.radians(params.max_angle_deg))
     excl = np.zeros(len(Y), bool) if exclude is None else np.asarray(exclude, bool)
     w = np.zeros(len(Y))
+    sym = None
+    if params.symmetric_weight > 0:
+        pa = sp.csr_matrix(igl.massmatrix(S.X, S.F, igl.MASSMATRIX_TYPE_VORONOI)).diagonal().mean()
+        sym = ScanToPrototype(scan_query.V, scan_query.F, S.F, pa, params.symmetric_samples, params.symmetric_weight)
     for lam in params.schedule:
         for _ in range(params.iterations):
             d2, tri, bary = scan_query.query(Y)
@@ -214,8 +295,9 @@ def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_bo
             if params.area_weights:
                 w = w * S.area
             R = S.rotations(Y)
+            extra = sym.system(Y, params.robust_mm, cos_max, params.point_weight) if sym is not None else None
             Y = S.solve(R, lam, w, C, n_s, params.point_weight, lm_idx, lm_pos, params.landmark_weight,
-                        Y0, params.prior_weight, x0=Y)
+                        Y0, params.prior_weight, x0=Y, extra=extra)
     d2, tri, bary = scan_query.query(Y)
     C = on_surface(scan_query.V, scan_query.F, tri, bary)
     return Y, w, C, tri

@@ -105,6 +105,8 @@ class Params:
     similarity-aligned on (:func:`rest_similarity`; those expressions move least).
     arap_weights: the ARAP edge weights, "cotan" (intrinsic Delaunay cotangents) or "uniform";
     arap_area_weights: each vertex's closest-point term weighted by its Voronoi area.
+    arap_symmetric_weight / arap_symmetric_samples: the refinement's scan-to-prototype data
+    term (:class:`~facepipe.register.refine.ScanToPrototype`; weight 0: off) and its number of scan samples.
     """
 
     method: str = "dense"
@@ -130,13 +132,15 @@ class Params:
     gate: str = "hard"
     arap_schedule: tuple[float, ...] = (30.0, 10.0, 4.0, 2.0, 1.0)
     arap_iterations: int = 3
-    arap_landmark_weight: float = 5.0
+    arap_landmark_weight: float = 20.0
     arap_prior_weight: float = 0.01
     arap_robust_mm: float = 10.0
     rest_landmarks: tuple[str, ...] = ("36", "39", "42", "45", "30", "31", "35", "33")
     arap_weights: str = "cotan"
     arap_area_weights: bool = True
     border: str = "beyond"
+    arap_symmetric_weight: float = 1.0
+    arap_symmetric_samples: int = 2000
 
 
 @dataclass
@@ -646,7 +650,9 @@ def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start
     rest = proto.vertices @ R.T * s + t
     rp = RefineParams(schedule=tuple(params.arap_schedule), iterations=params.arap_iterations,
                       landmark_weight=params.arap_landmark_weight, prior_weight=params.arap_prior_weight,
-                      robust_mm=params.arap_robust_mm, area_weights=params.arap_area_weights)
+                      robust_mm=params.arap_robust_mm, area_weights=params.arap_area_weights,
+                      symmetric_weight=params.arap_symmetric_weight,
+                      symmetric_samples=params.arap_symmetric_samples)
     beyond = params.border == "beyond"
     Y, _, C, tri = arap_refine(scan.query, scan.face_normals(), scan.border_face, rest, proto.faces, start, li, lp,
                                rp, solver=proto.arap_solver(rest, params.arap_weights),
