@@ -42,7 +42,8 @@ def test_every_stage_of_the_chain_is_done(built):
             for path in json.loads(manifest.read_text())["outputs"].values():
                 assert not Path(path).is_absolute() and (build / path).is_file(), path  # relative: movable
     report = (build / "report/index.html").read_text()
-    for title in ("Simulated raw scans", "Synthetic photographs", "Real scans", "Real photographs"):
+    for title in ("Simulated raw scans", "Synthetic photographs", "Real scans", "Real photographs", "Scan cleanup",
+                  "Registration (stage register", "Fits to the real photographs", "PDM and face models"):
         assert title in report
 
 

@@ -169,6 +169,56 @@ def _cleanup_section(ctx) -> Section:
                     "lip cut (mm)", "filled (mm²)", "landmarks raw (mm)", "landmarks clean (mm)"], rows)
 
 
+MISSING_RGB = np.array([0.35, 0.55, 0.95])   # registered vertices flagged: no scan under them
+DISAGREE_RGB = np.array([0.95, 0.45, 0.2])   # ... and those whose candidates disagreed
+
+
+def _register_examples(records: dict, real: set[str]) -> list[str]:
+    """The items shown as figures: every real scan, and the simulated ones with the fewest, median and most flags."""
+    shown = sorted(i for i in records if i in real)
+    sim = sorted((records[i]["n_missing"] + records[i]["n_disagree"], i) for i in records if i not in real)
+    if sim:
+        shown += list(dict.fromkeys(sim[k][1] for k in (0, len(sim) // 2, len(sim) - 1)))
+    return shown
+
+
+def _registration_stage_section(ctx) -> Section:
+    """Stage register (issue 9): per scan what the registration used and flagged; cleaned scan | registered prototype."""
+    records = {item: read_json(path) for item, path in sorted(ctx.inputs["register_records"].items())}
+    rows, figures = [], []
+    for item, r in records.items():
+        flags = np.asarray(r["flags"])
+        seen = flags == 0
+        dist = np.asarray(r["distance_mm"])
+        rows.append([item, r["method"], len(r["landmarks_used"]), ", ".join(r["landmarks_missing"]) or "-",
+                     100.0 * r["n_missing"] / r["vertices"], r["n_disagree"],
+                     float(np.percentile(dist[seen], 95)) if seen.any() else float("nan"),
+                     float(np.mean(r["confidence"]))])
+    for item in _register_examples(records, set(ctx.inputs.get("real_meshes") or {})):
+        clean, reg = read_mesh(ctx.inputs["clean_meshes"][item]), read_mesh(ctx.inputs["registered"][item])
+        flags = np.asarray(records[item]["flags"])
+        bits = records[item]["flag_bits"]
+        colours = np.full((len(reg.vertices), 3), 0.8)
+        colours[(flags & bits["missing"]) > 0] = MISSING_RGB
+        colours[(flags & bits["disagree"]) > 0] = DISAGREE_RGB
+        centre = np.median(clean.vertices, axis=0)
+        span = 1.4 * float(np.ptp(clean.vertices[:, 1]))
+        views = [render_scan(clean.vertices, clean.faces, clean.colors, yaw_deg=25, pitch_deg=-5, size=224,
+                             centre=centre, span_mm=span),
+                 render_scan(reg.vertices, reg.faces, colours, yaw_deg=25, pitch_deg=-5, size=224, centre=centre,
+                             span_mm=span)]
+        figures.append((f"{item}: cleaned | registered", _png(np.concatenate(views, axis=1))))
+    return Section("Registration (stage register, paper 3.1 step 1)",
+                   "The prototype registered onto every cleaned scan, in the prototype's topology. Figures: the "
+                   "cleaned scan and the registered prototype (blue: no scan under the vertex, placed by the "
+                   "deformation and filled from the model by the PDM stage; orange: the candidates disagreed). "
+                   "Table: landmarks used and missing, the share of prototype vertices flagged as unseen, the "
+                   "disagreeing ones, the 95th percentile of the seen vertices' distance to the scan surface (mm) and "
+                   "the mean confidence. The error against the truth is in the registration benchmark below.",
+                   figures, ["scan", "method", "landmarks used", "landmarks missing", "unseen (%)", "disagree",
+                             "p95 distance to scan (mm)", "mean confidence"], rows)
+
+
 def _model_section(ctx) -> list[Section]:
     """PDM and models (issue 10): the stages' figures and numbers, and the bench's truth measures when present."""
     pdm, mod = read_json(ctx.inputs["pdm_summary"]), read_json(ctx.inputs["model_summary"])
@@ -231,6 +281,8 @@ def run(ctx):
     sections = [_scans_section(ctx), _images_section(ctx), _real_scans_section(ctx), _photos_section(ctx)]
     if ctx.inputs.get("clean_records"):
         sections.append(_cleanup_section(ctx))
+    if ctx.inputs.get("register_records"):
+        sections.append(_registration_stage_section(ctx))
     if ctx.inputs.get("fit_params"):
         sections.append(_fit_section(ctx, "fit_params", "fit_overlays", "Fits to the synthetic photographs",
                                      "Stage fit (paper 3.3, Figs. 5-6): sample | model | model over the sample, "
