@@ -6,6 +6,9 @@
  *   0..6 pose, 7..13 light, 14..14+K-1 shape, 14+K.. texture.
  * G = 0 computes no geometric column (no pose, no shape; deriv and vrow are not read): the
  * layout is then light 0..6, texture 7.., residual at ncol = 7 + L (a light or texture step).
+ * NL = 0 computes no light column (a pose, shape or texture step): the columns after the
+ * light's move down by 7 (pose 0..6, shape 7..; in general pose (7 if G > 0), light (NL),
+ * shape (K), texture (L), residual).
  * Rows: the pixel block b = slot / 8 (slot: index in pix[]) has rows JROW(b, c) + lane for
  * channel c and lane = slot % 8, so one block's channel is 8 consecutive rows (one vstore8);
  * rows of lanes past npix are 0. Output J uses a panel layout: row r of column col is at
@@ -14,6 +17,10 @@
  * stay within a few pages (plain column-major stores, 480 kB apart, made the kernel 2x slower
  * on PoCL) and the reduction still reads contiguous column segments. The host never reads J
  * unless the full Jacobian is asked for.
+ * fused = 1 (the pose alone: G = 7, NL = 0, no texture, nc = 8; the fit's pose steps) writes
+ * no J: each work-item sums its rows' Gram matrix in registers, the row being the 7 pose
+ * derivatives with the residual in the 8th slot (the derivative table's zero padding), and
+ * stores the 8 x 8 sum [J r]^T [J r] to P[blk * 64 ..] (reduce.cl's rowsum64 adds them up).
  *
  * The triangle and self-shadow flag of a pixel are held fixed (the render's visibility
  * buffer; the shadow test is repeated here on the same shadow map). The pixel is evaluated
@@ -39,8 +46,9 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
                        __global const float *nrm, __global const float *uv,
                        __global const int *vrow, __global const float16 *deriv, int G,
                        __global const float *tex, __global const float *tex_modes, int L_modes,
-                       int tw, int th, __constant float *lp, __constant float *dlp, int weak,
-                       __global const float *target, __global float *J, int nc)
+                       int tw, int th, __constant float *lp, __constant float *dlp, int weak, int NL,
+                       __global const float *target, __global float *J, int nc, int fused,
+                       __global float *P)
 {
     int blk = get_global_id(0), s0 = 8 * blk;
     __global float8 *J8 = (__global float8 *)J;     /* vload8/vstore8 are out-of-line calls in PoCL */
@@ -97,10 +105,13 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
     float8 lnrv = f.log2rv * M_LN2_F;
     float8 dspec_drv = SELECT((float8)0.0f, alpha * spec / f.rv, f.shiny);
 
-    int K = G > 0 ? G - 7 : 0, off = G > 0 ? 0 : 7;       /* off: columns left out before the light's */
-    int ncol = 14 + K + L_modes - off;
-    for (int c = 0; c < CHANNELS; ++c)
-        STORE(ncol, c, I[c] - G8(target, o * CHANNELS + c));
+    int K = G > 0 ? G - 7 : 0, lo = G > 0 ? 7 : 0;        /* lo: the light's first column */
+    int ncol = lo + NL + K + L_modes;
+    float8 res[CHANNELS];
+    for (int c = 0; c < CHANNELS; ++c) {
+        res[c] = SELECT((float8)0.0f, I[c] - G8(target, o * CHANNELS + c), valid);
+        if (!fused) STORE(ncol, c, res[c]);
+    }
 
     /* Geometric parameters (pose: columns 0..6, shape: columns 14..). Every geometric
      * derivative of I_c is linear in the triangle's vertex derivatives (dY_k, dq_k, dn_k), so
@@ -163,6 +174,8 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         int8 dr[3] = {GI8(vrow, vk[0]), GI8(vrow, vk[1]), GI8(vrow, vk[2])};
         if (G <= 8) {
             __global const float8 *d8 = (__global const float8 *)deriv;
+            float8 gs[8];
+            for (int g = 0; g < 8; ++g) gs[g] = 0.0f;
             for (int ln = 0; ln < 8; ++ln) {
                 float8 acc[CHANNELS];
                 for (int c = 0; c < CHANNELS; ++c) acc[c] = 0.0f;
@@ -173,13 +186,27 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
                         for (int c = 0; c < CHANNELS; ++c) acc[c] += Wt[c][k][e][ln] * de;
                     }
                 }
+                if (fused) {
+                    for (int c = 0; c < CHANNELS; ++c) {
+                        float8 a8 = acc[c];
+                        a8.s7 = res[c][ln];
+                        const float *a = (const float *)&a8;
+                        for (int g = 0; g < 8; ++g) gs[g] += a[g] * a8;
+                    }
+                    continue;
+                }
                 for (int c = 0; c < CHANNELS; ++c) {
                     float8 a8 = acc[c];
                     const float *a = (const float *)&a8;
                     __global float *jr = J + JIDX(JROW(blk, 0) + ln + 8 * c, 0);
                     for (int g = 0; g < G; ++g)
-                        jr[(g < 7 ? g : 7 + g) * ROWBLOCK] = a[g];
+                        jr[(g < 7 ? g : NL + g) * ROWBLOCK] = a[g];
                 }
+            }
+            if (fused) {
+                __global float8 *P8 = (__global float8 *)P + 8 * blk;
+                for (int g = 0; g < 8; ++g) P8[g] = gs[g];
+                return;
             }
             nchunk = 0;
         }
@@ -202,35 +229,35 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
                     __global float *jr = J + JIDX(rl + 8 * c, 0);
                     for (int i = 0; i < gn; ++i) {
                         int g = 16 * ch + i;
-                        jr[(g < 7 ? g : 7 + g) * ROWBLOCK] = a[i];
+                        jr[(g < 7 ? g : NL + g) * ROWBLOCK] = a[i];
                     }
                 }
             }
         }
     }   /* G > 0 */
 
-    /* light parameters (columns 7..13, 0..6 when G = 0); dlp: dL/daz, dL/del, dcol/dbalance (DLP_*) */
-    for (int a = 0; a < 2; ++a) {
+    /* light parameters (columns lo..lo+6, when NL); dlp: dL/daz, dL/del, dcol/dbalance (DLP_*) */
+    for (int a = 0; a < 2 && NL; ++a) {
         __constant float *dL = dlp + (a ? DLP_EL : DLP_AZ);
         float dLx = dL[0], dLy = dL[1], dLz = dL[2];
         float8 dnl = Nx * dLx + Ny * dLy + Nz * dLz;
         float8 drv = (2.0f * dnl * Nx - dLx) * Vx + (2.0f * dnl * Ny - dLy) * Vy + (2.0f * dnl * Nz - dLz) * Vz;
         float8 ddirect = sl * (kd * fr * dnl + sp * drv);
-        for (int c = 0; c < CHANNELS; ++c) STORE(7 + a - off, c, col[c] * ddirect * T[c]);
+        for (int c = 0; c < CHANNELS; ++c) STORE(lo + a, c, col[c] * ddirect * T[c]);
     }
-    for (int c = 0; c < CHANNELS; ++c) {
-        STORE(9 - off, c, T[c]);
-        STORE(10 - off, c, sl * col[c] * diff * T[c]);
-        STORE(11 - off, c, sl * col[c] * spec * T[c]);
-        STORE(12 - off, c, sl * col[c] * ks * spec * lnrv * T[c]);
-        STORE(13 - off, c, dlp[DLP_COLOUR + c] * direct * T[c]);
+    for (int c = 0; c < CHANNELS && NL; ++c) {
+        STORE(lo + 2, c, T[c]);
+        STORE(lo + 3, c, sl * col[c] * diff * T[c]);
+        STORE(lo + 4, c, sl * col[c] * spec * T[c]);
+        STORE(lo + 5, c, sl * col[c] * ks * spec * lnrv * T[c]);
+        STORE(lo + 6, c, dlp[DLP_COLOUR + c] * direct * T[c]);
     }
 
     /* texture coefficients (columns 14+K..): linear */
     for (int m = 0; m < L_modes; ++m) {
         __global const float *tm = tex_modes + (long)m * tw * th * CHANNELS;
         for (int c = 0; c < CHANNELS; ++c) {
-            STORE(14 + K + m - off, c, l[c] * bilinear8_value(tm, tb, CHANNELS, c));
+            STORE(lo + NL + K + m, c, l[c] * bilinear8_value(tm, tb, CHANNELS, c));
         }
     }
 }

@@ -254,3 +254,53 @@ def test_gauss_newton_recovers_parameters(model):
     err = p.to_vector() - truth.to_vector()
     assert np.degrees(np.abs(err[:3])).max() < 0.5, np.degrees(err[:3])
     assert np.abs(err[14:]).max() < 0.02, err[14:]
+
+
+@pytest.mark.parametrize("kind", ["pinhole", "weak"])
+def test_device_derivative_table_matches_numpy(kind, pinhole, weak):
+    """The Jacobian's per-vertex derivative table built on the device (kernels/deriv.cl) equals
+    its float64 NumPy twin geometry.vertex_derivatives to float32 rounding, for all 20 shape
+    modes (two 16-parameter chunks), a subset of them (k = 3) and the pose alone (8 wide),
+    on a subset of the vertices in any order; the zero padding past G is written."""
+    from facepipe.render import geometry as geo
+
+    r = pinhole if kind == "pinhole" else weak
+    p = make_params(r, "turned_side_light")
+    rows = np.random.default_rng(3).permutation(r.model.mean.shape[0])[:500]
+    vd = geo.vertex_data(r.model, r.topology, p, r.camera)
+    for k in (N_SHAPE, 3, 0):
+        r._buf("deriv", 4 * rows.size * 8 * 32)
+        r.cl.enqueue_fill_buffer(r.queue, r._pool["deriv"], np.float32(np.nan), 0, r._pool["deriv"].size)
+        got = r.derivative_table(p, rows, k)
+        want = geo.vertex_derivatives(r.model, r.topology, Params(p.pose, p.light, p.shape[:k], p.texture), vd, rows)
+        assert got.shape == want.shape and np.isfinite(got).all()
+        scale = np.abs(want).max(axis=0) + 1e-12                   # per entry and parameter
+        assert (np.abs(got - want) / scale).max() < 1e-5
+        assert not got[:, :, 7 + k:].any()
+
+
+@pytest.mark.parametrize("kind", ["pinhole", "weak"])
+def test_fused_pose_gram_matches_the_full_jacobian(kind, pinhole, weak):
+    """With the pose columns alone the kernel sums J^T J, J^T r and r^T r itself (no J
+    written, kernels/jacobian.cl ``fused``): they equal the float64 products of the full
+    Jacobian and residual that the same columns read back (``full=True``, not fused), over a
+    random mask, with odd pixel counts (lanes past npix must add nothing)."""
+    r = pinhole if kind == "pinhole" else weak
+    p = make_params(r, "below_shape")
+    target = r.render(make_params(r, "frontal")).image
+    rng = np.random.default_rng(5)
+    for frac in (0.7, 0.013):
+        mask = rng.random((H, W)) < frac
+        face = np.flatnonzero(mask & r.render(p).mask)
+        if face.size % 8 == 0:                                   # a part-filled last block of 8
+            mask.flat[face[0]] = False
+        ne = r.jacobian(p, target, mask, columns=np.arange(7))
+        full = r.jacobian(p, target, mask, full=True, columns=np.arange(7))
+        assert ne.rows == full.rows and (ne.rows // r.model.channels) % 8
+        J = full[2][full.used].reshape(-1, full[2].shape[-1])[:, :7].astype(np.float64)
+        res = full.residual[full.used].ravel().astype(np.float64)
+        A, b = J.T @ J, J.T @ res
+        np.testing.assert_allclose(ne[0][:7, :7], A, rtol=1e-4, atol=1e-6 * np.abs(A).max())
+        np.testing.assert_allclose(ne[1][:7], b, rtol=1e-4, atol=1e-6 * np.abs(b).max())
+        np.testing.assert_allclose(ne.rtr, res @ res, rtol=1e-5)
+        assert not ne[0][7:].any() and not ne[1][7:].any()

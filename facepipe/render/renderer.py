@@ -48,9 +48,11 @@ PROGRAMS = {
     "jacobian": (("common.cl", "jacobian.cl"),
                  ["-cl-mad-enable", f"-DROWBLOCK={ROWBLOCK}"] + constants.kernel_defines()),  # + -DCHANNELS
     "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),
+    "deriv": (("deriv.cl",), ["-cl-mad-enable"]),
 }
 LOCAL = 128                  # work-group size of the 1-D per-pixel kernels (PoCL: 1 is ~2x slower)
 GRAM_PANELS = 16             # panels per partial Gram sum
+FUSED_CHUNK = 128            # 8-pixel blocks per partial sum of the fused (pose-only) Gram
 _PROGRAMS: dict = {}
 
 
@@ -96,7 +98,7 @@ class Renderer:
         self.ctx, self.device, self.device_info = create_context(device)
         self.queue = cl.CommandQueue(self.ctx)
         kernels = {"render": ("edge_setup", "rasterize", "interpolate", "texture_lookup", "blur5", "pyr_down", "bands"),
-                   "reduce": ("gram",)}
+                   "reduce": ("gram", "rowsum64"), "deriv": ("vertex_deriv",)}
         self._k = {k: getattr(build_program(self.ctx, prog), k) for prog, ks in kernels.items() for k in ks}
         if model is not None:
             for prog in ("shade", "jacobian"):
@@ -115,6 +117,16 @@ class Renderer:
             self._upload("uv", model.uv.astype(np.float32))
             modes = model.texture_modes if model.n_texture else np.zeros((1,) + model.texture_mean.shape)
             self._upload("tex_modes", modes.astype(np.float32))
+            # for the device derivative table (kernels/deriv.cl): shape modes, vertex -> faces
+            nv = model.mean.shape[0]
+            self._upload("shape_modes", model.shape_modes.astype(np.float32) if model.n_shape
+                         else np.zeros((1, nv, 3), np.float32))
+            corner = np.asarray(model.triangles, np.int64).ravel()
+            order = np.argsort(corner, kind="stable")
+            self._upload("vf_face", (order // 3).astype(np.int32))
+            vf_start = np.zeros(nv + 1, np.int32)
+            np.cumsum(np.bincount(corner, minlength=nv), out=vf_start[1:])
+            self._upload("vf_start", vf_start)
 
     # ---- device buffers -------------------------------------------------------------------
     def _buf(self, name: str, nbytes: int):
@@ -142,14 +154,20 @@ class Renderer:
     def _raster(self, prefix: str, q, z, triangles, tris_buf, camera: Camera, keep=None, want_bary=True):
         """Rasterize projected vertices into device buffers ``prefix``_depth and (if
         ``want_bary``) ``prefix``_tri/_bary (only the triangles in ``keep`` (M,) bool, when given)."""
+        self._raster_run(self._raster_prepare(prefix, q, z, triangles, tris_buf, camera, keep, want_bary))
+
+    def _raster_prepare(self, prefix: str, q, z, triangles, tris_buf, camera: Camera, keep=None, want_bary=True):
+        """The host part of ``_raster`` (tile lists) and its uploads; returns what ``_raster_run``
+        enqueues. Uploads are blocking and, in the in-order queue, wait for every kernel
+        enqueued before them: preparing both raster passes before enqueueing either keeps a
+        render to one wait for the device (on a loaded machine each wait costs a time slice)."""
         w, h = camera.width, camera.height
         valid = geo.vertex_valid(q, z, camera)
         qfix = geo.snap(q)
         start, tile_tris, (tx, ty) = geo.bin_triangles(qfix, valid, triangles, w, h, keep)
         ntri = triangles.shape[0]
         edges = self._buf(prefix + "_edges", 72 * ntri)
-        self._k["edge_setup"](self.queue, (_pad(ntri),), (LOCAL,), self._upload(prefix + "_qfix", qfix), tris_buf,
-                              np.int32(ntri), edges)
+        setup = ((_pad(ntri),), (LOCAL,), self._upload(prefix + "_qfix", qfix), tris_buf, np.int32(ntri), edges)
         args = [edges, self._upload(prefix + "_q", q.astype(np.float32)),
                 self._upload(prefix + "_z", z.astype(np.float32)), tris_buf,
                 self._upload(prefix + "_start", start), self._upload(prefix + "_list", tile_tris)]
@@ -157,8 +175,14 @@ class Renderer:
         outs = [self._buf(prefix + "_tri", 4 * nb), self._buf(prefix + "_depth", 4 * w * h),
                 self._buf(prefix + "_bary", 12 * nb)]
         n = tx * ty * geo.TILE                         # one work-item per tile row
-        self._k["rasterize"](self.queue, (_pad(n),), (LOCAL,), *args, np.int32(w), np.int32(h), np.int32(tx),
-                             np.int32(tx * ty), np.int32(camera.is_weak), np.int32(want_bary), *outs)
+        raster = ((_pad(n),), (LOCAL,), *args, np.int32(w), np.int32(h), np.int32(tx), np.int32(tx * ty),
+                  np.int32(camera.is_weak), np.int32(want_bary), *outs)
+        return setup, raster
+
+    def _raster_run(self, prepared):
+        setup, raster = prepared
+        self._k["edge_setup"](self.queue, *setup)
+        self._k["rasterize"](self.queue, *raster)
 
     def depth_and_ids(self, vertices: np.ndarray, triangles: np.ndarray, camera: Camera) -> DepthIds:
         """Visibility buffer of camera-frame ``vertices`` (N,3) mm and ``triangles`` (M,3).
@@ -221,15 +245,15 @@ class Renderer:
         self._forward_key = self._shaded_key = None
         self._upload("Y", vd.Y.astype(np.float32))
         self._upload("nrm", vd.normals.astype(np.float32))
-        self._raster("main", vd.q, vd.z, m.triangles, self._pool["tris"], cam)
+        passes = [self._raster_prepare("main", vd.q, vd.z, m.triangles, self._pool["tris"], cam)]
         lp, dlp = constants.light_constants(params.light, m.channels)
         S = self.shadow_size
         if S:
             L = constants.light_vector(lp)
             M, offset, lcam = geo.shadow_frame(L, vd.Y, S)
             ql, zl = geo.project(vd.Y @ M.T + offset, lcam)
-            self._raster("shadow", ql, zl, m.triangles, self._pool["tris"], lcam, geo.facing(vd.Y, m.triangles, L),
-                         want_bary=False)
+            passes.append(self._raster_prepare("shadow", ql, zl, m.triangles, self._pool["tris"], lcam,
+                                               geo.facing(vd.Y, m.triangles, L), want_bary=False))
             sm = constants.shadow_constants(M, offset, lcam)
         else:
             self._buf("shadow_depth", 4)
@@ -237,6 +261,8 @@ class Renderer:
         self._upload("lp", lp)
         self._upload("dlp", dlp)
         self._upload("sm", sm)
+        for prepared in passes:                         # all uploads done: no wait between the passes
+            self._raster_run(prepared)
         if shade:
             self._shade(cam)
         if key is not None:
@@ -288,11 +314,11 @@ class Renderer:
         residual r (H,W,C) are read back only with ``full=True`` (zero outside the used pixels;
         r is ``render(params).image - target`` there, bit for bit).
         ``columns`` (indices in ``Params.to_vector`` order, None: all): when none of them is a
-        shape (or texture) column, the shape (texture) columns are not computed (no shape
-        derivative table, no texture-mode lookups, a smaller Gram reduction) and are 0 in the
-        result; light columns are always computed, pose columns when a pose or shape column is
-        asked (a light or texture step computes no geometric column and no derivative table;
-        issue 11: the fit's pose and light steps).
+        shape (texture, light) column, the shape (texture, light) columns are not computed (no
+        shape derivative table, no texture-mode lookups, fewer stores, a smaller Gram
+        reduction) and are 0 in the result; pose columns are computed when a pose or shape
+        column is asked (a light or texture step computes no geometric column and no derivative
+        table; issue 11: each step of the fit computes only its kinds of column).
         """
         self._check_params(params)
         m, cam = self.model, self.camera
@@ -318,14 +344,17 @@ class Renderer:
         pix = np.flatnonzero(sel).astype(np.int32)
         npix, K, Lm = pix.size, params.shape.size, params.texture.size
         ncol = 14 + K + Lm
-        Kd, Ld, geometric = K, Lm, True                 # shape / texture / pose columns the kernel computes
+        Kd, Ld, geometric, light = K, Lm, True, True    # shape / texture / pose / light columns the kernel computes
         if columns is not None:
             cs = np.asarray(columns, np.int64)
             Kd = K if ((cs >= 14) & (cs < 14 + K)).any() else 0
             Ld = Lm if (cs >= 14 + K).any() else 0
             geometric = bool((cs < 7).any() or Kd)
-        # computed column -> full column (no geometric columns: light, texture; kernels/jacobian.cl)
-        phys = np.concatenate([np.arange(14 + Kd) if geometric else np.arange(7, 14), 14 + K + np.arange(Ld)])
+            light = bool(((cs >= 7) & (cs < 14)).any())
+        # computed column -> full column (kernels/jacobian.cl: pose, light, shape, texture, each when computed)
+        phys = np.concatenate([np.arange(7) if geometric else np.zeros(0, np.int64),
+                               np.arange(7, 14) if light else np.zeros(0, np.int64),
+                               14 + np.arange(Kd), 14 + K + np.arange(Ld)]).astype(np.int64)
         nc = phys.size + 1                              # + residual column
         nblk = -(-npix // 8)                            # 8-pixel blocks (kernels/jacobian.cl)
         nrows = nblk * 8 * C                            # device rows, those past npix pixels 0
@@ -341,8 +370,7 @@ class Renderer:
             vrow = np.zeros(m.mean.shape[0], np.int32)
             vrow[rows] = np.arange(rows.size, dtype=np.int32)
             self._upload("vrow", vrow)
-            dparams = params if Kd == K else Params(params.pose, params.light, params.shape[:Kd], params.texture)
-            self._upload("deriv", geo.vertex_derivatives(m, self.topology, dparams, vd, rows))
+            self._derivative_table(params, vd, rows, Kd)
         else:
             self._buf("vrow", 4)                         # not read by the kernel (G = 0)
             self._buf("deriv", 4)
@@ -350,7 +378,10 @@ class Renderer:
         if not (target is self._target_ref and not target.flags.writeable):
             self._upload("target", target)
             self._target_ref = target if not target.flags.writeable else None
-        jbuf = self._buf("J", 4 * npanels * ROWBLOCK * nc)
+        # the pose alone (the fit's pose steps): the Gram matrix summed in the Jacobian kernel, no J
+        fused = geometric and not light and Kd == 0 and Ld == 0 and not full
+        jbuf = self._buf("J", 4 if fused else 4 * npanels * ROWBLOCK * nc)
+        pbuf = self._buf("P", 4 * 64 * nblk if fused else 4)
         th, tw, _ = m.texture_mean.shape
         if npix:
             self._k["jacobian"](self.queue, (_pad(nblk),), (LOCAL,), self._pool["pix"], np.int32(npix), np.int32(w),
@@ -360,16 +391,22 @@ class Renderer:
                                 self._pool["main_q"], self._pool["Y"], self._pool["nrm"], self._pool["uv"],
                                 self._pool["vrow"], self._pool["deriv"], np.int32(7 + Kd if geometric else 0), self._pool["tex"], self._pool["tex_modes"],
                                 np.int32(Ld), np.int32(tw), np.int32(th), self._pool["lp"],
-                                self._pool["dlp"], np.int32(cam.is_weak), self._pool["target"], jbuf,
-                                np.int32(nc))
-        nchunks = -(-npanels // GRAM_PANELS)
-        npairs = nc * (nc + 1) // 2
-        self._k["gram"](self.queue, (nchunks,), (1,), jbuf, np.int32(nc), np.int32(nrows), np.int32(GRAM_PANELS),
-                        self._buf("partial", 4 * nchunks * npairs))
-        partial = self._download("partial", (nchunks, npairs), np.float32)
-        g = np.zeros((nc, nc))
-        g[np.triu_indices(nc)] = partial.astype(np.float64).sum(axis=0)
-        g = g + np.triu(g, 1).T
+                                self._pool["dlp"], np.int32(cam.is_weak), np.int32(7 if light else 0),
+                                self._pool["target"], jbuf, np.int32(nc), np.int32(fused), pbuf)
+        if fused:
+            nchunks = max(1, -(-nblk // FUSED_CHUNK))
+            self._k["rowsum64"](self.queue, (nchunks,), (1,), pbuf, np.int32(nblk if npix else 0),
+                                np.int32(FUSED_CHUNK), self._buf("partial", 4 * 64 * nchunks))
+            g = self._download("partial", (nchunks, 8, 8), np.float32).astype(np.float64).sum(axis=0)
+        else:
+            nchunks = -(-npanels // GRAM_PANELS)
+            npairs = nc * (nc + 1) // 2
+            self._k["gram"](self.queue, (nchunks,), (1,), jbuf, np.int32(nc), np.int32(nrows),
+                            np.int32(GRAM_PANELS), self._buf("partial", 4 * nchunks * npairs))
+            partial = self._download("partial", (nchunks, npairs), np.float32)
+            g = np.zeros((nc, nc))
+            g[np.triu_indices(nc)] = partial.astype(np.float64).sum(axis=0)
+            g = g + np.triu(g, 1).T
         full_idx = np.append(phys, ncol)
         gram = np.zeros((ncol + 1, ncol + 1))
         gram[np.ix_(full_idx, full_idx)] = g
@@ -385,6 +422,41 @@ class Renderer:
             J, residual = Jr[..., :ncol].reshape(h, w, C, ncol), Jr[..., ncol].reshape(h, w, C)
         return NormalEquations(gram[:ncol, :ncol], gram[:ncol, ncol], J, float(gram[ncol, ncol]), npix * C, sel,
                                residual)
+
+    def _derivative_table(self, params: Params, vd: geo.VertexData, rows: np.ndarray, k: int):
+        """The Jacobian's per-vertex derivative table (len(rows), 8, GP) of the vertices ``rows``
+        for the pose and the first ``k`` shape modes into the device buffer ``deriv``, computed
+        on the device (kernels/deriv.cl; ``geometry.vertex_derivatives`` is its NumPy twin, in
+        float64: the tables agree to float32 rounding, tests/test_render_jacobian.py)."""
+        G = 7 + k
+        GP = 8 if G <= 8 else -(-G // 16) * 16
+        R, dR = geo.euler(params.pose[:3])
+        RF = R @ geo.F_AXES
+        dRF = dR @ geo.F_AXES                                           # (3,3,3): d RF / d r_j
+        cam = vd.camera
+        pc = np.concatenate([RF.ravel(), dRF.ravel(), [cam.fx, cam.fy]]).astype(np.float32)
+        n = rows.size
+        self._k["vertex_deriv"](self.queue, (_pad(n),), (LOCAL,), self._upload("drows", rows.astype(np.int32)),
+                                np.int32(n), self._upload("X", vd.X.astype(np.float32)), self._pool["Y"],
+                                self._pool["nrm"], self._upload("nlen", vd.normal_len.astype(np.float32)),
+                                self._pool["shape_modes"], np.int32(vd.X.shape[0]), self._pool["tris"],
+                                self._pool["vf_start"], self._pool["vf_face"], self._upload("dpc", pc),
+                                np.int32(k), np.int32(GP), np.int32(cam.is_weak), self._buf("deriv", 4 * n * 8 * GP))
+
+    def derivative_table(self, params: Params, rows: np.ndarray | None = None, k: int | None = None) -> np.ndarray:
+        """The device derivative table (R,8,GP) float32 of ``rows`` (default all vertices) for the
+        pose and the first ``k`` (default all of ``params``) shape modes, read back (for tests;
+        ``geometry.vertex_derivatives`` is the NumPy twin)."""
+        self._check_params(params)
+        key, vd = self._forward_state(params)
+        if vd is None:
+            vd = geo.vertex_data(self.model, self.topology, params, self.camera)
+            self._forward(params, vd, shade=False, key=key)
+        rows = np.arange(self.model.mean.shape[0]) if rows is None else np.asarray(rows)
+        k = params.shape.size if k is None else k
+        G = 7 + k
+        self._derivative_table(params, vd, rows, k)
+        return self._download("deriv", (rows.size, 8, 8 if G <= 8 else -(-G // 16) * 16), np.float32)
 
     # ---- image kernels ---------------------------------------------------------------------
     def _image_in(self, image):
