@@ -347,6 +347,15 @@ def test_prototype_on_its_own_cut_surface_is_not_pulled_onto_the_cut(proto):
     err = np.linalg.norm(reg.vertices - truth, axis=1)
     assert err.max() < 0.2, err.max()
     assert ((reg.flags & FLAG_MISSING) > 0)[beyond].all()
+    # confidence: 0 where flagged, lowered near the cut (the scan's outer border), 1 well inside
+    from facepipe.register.registration import ScanSide
+    side = ScanSide(V[used] @ R.T * s + t, remap[F], Params())
+    d = side.outer_border_distance(reg.vertices)
+    ok = reg.flags == 0
+    assert np.all(reg.confidence[~ok] == 0)
+    assert np.all(reg.confidence[ok & (d > 10.5)] == pytest.approx(1.0))
+    near = ok & (d < 2.0)
+    assert near.sum() > 5 and np.all(reg.confidence[near] < 0.45), reg.confidence[near].max()
     old = register(V[used] @ R.T * s + t, remap[F], lm, proto, Params(method="dense", border="face"))
     assert np.linalg.norm(old.vertices - truth, axis=1).max() > 1.0      # the case separates the rules
 

@@ -105,6 +105,8 @@ class Params:
     similarity-aligned on (:func:`rest_similarity`; those expressions move least).
     arap_weights: the ARAP edge weights, "cotan" (intrinsic Delaunay cotangents) or "uniform";
     arap_area_weights: each vertex's closest-point term weighted by its Voronoi area.
+    border_confidence_mm: the confidence of a vertex whose scan point lies nearer than this to
+    the scan's outer border falls linearly to 0.25 at the border (:func:`_confidence`; 0: off).
     arap_symmetric_weight / arap_symmetric_samples: the refinement's scan-to-prototype data
     term (:class:`~facepipe.register.refine.ScanToPrototype`; weight 0: off) and its number of scan samples.
     """
@@ -140,6 +142,7 @@ class Params:
     arap_area_weights: bool = True
     border: str = "beyond"
     arap_symmetric_weight: float = 1.0
+    border_confidence_mm: float = 10.0
     arap_symmetric_samples: int = 2000
 
 
@@ -328,6 +331,26 @@ class ScanSide:
         self.boundary_opposite = boundary_opposite(self.F)
         self.components = np.asarray(igl.vertex_components(self.F), np.int64) if hasattr(igl, "vertex_components") \
             else _components(self.F, len(self.V))
+
+    def outer_border_distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance (Q,) mm of ``points`` (Q,3) (points on the scan) to the scan's outer border,
+        its longest boundary loop (the crop of the face; the mouth slit and any small loop
+        left out); inf for a scan without boundary."""
+        if not hasattr(self, "_outer_tree"):
+            loops = [np.asarray(l, np.int64) for l in igl.boundary_loop_all(self.F)] if len(self.F) else []
+            self._outer_tree = None
+            if loops:
+                def length(l):
+                    return np.linalg.norm(self.V[l] - self.V[np.roll(l, 1)], axis=1).sum()
+                l = max(loops, key=length)
+                a, b = self.V[l], self.V[np.roll(l, -1)]
+                n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / 0.5)).astype(int)   # 0.5 mm samples
+                t = np.concatenate([np.arange(k) / k for k in n])
+                e = np.repeat(np.arange(len(l)), n)
+                self._outer_tree = cKDTree(a[e] + t[:, None] * (b[e] - a[e]))
+        if self._outer_tree is None:
+            return np.full(len(points), np.inf)
+        return self._outer_tree.query(np.asarray(points, np.float64))[0]
 
     def face_normals(self) -> np.ndarray:
         """Unit face normals (M,3) of the scan (cached)."""
@@ -588,8 +611,9 @@ def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: 
         spread = nan
     else:
         raise ValueError(f"unknown registration method {method!r} (expected one of {METHODS} or embedding:K)")
-    dist = np.sqrt(scan.query.query(X)[0])
-    conf = _confidence(flags, spread, params)
+    d2x, trix, baryx = scan.query.query(X)
+    dist = np.sqrt(d2x)
+    conf = _confidence(flags, spread, params, scan.outer_border_distance(on_surface(scan.V, scan.F, trix, baryx)))
     return Registration(X, dist, spread, flags, conf, used, missing, notes, cands, time.perf_counter() - t0)
 
 
@@ -616,10 +640,18 @@ def _beyond(scan: ScanSide, points: np.ndarray, tri: np.ndarray, bary: np.ndarra
     return beyond_boundary(points, C, tri, bary, scan.boundary_opposite, scan.face_normals())
 
 
-def _confidence(flags: np.ndarray, spread: np.ndarray, params: Params) -> np.ndarray:
-    """1 for an unflagged vertex with agreeing candidates, falling with the spread; 0 flagged."""
+def _confidence(flags: np.ndarray, spread: np.ndarray, params: Params,
+                border_mm: np.ndarray | None = None) -> np.ndarray:
+    """Per-vertex confidence (P,) in [0, 1]: 0 flagged; else exp(−(spread/agree_mm)²) (1 for
+    one-candidate methods) times the border factor min(1, 0.25 + 0.75 d/border_confidence_mm),
+    d (``border_mm`` (P,)) the distance (mm) of the vertex's scan point to the scan's outer
+    border: near the crop the closest points are clamp-biased and the scanned face may go on
+    past the cleaned one (8 sample scans, the stage default scored by the bench: mean error
+    1.6 mm farther than 20 mm from the border, 2.4 at 10-20 mm, 3.0-3.5 mm within 6 mm)."""
     s = np.nan_to_num(spread, nan=0.0)
     c = np.exp(-(s / params.agree_mm) ** 2)
+    if border_mm is not None and params.border_confidence_mm > 0:
+        c = c * np.minimum(1.0, 0.25 + 0.75 * np.asarray(border_mm) / params.border_confidence_mm)
     return np.where(flags > 0, 0.0, c).astype(np.float32)
 
 
