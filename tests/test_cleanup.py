@@ -135,6 +135,24 @@ def test_slit_follows_the_lip_contact(real_like, real_clean):
     assert along.max() - along.min() > 0.75 * width
 
 
+def test_slit_edges_go_below_the_seen_crease(real_like, real_clean):
+    """cut_depth_mm pushes the slit's edges that far into the mouth along the rays (the
+    crease's hidden bottom, where the lips touch): with 0 they stay on the seen crease; the
+    surface keeps its two loops and no triangle collapses."""
+    mesh, lm = real_like
+    flat = clean_scan(mesh, lm, CleanupParams(target_vertices=6000, cut_depth_mm=0.0), item="real-like")
+    deep_p = real_clean.report["params"]["cut_depth_mm"]
+    assert deep_p >= 1.0
+    z = []
+    for res in (flat, real_clean):
+        n = len(res.mesh.vertices)
+        loops = boundary_loops(res.mesh.faces, n)
+        assert len(loops) == 2
+        assert face_areas(res.mesh.vertices, res.mesh.faces).min() > 1e-3
+        z.append(np.median(res.mesh.vertices[min(loops, key=len), 2]))
+    assert 0.4 * deep_p < z[0] - z[1] < 1.5 * deep_p, z     # the face looks along +z
+
+
 def test_cut_edges_lie_on_the_crease_polyline():
     """onto_polyline moves points onto their closest point of the polyline (segments'
     insides and ends alike)."""
@@ -286,6 +304,20 @@ def test_landmark_snap_moves_along_the_normal_only():
     assert np.allclose(q, [[10.0, 10.0, 0.0], [20.0, 10.0, 0.0]], atol=1e-9)
     with pytest.raises(ValueError, match="landmark_snap"):
         snap_landmarks(pts, V, F, "nearest")
+
+
+def test_landmark_snap_tolerance_keeps_near_landmarks_and_brings_far_ones_close():
+    """With a tolerance a landmark that near the surface stays put; one farther off moves
+    along the normal to that distance from it (0: onto the surface)."""
+    from facepipe.cleanup.pipeline import snap_landmarks
+
+    V, F = grid_mesh(11, 2.0)                                     # the plane z = 0, 20 x 20 mm
+    pts = np.array([[10.0, 10.0, 1.5], [10.0, 10.0, -5.0], [4.0, 6.0, 12.0]])
+    moved, q = snap_landmarks(pts, V, F, "normal", 2.0)
+    assert np.allclose(q, [[10.0, 10.0, 1.5], [10.0, 10.0, -2.0], [4.0, 6.0, 2.0]], atol=1e-9)
+    assert np.allclose(moved, [0.0, 3.0, 10.0], atol=1e-9)
+    moved0, q0 = snap_landmarks(pts, V, F, "normal", 0.0)
+    assert np.allclose(q0[:, 2], 0.0, atol=1e-9) and np.allclose(q0[:, :2], pts[:, :2])
 
 
 def test_crop_keeps_the_face_and_drops_what_is_far():

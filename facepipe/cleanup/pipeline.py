@@ -14,7 +14,8 @@ from the scan and its landmarks:
 4. lips separated along the contact crease between the prototype's inner mouth corners
    (:mod:`facepipe.cleanup.lips`);
 5. smoothing and isotropic remeshing (:mod:`facepipe.cleanup.remesh`);
-6. landmarks snapped to the cleaned surface (along its normal), and a record of what was done.
+6. landmarks snapped to the cleaned surface (along its normal, those more than a tolerance off
+   it), and a record of what was done.
 
 The output stays in the scan's coordinate frame, only scaled to millimetres.
 """
@@ -79,7 +80,9 @@ class CleanupParams:
     crease_probe_mm: float = 3.0        # the crease's valley measure looks this far up and down
     cut_at_inner_corners: bool = True   # the slit ends at the warped prototype's inner mouth corners (60, 64), not at 48/54
     snap_cut: bool = True               # the cut's edges are moved onto the crease polyline
+    cut_depth_mm: float = 1.5           # ... pushed this far (mm) deeper along the rays (the hidden bottom of the crease)
     landmark_snap: str = "normal"       # landmarks onto the cleaned surface: along its normal only, or "closest" point
+    landmark_snap_tolerance_mm: float = 2.0  # ... a landmark within this of the surface stays; farther ones come to this distance
     mouth_margin_mm: float = 4.0        # the lips and this margin around them always carry surface
     target_vertices: int = 10000        # working resolution of the cleaned mesh
     remesh_iterations: int = 3          # isotropic remeshing iterations
@@ -111,19 +114,30 @@ def _closest(points: np.ndarray, V: np.ndarray, F: np.ndarray) -> tuple[np.ndarr
     return np.sqrt(d2), c, face_normals(V, np.asarray(F)[tri])
 
 
-def snap_landmarks(points: np.ndarray, V: np.ndarray, F: np.ndarray, how: str) -> tuple[np.ndarray, np.ndarray]:
+def snap_landmarks(points: np.ndarray, V: np.ndarray, F: np.ndarray, how: str, tolerance_mm: float = 0.0
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Landmarks (K,3) mm onto the surface (V (N,3), F (M,3)): ``"closest"`` surface point, or
     ``"normal"``: only the closest point's offset along its triangle's normal, so a landmark on
     a concave feature the smoothed surface bridges (an eye corner) moves onto the surface's
-    tangent plane instead of sliding sideways to where the bridge is nearest. Returns the
-    distances moved (K,) mm and the snapped points (K,3)."""
+    tangent plane instead of sliding sideways to where the bridge is nearest.
+    ``tolerance_mm`` > 0: a landmark within that distance of the surface stays where it is,
+    one farther away moves only by its distance beyond it, toward the snapped point (the
+    cleaned surface is smoothed and bridges concave corners by about a millimetre, so it is
+    no better a guide than that; a landmark well off it, e.g. lifted from a photo, still
+    comes close). Returns the distances moved (K,) mm and the snapped points (K,3)."""
     if how not in ("closest", "normal"):
         raise ValueError(f"landmark_snap must be 'normal' or 'closest', not {how!r}")
     p = np.asarray(points, np.float64)
     d, c, n = _closest(p, V, F)
     if how == "closest":
-        return d, c
-    snapped = p + np.einsum("ij,ij->i", c - p, n)[:, None] * n   # a zero-area triangle: left in place
+        snapped = c
+    else:
+        snapped = p + np.einsum("ij,ij->i", c - p, n)[:, None] * n   # a zero-area triangle: left in place
+    off = snapped - p
+    dist = np.linalg.norm(off, axis=1)
+    if tolerance_mm > 0.0:
+        keep = np.clip(dist - tolerance_mm, 0.0, None) / np.maximum(dist, 1e-12)
+        snapped = p + keep[:, None] * off
     return np.linalg.norm(snapped - p, axis=1), snapped
 
 
@@ -362,6 +376,9 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
             rr = np.where(np.isfinite(rr), rr, rfit[np.clip(np.rint(rows).astype(int), 0, H - 1), cols])
             good = np.isfinite(rr)
             polyline = grid.points(rows[good], cols[good], rr[good])
+            # the contact line lies behind the crease the scanner saw (its bottom, where the
+            # lips touch, is hidden): the slit's edges go that much deeper along the rays
+            contact_line = grid.points(rows[good], cols[good], rr[good] - p.cut_depth_mm)
 
     # 5. smooth and remesh
     RV, RF = remesh(GV, GF, p.target_vertices, p.remesh_iterations, p.taubin_steps)
@@ -379,7 +396,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
                 # about it, and smoothing has lifted the mesh out of the crease's bottom)
                 # (the slit's twin vertices move with theirs; no move may collapse a triangle)
                 goal = RV.copy()
-                goal[vpath] = lipsmod.onto_polyline(RV[vpath], polyline)
+                goal[vpath] = lipsmod.onto_polyline(RV[vpath], contact_line)
                 dup = np.arange(n_before, len(RV))
                 goal[dup] = goal[orig]
                 moved = np.concatenate([vpath, dup])
@@ -401,7 +418,8 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     if C is not None:
         _, k = cKDTree(V[used]).query(out_V)
         colors = C[used][k]
-    d_after, snapped = snap_landmarks(np.array([lm[n] for n in names]), out_V, RF, p.landmark_snap)
+    d_after, snapped = snap_landmarks(np.array([lm[n] for n in names]), out_V, RF, p.landmark_snap,
+                                     p.landmark_snap_tolerance_mm)
     out_lm = {n: snapped[i] for i, n in enumerate(names)}
     summary = mesh_summary(out_V, RF)
     if summary["components"] != 1:
