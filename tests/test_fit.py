@@ -404,3 +404,40 @@ def test_adaptive_sigma_is_the_residual_scale_with_a_floor(fm):
     assert costs["noisy", False][0] == 0.05 and 0.15 < costs["noisy", True][0] < 0.35     # noise 0.2
     ratio = costs["noisy", False][1] / costs["noisy", True][1]
     assert np.isclose(ratio, (costs["noisy", True][0] / 0.05) ** 2, rtol=1e-6)
+
+
+def test_landmark_guard_only_beyond_three_sigma(fm):
+    """The landmark guard (objective.Weights.landmark_guard) adds nothing while every given point
+    lies within guard_sigmas x sigma of its model point, and beyond it adds
+    w_guard / sigma^2 * (|d| - 3 sigma)^2 per point, whose normal equations (A, b) are those of
+    its Gauss-Newton linearisation: b = grad/2 matches central differences of the cost."""
+    from facepipe.fit.objective import Weights
+
+    cam = original_camera(128, 128, CFG.focal_factor)
+    p = truth_params(fm, cam)
+    q = Objective(None, [], ("R", "G", "B"), cam, fm, np.zeros((68, 2)), np.arange(68)).landmark_residual(p)[0]
+    idx = np.array(SUBSET5)
+    cols = np.r_[0:6, 14:18]
+    for shift, active in ((np.zeros(2), False), (np.array([4.0, -3.0]), False), (np.array([9.0, 7.0]), True)):
+        obs = q[idx].copy()
+        obs[0] += shift                                         # point 36 off by |shift| px (sigma 2: guard at 6)
+        make = lambda g: Objective(None, [], ("R", "G", "B"), cam, fm, obs, idx,   # noqa: E731
+                                   Weights(landmark_guard=g))
+        on, off = make(100.0), make(0.0)
+        on.use_photo = off.use_photo = False
+        a, b = on.evaluate(p, cols), off.evaluate(p, cols)
+        if not active:
+            assert a.parts["landmark_guard"] == 0.0 and a.cost == b.cost
+            assert np.array_equal(a.A, b.A) and np.array_equal(a.b, b.b)
+            continue
+        d = np.linalg.norm(shift)
+        assert a.parts["landmark_guard"] == pytest.approx(100.0 / 4.0 * (d - 6.0) ** 2, rel=1e-6)
+        x, h = p.to_vector(), 1e-4 * np.abs(p.to_vector()[cols]).clip(1e-2)
+        grad = np.empty(cols.size)
+        for j, c in enumerate(cols):
+            xp, xm = x.copy(), x.copy()
+            xp[c] += h[j]
+            xm[c] -= h[j]
+            grad[j] = (on.evaluate(p.from_vector(xp), cols, jac=False).cost
+                       - on.evaluate(p.from_vector(xm), cols, jac=False).cost) / (2 * h[j])
+        np.testing.assert_allclose(a.b, grad / 2, rtol=2e-3, atol=1e-6 * np.abs(grad).max())

@@ -5,7 +5,10 @@ the band/pyramid study.
 Records: fit_s_256, fit_iteration_ms_256, fit_speedup_analytic_vs_numeric (and _cpu: by CPU time),
 fit_synth_pose_err_deg, fit_synth_trans_err_mm, fit_synth_light_err_deg,
 fit_synth_shape_rms_mm, fit_synth_success_pct, fit_real_nme_pct,
-fit_real_nme_landmark_only_pct, fit_nlopt_* and fit_study_* (per band set and pyramid).
+fit_real_nme_landmark_only_pct (with the fit stages' model, the trained one of build/model; the
+same two with the ICT-derived model: fit_real_nme_ict_pct, fit_real_nme_landmark_only_ict_pct),
+fit_nlopt_* and fit_study_* (per band set and pyramid). The synthetic records fit the ICT-derived
+model the synthetic images were rendered from (in-model).
 Landmark errors use the fit's own landmark definition (``FitConfig.jaw_landmarks``): with
 "contour" the synthetic images' true jaw points are marched at their true parameters
 (``true_landmarks``), not the fixed vertices of their .pts.
@@ -36,6 +39,16 @@ def load_model(build: Path, n_identity: int = 8):
 
     tex = build / "synth" / "albedo.npz"
     return load_fit_model(ICT, tex if tex.exists() else None, n_identity)
+
+
+def stage_model(build: Path):
+    """The model the fit stages use by default (build/model/model.npz, the model stage's
+    trained identity/expression/texture model, loaded as ``facepipe.stages.fit`` does with the
+    stage's default counts), or None when the model stage has not run in ``build``."""
+    from facepipe.stages.fit import model_for
+
+    path = build / "model" / "model.npz"
+    return model_for(path, None, {}) if path.is_file() else None
 
 
 def rotation_error_deg(a, b) -> float:
@@ -291,19 +304,24 @@ def benchmarks(quick: bool = False) -> list[dict]:
                     lm_pose_err_deg=float(np.mean([e["rot_deg"] for e in synth[:3]]))))
     recs.append(rec("fit_nlopt_landmark_err_px", np.mean([e["landmark_px"] for e in nl]), "px", "lower",
                     images=len(nl), lm_landmark_err_px=float(np.mean([e["landmark_px"] for e in synth[:3]]))))
-    # real photos
+    # real photos: with the model the fit stages use (the trained one: fit_real_nme_pct, what
+    # `make fit` does) and with the ICT-derived model the synthetic images were made with (_ict)
     if (build / "photos").is_dir():
-        dfull, dlmo = {}, {}
-        full = real_nme(fm, build, cfg, False, dfull)
-        lmo = real_nme(fm, build, cfg, True, dlmo)
-
         def regions(d):
             return {k: float(np.mean([v[k] for v in d.values()])) for k in next(iter(d.values()))} if d else {}
-        recs.append(rec("fit_real_nme_pct", np.mean(list(full.values())), "%", "lower", per_photo=full,
-                        given="5 landmarks", jaw_landmarks=cfg.jaw_landmarks, **regions(dfull)))
-        recs.append(rec("fit_real_nme_landmark_only_pct", np.mean(list(lmo.values())), "%", "lower", per_photo=lmo,
-                        given="5 landmarks, pose from landmarks only", jaw_landmarks=cfg.jaw_landmarks,
-                        **regions(dlmo)))
+        trained = stage_model(build)
+        for suffix, model, what in (("", trained, "trained: build/model/model.npz, the fit stages' default"),
+                                    ("_ict", fm, "ICT-derived (data/ict-face), as the synthetic images")):
+            if model is None:
+                continue
+            dfull, dlmo = {}, {}
+            full = real_nme(model, build, cfg, False, dfull)
+            lmo = real_nme(model, build, cfg, True, dlmo)
+            recs.append(rec(f"fit_real_nme{suffix}_pct", np.mean(list(full.values())), "%", "lower", per_photo=full,
+                            given="5 landmarks", jaw_landmarks=cfg.jaw_landmarks, model=what, **regions(dfull)))
+            recs.append(rec(f"fit_real_nme_landmark_only{suffix}_pct", np.mean(list(lmo.values())), "%", "lower",
+                            per_photo=lmo, given="5 landmarks, pose from landmarks only",
+                            jaw_landmarks=cfg.jaw_landmarks, model=what, **regions(dlmo)))
     # band and pyramid study
     study_items = items[:2] if quick else items[:4]
     for bands in ("I", "RGB", "HSV", "ISV", "RGBS"):

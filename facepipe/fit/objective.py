@@ -7,7 +7,19 @@ Cost (dimensionless)::
 
     E(p) = w_photo / (sigma_I^2 |S| B) * sum_{S,bands} r^2          (r = I_model - I_sample)
          + w_lm / (sigma_lm^2 n) * sum_{landmarks} |proj(X_k(p)) - x_k|^2   (working px)
+         + w_guard / sigma_lm^2 * sum_{landmarks} max(0, |proj(X_k(p)) - x_k| - g sigma_lm)^2
          + w_prior * (sum_k c_k^2 / var_k + sum_l t_l^2 / var_l)
+
+**Landmark guard.** The landmark term is a mean, weighed like one observation against the
+photometric term's ``w_photo`` (1000), so within the given points' annotation noise the image
+decides; but on a real photo the model explains the image only in part (hair, background,
+light the model lacks, a trained model from few scans) and the photometric term alone can
+pull the face into a wrong minimum (a head turned 40 degrees the wrong way) that leaves the
+given points 10-20 px away. The guard adds nothing while every given point lies within
+``g = Weights.guard_sigmas`` (3) annotation sigmas of its model point and grows
+quadratically beyond, with weight ``w_guard = Weights.landmark_guard`` (100 per point, not
+averaged): a point more than 3 sigma off is not annotation noise, so no photometric gain may
+buy it.
 
 **Noise level.** ``sigma_I`` is ``Weights.sigma_image`` (0.05), or with ``adaptive_sigma``
 (the fit's schedule, ``FitConfig.adaptive_sigma``) at least the residual's robust scale over
@@ -111,6 +123,8 @@ class Weights:
     landmarks: float = 1.0
     sigma_landmarks_px: float = 2.0
     prior: float = 1.0
+    landmark_guard: float = 100.0
+    guard_sigmas: float = 3.0
 
 
 class Objective:
@@ -355,6 +369,18 @@ class Objective:
                 Jl = J.reshape(-1, P)[:, cols]
                 A += wl * Jl.T @ Jl
                 b += wl * Jl.T @ res.reshape(-1)
+            if self.w.landmark_guard > 0:
+                sl = self.w.sigma_landmarks_px
+                dist = np.linalg.norm(res, axis=1)
+                over = np.maximum(dist - self.w.guard_sigmas * sl, 0.0)        # (n,) px beyond the guard
+                wg = self.w.landmark_guard / sl ** 2
+                parts["landmark_guard"] = wg * float((over ** 2).sum())
+                on = over > 0
+                if jac and on.any():
+                    u = res[on] / dist[on, None]                              # d|d|/dd, unit (m,2)
+                    Jg = np.einsum("mi,mip->mp", u, J[on])[:, cols]           # d over / dx (m,k)
+                    A += wg * Jg.T @ Jg
+                    b += wg * Jg.T @ over[on]
         if self.w.prior > 0:
             var = np.concatenate([np.full(14, np.inf), self.fm.shape_var[:params.shape.size],
                                   self.fm.texture_var[:params.texture.size]])
