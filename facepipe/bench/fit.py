@@ -191,6 +191,33 @@ def real_nme(fm, build: Path, cfg, landmark_only: bool, detail: dict | None = No
     return out
 
 
+def real_nme_no_landmarks(fm, build: Path, cfg) -> dict:
+    """The record ``fit_real_nme_no_landmarks_pct``: NME (% of the outer-eye-corner distance)
+    of all 68 points of the fit given no landmarks (the start from the detected face,
+    ``facepipe.fit.detect``), mean over the photos that fitted; per photo its NME, whether the
+    fit was flagged and the item's error (``InputError``: no face found), if any."""
+    from facepipe.errors import InputError
+    from facepipe.fit import fit_image
+    from facepipe.io import read_image, read_landmarks
+
+    per, flagged, errors, seconds = {}, {}, {}, {}
+    for pts in sorted((build / "photos").glob("*.pts")):
+        lm = read_landmarks(pts)
+        P = np.array([lm[str(i)] for i in range(68)])
+        t0 = time.perf_counter()
+        try:
+            res = fit_image(read_image(pts.with_suffix(".png")), fm, cfg, None, None, where=pts.with_suffix(".png"))
+        except InputError as e:
+            errors[pts.stem] = str(e)
+            continue
+        seconds[pts.stem] = time.perf_counter() - t0
+        e = 100 * np.linalg.norm(res.landmarks2d - 0.5 - P, axis=1) / np.linalg.norm(P[36] - P[45])
+        per[pts.stem], flagged[pts.stem] = float(e.mean()), bool(res.flags)
+    return rec("fit_real_nme_no_landmarks_pct", np.mean(list(per.values())) if per else float("nan"), "%", "lower",
+               per_photo=per, flagged=flagged, errors=errors, seconds=seconds, given="no landmarks (68 points scored)",
+               face_detect=cfg.face_detect, jaw_landmarks=cfg.jaw_landmarks)
+
+
 def full_jacobian_speedup(fm, build: Path, item: str, repeats: int = 5) -> dict:
     """One evaluation of the objective with all columns (pose, light, shape, texture) at
     256², analytic vs central differences through the same renderer (median ms)."""
@@ -322,6 +349,8 @@ def benchmarks(quick: bool = False) -> list[dict]:
             recs.append(rec(f"fit_real_nme_landmark_only{suffix}_pct", np.mean(list(lmo.values())), "%", "lower",
                             per_photo=lmo, given="5 landmarks, pose from landmarks only",
                             jaw_landmarks=cfg.jaw_landmarks, model=what, **regions(dlmo)))
+        if trained is not None:
+            recs.append(real_nme_no_landmarks(trained, build, cfg))
     # band and pyramid study
     study_items = items[:2] if quick else items[:4]
     for bands in ("I", "RGB", "HSV", "ISV", "RGBS"):

@@ -5,8 +5,12 @@
 1. the original camera: pinhole, principal point at the image centre, focal length
    ``focal_factor`` x the image's longer edge (2.4: a ~24° field of view, a portrait lens);
 2. initialisation (``facepipe.fit.init``): the pose from the 2D landmarks when given, else
-   a coarse search at the lowest pyramid level of the whole image; a given rough start is
-   searched around (``start_search``, ``init.global_search``);
+   a rough start from the face box OpenCV's cascades find (``facepipe.fit.detect``; the
+   best-scoring of a few box scales, of the weak detections and the whole image when no face
+   is well detected; none that looks like a face: an ``InputError``), or with
+   ``face_detect = "off"`` a coarse search at the lowest pyramid level of the whole image; a
+   rough start is searched around (``start_search``, ``init.global_search``); a landmark-free
+   result off the detected box or explaining the photo badly is flagged (``detect.check_fit``);
 3. the working crop: a square ``crop_margin`` x the projected face's extent, resampled to
    ``size`` px (``facepipe.fit.crop``); a Gaussian pyramid of ``levels`` levels of it;
 4. light direction and intensities by search at the lowest level;
@@ -28,6 +32,7 @@ from scipy.ndimage import binary_erosion
 
 from facepipe.errors import InputError
 from facepipe.fit import bands as bandlib
+from facepipe.fit import detect as fdetect
 from facepipe.fit import init as finit
 from facepipe.fit.crop import Crop, box_crop, resample, whole_image_crop
 from facepipe.fit.lm import LMTrace, levenberg_marquardt
@@ -75,6 +80,9 @@ class FitConfig:
     adaptive_sigma: bool = True
     fine_sweeps: int = 1
     jaw_landmarks: str = "contour"   # jaw points 0-16: "contour" (marched to the outline) or "fixed" vertices
+    face_detect: str = "auto"        # no landmarks: "auto" (search in a detected face's box, facepipe.fit.detect) or "off"
+    max_unexplained: float = 0.6     # no landmarks: flag a fit above this 1 - NCC^2 over the face
+    max_unexplained_start: float = 0.9   # no well-detected face: fail when the best start leaves more (1 - NCC^2)
 
     def __post_init__(self):
         self.schedule = tuple(self.schedule)
@@ -84,7 +92,8 @@ class FitConfig:
                   (len(self.iterations) == len(self.schedule), "iterations needs one count per schedule step"),
                   (self.optimizer in ("lm", "nlopt"), "optimizer must be lm or nlopt"),
                   (self.jacobian in ("analytic", "numeric"), "jacobian must be analytic or numeric"),
-                  (self.jaw_landmarks in ("contour", "fixed"), "jaw_landmarks must be contour or fixed")]
+                  (self.jaw_landmarks in ("contour", "fixed"), "jaw_landmarks must be contour or fixed"),
+                  (self.face_detect in ("auto", "off"), "face_detect must be auto or off")]
         for step in self.schedule:
             for s in step.split("+"):
                 checks.append((s in STEPS, f"unknown schedule step {s!r} (one of {STEPS}, joined by +)"))
@@ -354,10 +363,38 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     # ---- initialisation -------------------------------------------------------------------
     t0 = time.perf_counter()
     init_lm_cost = None
+    face = None                      # the detected face's box (facepipe.fit.detect), no-landmark starts only
     candidates = []
+    no_landmarks = start is None and lm_pts is None
+    if no_landmarks and cfg.face_detect == "auto":
+        # the face's box from the detector gives a rough start (the model's known size gives the
+        # distance), searched around as a given start is; no face detected: the whole-image search
+        faces = fdetect.detect_faces(img)
+        boxes = fdetect.start_boxes(faces, W, H)
+        if len(faces) > 1:
+            notes.append(f"{len(faces)} faces detected; started from {boxes[0]}; the others: "
+                         + "; ".join(str(b) for b in faces[1:6]))
+
+        def start_score(s0: Params) -> float:   # the best NCC of the start search's grid around s0
+            q = project_vertices(fm, s0, cam0)
+            if q.shape[0] < 3:
+                return -1.0
+            scrop = box_crop(q, cfg.size, cfg.search_margin)
+            sobj, _ = make_objective(scrop, with_landmarks=False)
+            sp = to_crop(s0, scrop)
+            sobj.set_level(cfg.levels - 1, sp)
+            return fdetect.grid_ncc(sobj, sp)
+
+        ranked = fdetect.rank_starts(fm, boxes, base, cam0, start_score)
+        notes.append("starts ranked by the best NCC of their search grid (box, its side x scale): "
+                     + "; ".join(f"{b} x {k:g}: {c:.3f}" for c, b, k, _ in ranked[:6]))
+        if not 1 - max(ranked[0][0], 0) ** 2 <= cfg.max_unexplained_start:
+            raise fdetect.no_face_error(where, img.shape, ranked, cfg.max_unexplained_start)
+        _, face, _, start = ranked[0]
     if start is not None:
         p0 = Params(start.pose.copy(), start.light.copy(), start.shape.copy(), start.texture.copy())
-        init_how = "given start"
+        init_how = (f"start from {'the detected face' if face.votes else 'the image as the face'} ({face})"
+                    if face is not None else "given start")
         if cfg.start_search == "global":
             # a rough start: search around it on the lowest level of a wider crop (the face may
             # lie up to the grid's reach away), then crop again around what was found
@@ -370,7 +407,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
             sobj.set_level(cfg.levels - 1, sp)
             sp, ginfo = finit.global_search(sobj, sp, lo, hi, finer=cfg.search_finer)
             p0 = to_original(sp, scrop)
-            init_how = (f"given start, global search ({ginfo['candidates']} candidates by NCC, "
+            init_how = (f"{init_how}, global search ({ginfo['candidates']} candidates by NCC, "
                         f"{ginfo['refined']} refined, {ginfo.get('finer', 0)} again one level finer, "
                         f"score {ginfo['score']:.3g})")
     elif lm_pts is not None:
@@ -382,6 +419,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         init_how = f"pose from {lm_idx.size} landmarks"
         del whole
     else:
+        # face_detect = "off": a face that fills the image is searched for
         crop = whole_image_crop(W, H, cfg.size)
         obj, ccam = make_objective(crop, with_landmarks=False)
         obj.set_level(cfg.levels - 1, to_crop(base, crop))
@@ -391,7 +429,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         obj.choose_support(pc)
         pc, _, _ = levenberg_marquardt(obj.evaluate, pc, finit.POSE_COLS, typical_scales(pc), lo, hi, 10)
         p0 = to_original(pc, crop)
-        init_how = f"coarse search (unexplained variance {score:.3f})"
+        init_how = f"coarse search over the whole image (unexplained variance {score:.3f})"
     timings["init"] = time.perf_counter() - t0
 
     # ---- crop and pyramid -----------------------------------------------------------------
@@ -523,6 +561,12 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     orig = to_original(p, crop)
     lm_obj = Objective(None, [], bands, cam0, fm, np.zeros((68, 2)), np.arange(68), weights, jaw=cfg.jaw_landmarks)
     lm2d = lm_obj.landmark_residual(orig)[0]
+    if no_landmarks:                        # no landmarks: is the result a face where the detector saw one?
+        unexplained = fdetect.unexplained_variance(obj, p)
+        notes.append(f"the fitted face leaves {unexplained:.3f} of the photo's variance over it unexplained "
+                     f"(1 - NCC² at {obj.levels[obj.level].camera.width} px; flagged above {cfg.max_unexplained})")
+        flags += fdetect.check_fit(lm2d, face if face is not None and face.votes else None, unexplained,
+                                   max_unexplained=cfg.max_unexplained)
     timings["total"] = time.perf_counter() - t_all
     res = FitResult(orig, cam0, crop, p, final.cost, costs, stages, lm2d, flags, timings, bands, n_iter, n_eval,
                     amb, tex_solved, init_lm_cost, dict(obj.calls))

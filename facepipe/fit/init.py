@@ -6,7 +6,9 @@ pose and light; here it is automatic).
   frontal start at the distance the points' spread implies, best of yaw -35°, 0°, +35°),
   then pose and identity together (the identity with its Gaussian prior, so a few points
   move it little: a MAP estimate), for any number of points.
-* **Without landmarks**: a coarse search at the lowest pyramid level over face position
+* **Without landmarks**: the start from the detected face's box (``facepipe.fit.detect``),
+  searched around as a rough start is (below); with ``face_detect = "off"`` instead
+  a coarse search at the lowest pyramid level over face position
   (5 x 5 grid over the image), size (3 distances) and yaw (-20°, 0°, +20°); each candidate is
   scored by the fraction of the sample's variance over the candidate's silhouette that the
   model leaves unexplained after the best non-negative light intensities (a flat or cluttered
@@ -184,7 +186,9 @@ def unexplained(obj: Objective, params: Params) -> float:
 
 def coarse_search(obj: Objective, base: Params, camera: Camera, face_width_mm: float = 140.0):
     """Face position, size and yaw over the whole (coarsest-level) image: (Params, score)."""
-    side = max(camera.width, camera.height) / obj.levels[obj.level].scale      # working px
+    # the crop's edge in ``camera``'s (finest-level) pixels, the units of f = base.pose[6] and of
+    # the grid's u, v (dividing by the level's scale 2^-l made every candidate face 2^l too big)
+    side = max(camera.width, camera.height)
     f = base.pose[6]
     best = None
     for frac in (0.3, 0.45, 0.65):

@@ -1,0 +1,297 @@
+"""Finding the face in a photograph for the start without landmarks (issue 11, "initialisation
+without hands"): photographs come at any size with the face anywhere in them, so the coarse
+pose search (``facepipe.fit.init.coarse_search``) runs inside a box around a detected face,
+not over the whole image.
+
+**Detector.** OpenCV's bundled Viola-Jones (Haar) cascades, whose XML files ship inside the
+``opencv-python-headless`` wheel (``cv2.data.haarcascades``; nothing is downloaded): the two
+frontal cascades (``frontalface_default``, ``frontalface_alt2``) and the profile cascade on
+the image and its mirror (the cascade knows one side only), upright and, only when those
+runs agree on no face, on the image turned in plane by ``rolls_deg`` (faces tilted by up to
+~30° are found), on a grey copy whose longer
+edge is at most ``max_side`` px (a face must be at least ``min_face`` px of it). Every hit
+is a square box (centre, side, in original pixels).
+
+**Voting.** Hits of the same face from different runs (cascade x turn x mirror) are grouped:
+a hit joins a group when its centre lies within half the group's side of the group's centre
+and their sides differ by less than a factor of 2. A group's box is the median centre and
+side of its hits, its ``votes`` the number of distinct runs that hit it; a single run's hit is
+often clutter, several runs agreeing seldom are.
+
+**Choice.** Of the groups with at least ``min_votes`` votes (else all), the largest box: in a
+portrait or a snapshot the subject is the largest face. All groups are reported
+(``FitResult.notes``) so a user sees when a photo holds several faces.
+
+**Checks of the result** (:func:`check_fit`): a fit from a detected box is flagged when the
+fitted face's projected landmarks are centred more than ``max_offset`` box sides from the box's
+centre or their extent differs from the box's side by more than a factor of ``max_scale``,
+and any landmark-free fit is flagged when the model leaves more than ``max_unexplained`` of the
+sample's variance over its silhouette unexplained after the best gain and offset
+(:func:`unexplained_variance`, 1 - NCC²).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from facepipe.errors import InputError
+
+CASCADES = ("frontalface_default", "frontalface_alt2", "profileface")
+
+
+@dataclass
+class FaceBox:
+    """A detected face: centre (cx, cy) and ``side`` in original pixels (renderer convention:
+    pixel (i, j) has its centre at (j + 0.5, i + 0.5)); ``votes``: distinct detector runs that
+    found it; ``roll_deg``: the mean in-plane turn of the image those runs used (a hint of the
+    face's roll); ``runs``: their names."""
+
+    cx: float
+    cy: float
+    side: float
+    votes: int
+    roll_deg: float = 0.0
+    runs: list = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {"cx": round(float(self.cx), 1), "cy": round(float(self.cy), 1), "side": round(float(self.side), 1),
+                "votes": int(self.votes), "roll_deg": round(float(self.roll_deg), 1)}
+
+    def __str__(self) -> str:
+        return (f"box centre ({self.cx:.0f}, {self.cy:.0f}) px, side {self.side:.0f} px, {self.votes} detector "
+                f"run(s)")
+
+
+@dataclass
+class DetectConfig:
+    """max_side: the detector's working image's longer edge (px; larger images are shrunk,
+    smaller are not enlarged); min_face: the smallest face (px of that image); rolls_deg: the
+    in-plane turns tried; scale_factor, min_neighbors: OpenCV's ``detectMultiScale``
+    parameters; min_votes: votes a group needs to be preferred."""
+
+    max_side: int = 480
+    min_face: int = 20
+    rolls_deg: tuple = (0.0, -20.0, 20.0)
+    scale_factor: float = 1.1
+    min_neighbors: int = 3
+    min_votes: int = 2
+
+
+_cascades: dict = {}
+
+
+def _cascade(name: str):
+    import cv2
+
+    c = _cascades.get(name)
+    if c is None:
+        path = cv2.data.haarcascades + f"haarcascade_{name}.xml"
+        c = cv2.CascadeClassifier(path)
+        if c.empty():
+            raise RuntimeError(f"{path}: OpenCV could not load its bundled face cascade")
+        _cascades[name] = c
+    return c
+
+
+def grey_uint8(image: np.ndarray) -> np.ndarray:
+    """(H,W) uint8 grey of an (H,W[,C]) float image in [0, 1] (channel mean)."""
+    im = np.asarray(image, np.float32)
+    g = im if im.ndim == 2 else im[..., :3].mean(axis=2)
+    return np.clip(np.rint(g * 255.0), 0, 255).astype(np.uint8)
+
+
+def raw_detections(image: np.ndarray, cfg: DetectConfig | None = None, rolls_deg=None) -> list[tuple]:
+    """Every cascade hit of the runs at the in-plane turns ``rolls_deg`` (default
+    ``cfg.rolls_deg``): a list of (run name, cx, cy, side, roll_deg), centres and sides in
+    original pixels (renderer convention), ``image`` (H,W[,C]) float in [0, 1]."""
+    import cv2
+
+    cfg = cfg or DetectConfig()
+    g = grey_uint8(image)
+    H, W = g.shape
+    s = min(1.0, cfg.max_side / max(H, W))
+    if s < 1.0:
+        g = cv2.resize(g, (max(1, round(W * s)), max(1, round(H * s))), interpolation=cv2.INTER_AREA)
+    s_x, s_y = g.shape[1] / W, g.shape[0] / H
+    h, w = g.shape
+    hits = []
+    for roll in (cfg.rolls_deg if rolls_deg is None else rolls_deg):
+        M = cv2.getRotationMatrix2D((w / 2, h / 2), float(roll), 1.0)
+        R = g if roll == 0 else cv2.warpAffine(g, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        Mi = cv2.invertAffineTransform(M)
+        for name in CASCADES:
+            for mirror in ((False, True) if name == "profileface" else (False,)):
+                im = np.ascontiguousarray(R[:, ::-1]) if mirror else R
+                boxes = _cascade(name).detectMultiScale(im, scaleFactor=cfg.scale_factor,
+                                                        minNeighbors=cfg.min_neighbors,
+                                                        minSize=(cfg.min_face, cfg.min_face))
+                run = f"{name}{' mirrored' if mirror else ''} turned {roll:+.0f}"
+                for x, y, bw, bh in np.reshape(boxes, (-1, 4)):
+                    if mirror:
+                        x = w - x - bw
+                    u, v = Mi @ np.array([x + bw / 2.0, y + bh / 2.0, 1.0])
+                    hits.append((run, float(u / s_x), float(v / s_y), float(np.sqrt(bw * bh) / s), float(roll)))
+    return hits
+
+
+def group(hits: list[tuple]) -> list[FaceBox]:
+    """Hits of one face grouped (module docstring, "Voting"); the groups, most votes first."""
+    groups: list[list[tuple]] = []
+    for hit in sorted(hits, key=lambda t: -t[3]):
+        _, u, v, side, _ = hit
+        for g in groups:
+            gu, gv, gs = (float(np.median([h[i] for h in g])) for i in (1, 2, 3))
+            if np.hypot(u - gu, v - gv) < 0.5 * max(gs, side) and max(gs, side) < 2.0 * min(gs, side):
+                g.append(hit)
+                break
+        else:
+            groups.append([hit])
+    out = []
+    for g in groups:
+        runs = sorted({h[0] for h in g})
+        out.append(FaceBox(float(np.median([h[1] for h in g])), float(np.median([h[2] for h in g])),
+                           float(np.median([h[3] for h in g])), len(runs), float(np.mean([h[4] for h in g])), runs))
+    out.sort(key=lambda b: (-b.votes, -b.side))
+    return out
+
+
+def detect_faces(image: np.ndarray, cfg: DetectConfig | None = None) -> list[FaceBox]:
+    """The faces in ``image`` (H,W[,C]) float in [0, 1], the chosen one first (module
+    docstring, "Choice"), then the others by votes; [] when the detector finds none."""
+    cfg = cfg or DetectConfig()
+    upright = [r for r in cfg.rolls_deg if r == 0]
+    hits = raw_detections(image, cfg, upright)
+    if not any(b.votes >= cfg.min_votes for b in group(hits)):        # the turned runs only when needed
+        hits += raw_detections(image, cfg, [r for r in cfg.rolls_deg if r != 0])
+    boxes = group(hits)
+    if not boxes:
+        return []
+    strong = [b for b in boxes if b.votes >= cfg.min_votes] or boxes
+    best = max(strong, key=lambda b: b.side)
+    return [best] + [b for b in boxes if b is not best]
+
+
+def search_crop(box: FaceBox, size: int, margin: float = 2.2):
+    """The square crop (``facepipe.fit.crop.Crop``, ``size`` px) centred on ``box`` with edge
+    ``margin`` x its side: ``coarse_search`` over it tries faces 0.66-1.4 box sides wide
+    (its 0.3-0.65 of the crop) centred within ±0.55 box sides of the box's centre."""
+    from facepipe.fit.crop import Crop
+
+    side = max(float(box.side) * margin, 8.0)
+    return Crop(box.cx - side / 2, box.cy - side / 2, side, size)
+
+
+def unexplained_variance(obj, params) -> float:
+    """1 - NCC² between the model rendered at ``params`` and the sample over the model's
+    silhouette (eroded by 1 px, inside the photo) at ``obj``'s current level, all bands
+    together (``facepipe.fit.init.ncc_score``): the fraction of the sample's variance there
+    that the best gain and offset of the rendered face leave unexplained, so a wrong light
+    level does not count, a face-less region does; 1 when the model anti-correlates or
+    covers fewer than 30 photo pixels."""
+    from facepipe.fit.init import ncc_score
+
+    c = ncc_score(obj, params)
+    return float(1.0 - c * c) if c > 0 else 1.0
+
+
+def check_fit(landmarks2d: np.ndarray, box: FaceBox | None, unexplained: float, max_offset: float = 0.5,
+              max_scale: float = 2.0, max_unexplained: float = 0.6) -> list[str]:
+    """Flags (strings) for an implausible landmark-free fit: ``landmarks2d`` (68,2) the fitted
+    landmarks in original px, ``box`` the detected face (None: no detection), ``unexplained``
+    the final :func:`unexplained_variance`; thresholds as in the module docstring."""
+    flags = []
+    P = np.asarray(landmarks2d, np.float64)
+    if box is not None and np.isfinite(P).all():
+        lo, hi = P.min(axis=0), P.max(axis=0)
+        c, ext = (lo + hi) / 2, float((hi - lo).max())
+        off = float(np.hypot(c[0] - box.cx, c[1] - box.cy)) / box.side
+        if off > max_offset:
+            flags.append(f"the fitted face lies {off:.2f} box sides from the detected face ({box}); "
+                         f"more than {max_offset}: the fit left the face")
+        ratio = ext / box.side
+        if not 1.0 / max_scale <= ratio <= max_scale:
+            flags.append(f"the fitted face is {ext:.0f} px across, {ratio:.2f} x the detected face's box ({box}); "
+                         f"outside 1/{max_scale:g}..{max_scale:g}")
+    if not np.isfinite(unexplained) or unexplained > max_unexplained:
+        flags.append(f"the model leaves {unexplained:.2f} of the photo's variance over the face unexplained "
+                     f"(more than {max_unexplained}): probably not fitted to a face")
+    return flags
+
+
+def no_face_error(where, image_shape, ranked, max_unexplained: float) -> InputError:
+    """The per-item error for a photo in which the detector finds no face well and no start
+    (``ranked``: :func:`rank_starts`' list, best first) explains it as a face."""
+    h, w = image_shape[:2]
+    c, box = ranked[0][:2]
+    return InputError(where, f"no face found in the {w}x{h} image: the face detector found none well and the best "
+                             f"start ({box}) leaves {1 - max(c, 0) ** 2:.2f} of the variance unexplained (more than "
+                             f"{max_unexplained}); give landmarks (--landmarks) or a crop around the face")
+
+
+# The detector's box against the 68 iBUG landmarks, measured on the sample's detections (5
+# faces: photos and synthetic renders): the landmarks' bounding box is about 0.8 box sides
+# across (its longer edge) and its centre lies about 0.15 box sides below the box's centre
+# (the cascades' box runs from the brows to below the mouth). The start search around the
+# pose this gives (±30 mm, ±20° yaw, scale by LM) absorbs the spread of both.
+BOX_LANDMARK_EXTENT = 0.8
+BOX_LANDMARK_DROP = 0.15
+
+
+def pose_from_box(fm, box: FaceBox, base, camera):
+    """A frontal start (``facepipe.render.Params``, in ``camera``, the original image's) whose
+    mean-shape landmarks fill ``box`` as the detector's boxes hold faces (the constants
+    above): the model's known size gives the distance. ``base``: the default Params."""
+    from facepipe.fit.init import frontal_guess
+    from facepipe.render.geometry import F_AXES
+
+    X = (fm.landmarks_mean @ F_AXES.T)[:, :2]            # camera axes (x right, y down), mm
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    s = BOX_LANDMARK_EXTENT * box.side / float((hi - lo).max())
+    obs = (X - (lo + hi) / 2) * s + np.array([box.cx, box.cy + BOX_LANDMARK_DROP * box.side])
+    return frontal_guess(fm, obs, np.arange(X.shape[0]), camera, base)
+
+
+def image_box(width: int, height: int) -> FaceBox:
+    """The face assumed to fill the image (a face crop, like the synthetic renders), as a box
+    (``votes`` 0): centred, its side ``IMAGE_FILL`` x the shorter edge."""
+    return FaceBox(width / 2.0, height / 2.0, IMAGE_FILL * min(width, height), 0, 0.0, ["whole image"])
+
+
+IMAGE_FILL = 0.75     # a face crop's landmarks span about 0.6 of it: 0.8 x 0.75 (BOX_LANDMARK_EXTENT)
+
+
+def start_boxes(faces: list[FaceBox], width: int, height: int, min_votes: int = 2, weak: int = 2) -> list[FaceBox]:
+    """The boxes to start from: the chosen detection alone when it is well detected
+    (``min_votes``), else the ``weak`` best weak detections and the whole image
+    (:func:`image_box`), to be ranked by :func:`rank_starts`."""
+    if faces and faces[0].votes >= min_votes:
+        return [faces[0]]
+    return faces[:weak] + [image_box(width, height)]
+
+
+def grid_ncc(obj, params, yaw_deg=(-20, -10, 0, 10, 20), shift_mm=(-30, -15, 0, 15, 30)) -> float:
+    """The best ``facepipe.fit.init.ncc_score`` over the start search's grid (yaw x tx x ty
+    around ``params``, at ``obj``'s current level): how well a face near this start explains
+    the photo, for ranking starts in different crops (NCC is invariant to gain and offset)."""
+    from facepipe.fit.init import _pose_grid, ncc_score
+
+    return max(ncc_score(obj, p) for p in _pose_grid(params, yaw_deg, shift_mm))
+
+
+BOX_SCALES = (0.8, 1.0, 1.25, 1.56)   # the face's size against its box, tried (the search refines tz)
+
+
+def rank_starts(fm, boxes: list[FaceBox], base, camera, score) -> list[tuple]:
+    """Every start ``pose_from_box`` gives for each of ``boxes`` with its side scaled by each of
+    ``BOX_SCALES`` (a detector's box holds faces of different sizes: its spread is wider than
+    the start search's reach in distance), scored by ``score(Params) -> float`` (higher is
+    better; :func:`grid_ncc` in the fit). Returns [(score, FaceBox, scale, Params)], best first."""
+    out = []
+    for b in boxes:
+        for k in BOX_SCALES:
+            s0 = pose_from_box(fm, FaceBox(b.cx, b.cy, b.side * k, b.votes, b.roll_deg, b.runs), base, camera)
+            out.append((float(score(s0)), b, k, s0))
+    out.sort(key=lambda t: -t[0])
+    return out
