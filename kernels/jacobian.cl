@@ -17,10 +17,12 @@
  * stay within a few pages (plain column-major stores, 480 kB apart, made the kernel 2x slower
  * on PoCL) and the reduction still reads contiguous column segments. The host never reads J
  * unless the full Jacobian is asked for.
- * fused = 1 (the pose alone: G = 7, NL = 0, no texture, nc = 8; the fit's pose steps) writes
- * no J: each work-item sums its rows' Gram matrix in registers, the row being the 7 pose
- * derivatives with the residual in the 8th slot (the derivative table's zero padding), and
- * stores the 8 x 8 sum [J r]^T [J r] to P[blk * 64 ..] (reduce.cl's rowsum64 adds them up).
+ * fused = 1 (geometric columns only, NL = 0, no texture, and a free slot in the derivative
+ * rows: G = 7 (the pose alone, 8 wide) or G <= 15 (pose and up to 8 shape modes, 16 wide);
+ * the fit's pose and identity steps) writes no J: each work-item sums its rows' Gram matrix
+ * in private memory, the row being the G derivatives with the residual in the last slot of
+ * the row (W = 8 or 16; the table's zero padding), and stores the W x W sum [J r]^T [J r]
+ * to P[blk * W * W ..] (reduce.cl's rowsum adds them up).
  *
  * The triangle and self-shadow flag of a pixel are held fixed (the render's visibility
  * buffer; the shadow test is repeated here on the same shadow map). The pixel is evaluated
@@ -210,6 +212,8 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
             }
             nchunk = 0;
         }
+        float16 gs16[16];
+        for (int g = 0; g < 16 && fused && nchunk; ++g) gs16[g] = 0.0f;
         for (int ln = 0; ln < 8 && nchunk; ++ln) {
             int rl = JROW(blk, 0) + ln;
             for (int ch = 0; ch < nchunk; ++ch) {
@@ -222,6 +226,15 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
                         for (int c = 0; c < CHANNELS; ++c) acc[c] += Wt[c][k][e][ln] * de;
                     }
                 }
+                if (fused) {                                /* nchunk = 1, G <= 15 */
+                    for (int c = 0; c < CHANNELS; ++c) {
+                        float16 a16 = acc[c];
+                        a16.sf = res[c][ln];
+                        const float *a = (const float *)&a16;
+                        for (int g = 0; g < 16; ++g) gs16[g] += a[g] * a16;
+                    }
+                    continue;
+                }
                 int gn = min(16, G - 16 * ch);
                 for (int c = 0; c < CHANNELS; ++c) {
                     float16 a16 = acc[c];
@@ -233,6 +246,11 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
                     }
                 }
             }
+        }
+        if (fused && nchunk) {
+            __global float16 *P16 = (__global float16 *)P + 16 * blk;
+            for (int g = 0; g < 16; ++g) P16[g] = gs16[g];
+            return;
         }
     }   /* G > 0 */
 

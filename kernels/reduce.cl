@@ -40,15 +40,13 @@ __kernel void gram(__global const float *J, int nc, int nrows, int chunk, __glob
     }
 }
 
-/* Partial sums of rows of 64 floats (jacobian.cl's fused per-work-item Gram matrices): work-item
- * g adds rows [g*chunk, (g+1)*chunk) of P (nrows, 64) into out[g * 64 ..]. */
-__kernel void rowsum64(__global const float8 *P, int nrows, int chunk, __global float8 *out)
+/* Partial sums of rows of 8 * width8 floats (jacobian.cl's fused per-work-item Gram matrices):
+ * work-item (g, e) adds float8 e of rows [g*chunk, (g+1)*chunk) of P into out[g * width8 + e]. */
+__kernel void rowsum(__global const float8 *P, int nrows, int width8, int chunk, __global float8 *out)
 {
-    int g = get_global_id(0);
+    int g = get_global_id(0), e = get_global_id(1);
     int r0 = g * chunk, r1 = min(r0 + chunk, nrows);
-    float8 acc[8];
-    for (int e = 0; e < 8; ++e) acc[e] = 0.0f;
-    for (int r = r0; r < r1; ++r)
-        for (int e = 0; e < 8; ++e) acc[e] += P[8 * r + e];
-    for (int e = 0; e < 8; ++e) out[8 * g + e] = acc[e];
+    float8 acc = 0.0f;
+    for (int r = r0; r < r1; ++r) acc += P[(long)r * width8 + e];
+    out[g * width8 + e] = acc;
 }

@@ -260,8 +260,8 @@ def test_jacobian_column_subset_matches_the_full_jacobian(fm):
     r = Renderer(fm.render, original_camera(128, 128, CFG.focal_factor))
     full = r.jacobian(truth, img)
     K, L = truth.shape.size, truth.texture.size
-    for cols, kept in ((np.r_[0:7, 14:14 + K], np.r_[0:7, 14:14 + K]),
-                       (np.r_[14:14 + K], np.r_[0:7, 14:14 + K]), (np.r_[0:7, 9], np.r_[0:14]),
+    # (geometric columns alone are summed in the kernel, fused: checked below to rounding)
+    for cols, kept in ((np.r_[0:7, 9, 14:14 + K], np.r_[0:14 + K]), (np.r_[0:7, 9], np.r_[0:14]),
                        (np.r_[7:14, 14 + K:14 + K + L], np.r_[7:14, 14 + K:14 + K + L]),
                        (np.array([9, 10, 11]), np.r_[7:14]), (np.r_[14 + K:14 + K + L], np.r_[14 + K:14 + K + L])):
         sub = r.jacobian(truth, img, columns=cols)
@@ -270,15 +270,18 @@ def test_jacobian_column_subset_matches_the_full_jacobian(fm):
         assert np.array_equal(sub[1][keep], full[1][keep]) and sub.rtr == full.rtr
         gone = np.setdiff1d(np.arange(full[1].size), keep)
         assert not sub[0][gone].any() and not sub[1][gone].any()
-    # the pose alone: the Gram matrix is summed inside the Jacobian kernel (fused), in another
-    # order than the gram kernel's: equal to float32 rounding, the other columns 0
-    sub = r.jacobian(truth, img, columns=np.arange(7))
-    k7 = np.arange(7)
-    np.testing.assert_allclose(sub[0][np.ix_(k7, k7)], full[0][np.ix_(k7, k7)], rtol=1e-4,
-                               atol=1e-5 * np.abs(full[0][np.ix_(k7, k7)]).max())
-    np.testing.assert_allclose(sub[1][k7], full[1][k7], rtol=1e-4, atol=1e-5 * np.abs(full[1][k7]).max())
-    np.testing.assert_allclose(sub.rtr, full.rtr, rtol=1e-5)
-    assert not sub[0][7:].any() and not sub[0][:, 7:].any() and not sub[1][7:].any()
+    # the pose alone, pose and shape, shape alone: the Gram matrix is summed inside the Jacobian
+    # kernel (fused), in another order than the gram kernel's: equal to float32 rounding, the
+    # other columns 0
+    for cols, k7 in ((np.arange(7), np.arange(7)), (np.r_[0:7, 14:14 + K], np.r_[0:7, 14:14 + K]),
+                     (np.r_[14:14 + K], np.r_[0:7, 14:14 + K])):
+        sub = r.jacobian(truth, img, columns=cols)
+        np.testing.assert_allclose(sub[0][np.ix_(k7, k7)], full[0][np.ix_(k7, k7)], rtol=1e-4,
+                                   atol=1e-5 * np.abs(full[0][np.ix_(k7, k7)]).max())
+        np.testing.assert_allclose(sub[1][k7], full[1][k7], rtol=1e-4, atol=1e-5 * np.abs(full[1][k7]).max())
+        np.testing.assert_allclose(sub.rtr, full.rtr, rtol=1e-5)
+        gone = np.setdiff1d(np.arange(full[1].size), k7)
+        assert not sub[0][gone].any() and not sub[0][:, gone].any() and not sub[1][gone].any()
     a = r.jacobian(truth, img, full=True, columns=np.arange(7))
     b = r.jacobian(truth, img, full=True)
     assert np.array_equal(a[2][..., :7], b[2][..., :7]) and not a[2][..., 7:].any()

@@ -280,27 +280,32 @@ def test_device_derivative_table_matches_numpy(kind, pinhole, weak):
 
 
 @pytest.mark.parametrize("kind", ["pinhole", "weak"])
-def test_fused_pose_gram_matches_the_full_jacobian(kind, pinhole, weak):
-    """With the pose columns alone the kernel sums J^T J, J^T r and r^T r itself (no J
-    written, kernels/jacobian.cl ``fused``): they equal the float64 products of the full
-    Jacobian and residual that the same columns read back (``full=True``, not fused), over a
-    random mask, with odd pixel counts (lanes past npix must add nothing)."""
+@pytest.mark.parametrize("k,cols", [(N_SHAPE, np.arange(7)), (8, np.r_[0:7, 14:22]), (5, np.r_[14:19])])
+def test_fused_gram_matches_the_full_jacobian(kind, k, cols, pinhole, weak):
+    """With geometric columns alone and a free slot in the derivative rows (the pose alone:
+    G = 7, 8 wide; pose and up to 8 shape modes: G <= 15, 16 wide) the kernel sums J^T J,
+    J^T r and r^T r itself (no J written, kernels/jacobian.cl ``fused``): they equal the float64
+    products of the full Jacobian and residual that the same columns read back (``full=True``,
+    not fused), over a random mask, with odd pixel counts (lanes past npix must add nothing)."""
     r = pinhole if kind == "pinhole" else weak
-    p = make_params(r, "below_shape")
+    p0 = make_params(r, "below_shape")
+    p = Params(p0.pose, p0.light, p0.shape[:k].copy(), p0.texture)
     target = r.render(make_params(r, "frontal")).image
     rng = np.random.default_rng(5)
+    kept = np.r_[0:7, 14:14 + k] if (cols >= 14).any() else np.arange(7)
     for frac in (0.7, 0.013):
         mask = rng.random((H, W)) < frac
         face = np.flatnonzero(mask & r.render(p).mask)
         if face.size % 8 == 0:                                   # a part-filled last block of 8
             mask.flat[face[0]] = False
-        ne = r.jacobian(p, target, mask, columns=np.arange(7))
-        full = r.jacobian(p, target, mask, full=True, columns=np.arange(7))
+        ne = r.jacobian(p, target, mask, columns=cols)
+        full = r.jacobian(p, target, mask, full=True, columns=cols)
         assert ne.rows == full.rows and (ne.rows // r.model.channels) % 8
-        J = full[2][full.used].reshape(-1, full[2].shape[-1])[:, :7].astype(np.float64)
+        J = full[2][full.used].reshape(-1, full[2].shape[-1])[:, kept].astype(np.float64)
         res = full.residual[full.used].ravel().astype(np.float64)
         A, b = J.T @ J, J.T @ res
-        np.testing.assert_allclose(ne[0][:7, :7], A, rtol=1e-4, atol=1e-6 * np.abs(A).max())
-        np.testing.assert_allclose(ne[1][:7], b, rtol=1e-4, atol=1e-6 * np.abs(b).max())
+        np.testing.assert_allclose(ne[0][np.ix_(kept, kept)], A, rtol=1e-4, atol=1e-6 * np.abs(A).max())
+        np.testing.assert_allclose(ne[1][kept], b, rtol=1e-4, atol=1e-6 * np.abs(b).max())
         np.testing.assert_allclose(ne.rtr, res @ res, rtol=1e-5)
-        assert not ne[0][7:].any() and not ne[1][7:].any()
+        gone = np.setdiff1d(np.arange(ne[1].size), kept)
+        assert not ne[0][gone].any() and not ne[0][:, gone].any() and not ne[1][gone].any()

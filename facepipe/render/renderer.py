@@ -52,7 +52,7 @@ PROGRAMS = {
 }
 LOCAL = 128                  # work-group size of the 1-D per-pixel kernels (PoCL: 1 is ~2x slower)
 GRAM_PANELS = 16             # panels per partial Gram sum
-FUSED_CHUNK = 128            # 8-pixel blocks per partial sum of the fused (pose-only) Gram
+FUSED_CHUNK = 128            # 8-pixel blocks per partial sum of the fused Gram (kernels/reduce.cl rowsum)
 _PROGRAMS: dict = {}
 
 
@@ -98,7 +98,7 @@ class Renderer:
         self.ctx, self.device, self.device_info = create_context(device)
         self.queue = cl.CommandQueue(self.ctx)
         kernels = {"render": ("edge_setup", "rasterize", "interpolate", "texture_lookup", "blur5", "pyr_down", "bands"),
-                   "reduce": ("gram", "rowsum64"), "deriv": ("vertex_deriv",)}
+                   "reduce": ("gram", "rowsum"), "deriv": ("vertex_deriv",)}
         self._k = {k: getattr(build_program(self.ctx, prog), k) for prog, ks in kernels.items() for k in ks}
         if model is not None:
             for prog in ("shade", "jacobian"):
@@ -378,10 +378,13 @@ class Renderer:
         if not (target is self._target_ref and not target.flags.writeable):
             self._upload("target", target)
             self._target_ref = target if not target.flags.writeable else None
-        # the pose alone (the fit's pose steps): the Gram matrix summed in the Jacobian kernel, no J
-        fused = geometric and not light and Kd == 0 and Ld == 0 and not full
+        # geometric columns alone with a free slot in the derivative rows (the fit's pose and
+        # identity steps): the Gram matrix summed in the Jacobian kernel, no J (kernels/jacobian.cl)
+        G = 7 + Kd
+        fused = geometric and not light and Ld == 0 and not full and (G == 7 or 8 < G <= 15)
+        width = 8 if G <= 8 else 16                     # derivative row width; residual in its last slot
         jbuf = self._buf("J", 4 if fused else 4 * npanels * ROWBLOCK * nc)
-        pbuf = self._buf("P", 4 * 64 * nblk if fused else 4)
+        pbuf = self._buf("P", 4 * width * width * nblk if fused else 4)
         th, tw, _ = m.texture_mean.shape
         if npix:
             self._k["jacobian"](self.queue, (_pad(nblk),), (LOCAL,), self._pool["pix"], np.int32(npix), np.int32(w),
@@ -395,9 +398,12 @@ class Renderer:
                                 self._pool["target"], jbuf, np.int32(nc), np.int32(fused), pbuf)
         if fused:
             nchunks = max(1, -(-nblk // FUSED_CHUNK))
-            self._k["rowsum64"](self.queue, (nchunks,), (1,), pbuf, np.int32(nblk if npix else 0),
-                                np.int32(FUSED_CHUNK), self._buf("partial", 4 * 64 * nchunks))
-            g = self._download("partial", (nchunks, 8, 8), np.float32).astype(np.float64).sum(axis=0)
+            w8 = width * width // 8
+            self._k["rowsum"](self.queue, (nchunks, w8), None, pbuf, np.int32(nblk if npix else 0), np.int32(w8),
+                              np.int32(FUSED_CHUNK), self._buf("partial", 4 * width * width * nchunks))
+            sums = self._download("partial", (nchunks, width, width), np.float32).astype(np.float64).sum(axis=0)
+            keep = np.r_[0:G, width - 1]                # the computed columns, then the residual
+            g = sums[np.ix_(keep, keep)]
         else:
             nchunks = -(-npanels // GRAM_PANELS)
             npairs = nc * (nc + 1) // 2
