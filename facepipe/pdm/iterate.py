@@ -14,6 +14,15 @@ surface under them and the candidates agreed) and a per-scan registration qualit
    harmonic extension of the trusted vertices' residual, not from where the registration
    put it — so parts that no scan sees (under the chin, behind the jaw) inherit the
    prototype's face shape instead of the registrations' common drag.
+A. **Appearance** (``photometric``, with the scans' colours; the first
+   ``photo_iterations`` iterations): before the PCA, every scan's trusted placements of the
+   data term x₀ slide along its surface so that its lighting-normalised colours match the
+   group's median texture at each vertex (:mod:`facepipe.pdm.photometric`: block matching
+   of the vertex's 1-ring patch on a tangent-plane grid, confidence-weighted smoothing over
+   the prototype, anchored at the registration's placement; the group's mean displacement
+   per vertex is removed, since colours only compare the scans with each other). The
+   shape PDM cannot see tangential sliding (slid shapes are still faces and its modes
+   learn the sliding); the texture can.
 1. **Crude PDM** from the ``subset_fraction`` of scans whose registration is best (lowest
    quality score): generalised Procrustes (rigid, :mod:`facepipe.pdm.procrustes`), then PCA
    (:mod:`facepipe.pdm.pca`) keeping ``variance_fraction`` of the variance. Vertices a
@@ -67,6 +76,7 @@ from scipy.spatial import cKDTree
 
 from facepipe.errors import InputError
 from facepipe.pdm.pca import PCAModel, fit_pca
+from facepipe.pdm.photometric import ColourScan, patch_operator, photometric_step, reference_colours
 from facepipe.pdm.procrustes import check_shapes, fit_similarity, generalized_procrustes
 
 RIM_STEP_MM = 0.25
@@ -93,6 +103,12 @@ class PDMParams:
     keep_flags: bool = True
     replace_outliers: bool = False
     fill_shrinkage: bool = True
+    photometric: bool = True
+    photo_radius_mm: float = 2.0
+    photo_grid_mm: float = 1.0
+    photo_smooth: float = 3.0
+    photo_anchor: float = 0.05
+    photo_iterations: int = 3
 
 
 @dataclass
@@ -330,11 +346,43 @@ def _shrunk_fill(fill: np.ndarray, m: np.ndarray, placed: np.ndarray, ok: np.nda
     return base + (d2 / (d2 + sig2 + 1e-12))[:, None] * delta
 
 
+def _appearance_update(colour_scans: list[ColourScan], x: np.ndarray, x_reg: np.ndarray, placed: np.ndarray,
+                       lap: sp.csr_matrix, patch: sp.csr_matrix, p: PDMParams,
+                       reference: np.ndarray | None) -> np.ndarray:
+    """One appearance step of every scan's placements x (S,N,3) (placed (S,N) bool), anchored at
+    the registration's x_reg (S,N,3): the reference texture is the median over the scans of
+    their lighting-normalised colours at x; each scan's placed vertices slide along its
+    surface by :func:`facepipe.pdm.photometric.photometric_step`. With a ``reference`` shape
+    (the prototype (N,3)) the mean displacement from x_reg over the scans, per vertex in the
+    prototype's frame, is then removed: colours compare the scans with each other, they say
+    nothing about where the whole group's correspondence lies, so the group's mean placement
+    stays the registration's (measured: without this it drifts after 2–3 steps). The step
+    runs in the first ``photo_iterations`` iterations only; after them the iteration is the
+    shape PDM's fixed point (measured: with the step in every iteration the vertices kept
+    moving ~0.2 mm per iteration, the 1 mm offset grid's jitter, and shrinking the grid let
+    the anchor pull the gain back). Returns (S,N,3)."""
+    S = len(x)
+    grid, radius = p.photo_grid_mm, p.photo_radius_mm
+    vals = np.array([colour_scans[s].sample(x[s])[1] for s in range(S)])
+    ref, defined = reference_colours(vals, placed)
+    new = np.array([photometric_step(colour_scans[s], x[s], placed[s], ref, defined, patch, lap,
+                                     radius, grid, p.photo_smooth,
+                                     anchor=x_reg[s], anchor_weight=p.photo_anchor)[0] for s in range(S)])
+    if reference is not None:
+        R = [fit_similarity(x_reg[s], reference, placed[s].astype(float)).R for s in range(S)]
+        D = np.array([(new[s] - x_reg[s]) @ R[s].T for s in range(S)]) * placed[..., None]
+        mean_d = D.sum(0) / np.maximum(placed.sum(0), 1)[:, None]
+        for s in range(S):
+            if colour_scans[s].has_colour:
+                new[s] = np.where(placed[s][:, None], colour_scans[s].sample(new[s] - mean_d @ R[s])[0], new[s])
+    return new
+
+
 def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, scans: list[Scan],
                 faces: np.ndarray, params: PDMParams = PDMParams(), names: list[str] | None = None,
                 on_iteration: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
                 log=None, reference: np.ndarray | None = None,
-                confidence: np.ndarray | None = None) -> PDMResult:
+                confidence: np.ndarray | None = None, colour_scans: list[ColourScan] | None = None) -> PDMResult:
     """Run the iterated PDM (module docstring). shapes (S,N,3) mm in scan frames; observed
     (S,N) bool; quality (S,) lower = better registered; scans: the S surfaces; faces (T,3)
     the prototype's triangles (for the harmonic fill). names: item
@@ -345,7 +393,10 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
     every re-registration, a placement :func:`placement_trusted` rejects counts as not
     observed (filled from the model). confidence (S,N) in [0, 1]: the registration's
     per-vertex confidence, the weight of its placement against the model in step 3
-    (None: 1 everywhere)."""
+    (None: 1 everywhere). colour_scans: the S scans with their colours
+    (:class:`facepipe.pdm.photometric.ColourScan`); with ``params.photometric`` every
+    iteration first slides the data term's trusted placements along their scans towards
+    the group's texture (:func:`_appearance_update`); None: off."""
     names = names or [f"shape {i}" for i in range(len(scans))]
     X = check_shapes(shapes, "registered shapes")
     S, N, _ = X.shape
@@ -393,7 +444,16 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
     converged = False
     rms = np.zeros(S)
     model = None
+    photo = p.photometric and colour_scans is not None
+    if photo and len(colour_scans) != S:
+        raise InputError(None, f"{S} shapes need {S} colour scans, got {len(colour_scans)}", "iterate_pdm")
+    x_reg = x0
+    patch = patch_operator(faces, N) if photo else None
     for it in range(1, p.max_iterations + 1):
+        if photo and it <= p.photo_iterations:       # the data term itself slides towards the group's texture (anchored at x_reg)
+            x0 = _appearance_update(colour_scans, x0, x_reg, obs0, lap, patch, p,
+                                    None if reference is None else np.asarray(reference, np.float64))
+            cur = np.where(obs0[..., None] & cur_obs[..., None], x0, cur)
         # with a reference, the PCA's missing vertices start from the step-0 prototype fill
         # (x0) every iteration, not from the previous model fill: a fill is never learned
         # back as data (measured: the fills drifted a little every iteration); without one

@@ -15,6 +15,7 @@ import numpy as np
 from facepipe.io import read_mesh, write_json
 from facepipe.pdm import figures
 from facepipe.pdm.iterate import PDMParams, Scan, iterate_pdm
+from facepipe.pdm.photometric import ColourScan
 from facepipe.pdm.registered import read_registered
 
 
@@ -24,7 +25,10 @@ def params_of(p: dict) -> PDMParams:
                      tol_mm=p["tol_mm"], max_iterations=p["max_iterations"], poor_rms_mm=p["poor_rms_mm"],
                      leave_one_out=p["leave_one_out"], robust=p["robust"], rim_mm=p["rim_mm"],
                      min_area_ratio=p["min_area_ratio"], keep_flags=p["keep_flags"],
-                     replace_outliers=p["replace_outliers"], fill_shrinkage=p["fill_shrinkage"])
+                     replace_outliers=p["replace_outliers"], fill_shrinkage=p["fill_shrinkage"],
+                     photometric=p["photometric"], photo_radius_mm=p["photo_radius_mm"],
+                     photo_grid_mm=p["photo_grid_mm"], photo_smooth=p["photo_smooth"],
+                     photo_anchor=p["photo_anchor"], photo_iterations=p["photo_iterations"])
 
 
 def run(ctx):
@@ -32,10 +36,16 @@ def run(ctx):
     proto = np.load(ctx.inputs["prototype"])
     faces = proto["faces"]
     reg = read_registered(items, ctx.inputs["registered"], ctx.inputs["record"], len(proto["vertices"]))
-    scans = []
+    scans, colour_scans = [], []
     for it in ctx.progress(items, desc="pdm: scans"):
         m = read_mesh(ctx.inputs["scan"][it])
         scans.append(Scan(m.vertices, m.faces))
+        if ctx.params["photometric"]:
+            colour_scans.append(ColourScan(m.vertices, m.faces, m.colors))
+    no_colour = [it for it, c in zip(items, colour_scans) if not c.has_colour]
+    if no_colour:
+        ctx.log.info("no per-vertex colour (kept where the registration put them, no appearance step): %s",
+                     ", ".join(no_colour))
     history, history_observed = [], []
 
     def keep(it, shapes, observed):          # every iteration's shapes, for the bench's per-iteration error
@@ -44,7 +54,7 @@ def run(ctx):
 
     result = iterate_pdm(reg.shapes, reg.observed, reg.quality, scans, faces, params_of(ctx.params), items,
                          on_iteration=keep, log=ctx.log, reference=proto["vertices"],
-                         confidence=reg.confidence)
+                         confidence=reg.confidence, colour_scans=colour_scans or None)
     np.savez_compressed(ctx.outputs["history"], items=np.array(items), shapes=np.array(history),
                         observed=np.array(history_observed), registered=reg.shapes.astype(np.float32),
                         registered_observed=reg.observed, changes=np.array(result.changes))
@@ -65,7 +75,7 @@ def run(ctx):
                "subset": [items[i] for i in result.subset], "poorly_registered": poor,
                "fit_rms_mm": dict(zip(items, result.fit_rms_mm.round(4).tolist())),
                "filled_fraction": dict(zip(items, (~result.observed).mean(1).round(4).tolist())),
-               "left_out_upstream": list(ctx.left_out)}
+               "left_out_upstream": list(ctx.left_out), "no_colour": no_colour}
     write_json(ctx.outputs["summary"], summary)
     return {"scans": len(items), "iterations": len(result.changes), "final_change_mm": result.changes[-1],
             "poorly_registered": len(poor), "converged": result.converged}
