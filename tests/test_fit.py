@@ -444,3 +444,27 @@ def test_landmark_guard_only_beyond_three_sigma(fm):
             grad[j] = (on.evaluate(p.from_vector(xp), cols, jac=False).cost
                        - on.evaluate(p.from_vector(xm), cols, jac=False).cost) / (2 * h[j])
         np.testing.assert_allclose(a.b, grad / 2, rtol=2e-3, atol=1e-6 * np.abs(grad).max())
+
+
+def test_nlopt_generic_failure_keeps_the_start(monkeypatch):
+    """NLopt's generic failure (nlopt.runtime_error, e.g. a stalled L-BFGS line search) is not a
+    Python RuntimeError: nlopt_refine catches it and returns the best point so far (here the
+    start, no evaluation having been made) with the reason in the trace."""
+    import nlopt
+
+    from facepipe.fit.fit import nlopt_refine
+    from facepipe.fit.objective import Evaluation
+
+    def evaluate(p, cols):
+        x = p.to_vector()[cols]
+        return Evaluation(float(x @ x), 2 * np.eye(cols.size), x, cols)
+
+    def fail(self, x):
+        raise nlopt.runtime_error("nlopt failure")
+
+    monkeypatch.setattr(nlopt.opt, "optimize", fail)
+    p = Params(np.zeros(7), np.zeros(7), np.array([0.5, -0.2]), np.zeros(0))
+    cols = np.array([14, 15])
+    q, ev, tr = nlopt_refine(evaluate, p, cols, np.ones(16), np.full(16, -5.0), np.full(16, 5.0), 10)
+    assert np.array_equal(q.to_vector(), p.to_vector()) and ev.cost == pytest.approx(0.29)
+    assert "runtime_error" in tr.stop

@@ -298,7 +298,8 @@ def nlopt_refine(evaluate, params: Params, cols: np.ndarray, scales, lo, hi, max
     try:
         opt.optimize(np.clip(x0[cols] / d, opt.get_lower_bounds(), opt.get_upper_bounds()))
         tr.stop = f"nlopt result {opt.last_optimize_result()}"
-    except (nlopt.RoundoffLimited, RuntimeError, ValueError) as e:
+    except (nlopt.RoundoffLimited, nlopt.exception, RuntimeError, ValueError) as e:   # nlopt.runtime_error
+        # (its generic failure, e.g. an L-BFGS line search that rounding stalls) is not a RuntimeError
         tr.stop = f"nlopt stopped: {type(e).__name__}"
     tr.seconds = time.perf_counter() - t0
     if best["ev"] is None:
