@@ -77,7 +77,12 @@ def test_detector_finds_the_face_off_centre(shifted):
     assert 0.5 < ext / b.side < 1.6                                  # the same face, not a part of it
 
 
-def test_fit_without_landmarks_recovers_the_position(fm, shifted):
+def test_fit_without_landmarks_recovers_the_position(fm, shifted, monkeypatch):
+    """Detected face -> start -> search -> fit. The procedural texture (no eyes or brows)
+    makes the cascades box a smaller part of this face than of a photographed one (landmarks
+    ~1.35 box sides across, photos and the sample's renders 0.8-0.97): the start's
+    calibration is set to it here, as a photo's is by BOX_LANDMARK_EXTENT."""
+    monkeypatch.setattr(detect, "BOX_LANDMARK_EXTENT", 1.3)
     img, truth, pts = shifted
     res = fit_image(img, fm, CFG)
     assert "detected face" in res.init
@@ -114,10 +119,10 @@ def test_hits_of_one_face_are_grouped_and_voted():
     groups = detect.group(hits)
     assert [g.votes for g in groups] == [2, 1, 1]
     assert abs(groups[0].cx - 52.0) < 1e-9 and abs(groups[0].side - 40.0) < 1e-9
-    # the choice: the largest well-detected (2 votes) face, else the largest of all
-    assert detect.start_boxes(groups, 300, 200)[0] is groups[0]
-    weak = detect.start_boxes(groups[1:], 300, 200)
-    assert weak[-1].runs == ["whole image"] and len(weak) == 3
+    # the starts: the detections in that order, then the whole image as the face
+    boxes = detect.start_boxes(groups, 300, 200)
+    assert boxes[:3] == groups and boxes[3].runs == ["whole image"] and boxes[3].side == 0.75 * 200
+    assert detect.start_boxes([], 300, 200)[0].cx == 150
 
 
 def test_box_start_fills_the_box(fm):
@@ -161,3 +166,37 @@ def test_whole_image_coarse_search_tries_faces_that_fit_the_image(fm):
 def test_face_detect_value_is_checked():
     with pytest.raises(InputError, match="face_detect"):
         replace(CFG, face_detect="maybe")
+
+
+@pytest.mark.parametrize("rz", [-0.4, 0.4])
+def test_rolled_face_is_found_and_gives_the_roll(fm, rz):
+    """A face rolled by 23° is found in the image turned the same way; a start can take that roll."""
+    cam = original_camera(200, 200, CFG.focal_factor)
+    p = Params.default(cam, fm.render.n_shape, fm.render.n_texture)
+    p.pose[:7] = [0.0, 0.0, rz, 0.0, 10.0, 650.0, cam.fx]
+    p.light[:] = [0.5, 0.3, 0.4, 0.6, 0.15, 12.0, 0.05]
+    out = Renderer(fm.render, cam).render(p)
+    img = np.where(out.mask[..., None], out.image, 0.5).astype(np.float32)
+    faces = detect.detect_faces(img)
+    assert faces and np.sign(faces[0].roll_deg) == np.sign(rz) and abs(faces[0].roll_deg) >= 10
+    base = Params.default(cam, fm.render.n_shape, fm.render.n_texture)
+    base.pose[6] = cam.fx
+    start = detect.pose_from_box(fm, faces[0], base, cam, roll=True)
+    assert abs(start.pose[2] - rz) < np.radians(15)
+    assert detect.pose_from_box(fm, faces[0], base, cam).pose[2] == 0.0
+
+
+def test_flagged_fit_from_a_weak_start_is_retried_from_the_next_start(fm, monkeypatch):
+    """A weakly detected 'face' that is clutter (a corner of the smooth background), ranked
+    first: the tiny face fitted there explains the smooth patch fairly (1 - NCC² ~0.4, a
+    weakness of the check: flagged here by a stricter max_unexplained), the retry from the
+    next start (the whole image: the face fills it) passes the same check and replaces it."""
+    img, truth, pts = synth(fm)
+    clutter = detect.FaceBox(20.0, 20.0, 30.0, 1, 0.0, ["planted"])
+    monkeypatch.setattr(detect, "detect_faces", lambda image, cfg=None: [clutter])
+    rank = detect.rank_starts
+    monkeypatch.setattr(detect, "rank_starts", lambda *a, **k: sorted(rank(*a, **k), key=lambda t: t[1] is not clutter))
+    res = fit_image(img, fm, replace(CFG, max_unexplained=0.3))
+    assert "was flagged" in res.init and "whole image" in res.init
+    assert not res.flags
+    assert landmark_err(res, pts) < 2.0

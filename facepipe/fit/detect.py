@@ -19,8 +19,10 @@ side of its hits, its ``votes`` the number of distinct runs that hit it; a singl
 often clutter, several runs agreeing seldom are.
 
 **Choice.** Of the groups with at least ``min_votes`` votes (else all), the largest box: in a
-portrait or a snapshot the subject is the largest face. All groups are reported
-(``FitResult.notes``) so a user sees when a photo holds several faces.
+portrait or a snapshot the subject is the largest face. The fit starts from the best of it,
+the next two groups and the whole image (a face crop), each at 4 box scales, by how well a
+face near each start explains the photo (:func:`rank_starts`, :func:`grid_ncc`). All groups
+are reported (``FitResult.notes``) so a user sees when a photo holds several faces.
 
 **Checks of the result** (:func:`check_fit`): a fit from a detected box is flagged when the
 fitted face's projected landmarks are centred more than ``max_offset`` box sides from the box's
@@ -39,6 +41,7 @@ import numpy as np
 from facepipe.errors import InputError
 
 CASCADES = ("frontalface_default", "frontalface_alt2", "profileface")
+MIN_VOTES = 2        # detector runs that must agree on a face for it to count as well detected
 
 
 @dataclass
@@ -60,6 +63,8 @@ class FaceBox:
                 "votes": int(self.votes), "roll_deg": round(float(self.roll_deg), 1)}
 
     def __str__(self) -> str:
+        if not self.votes:
+            return f"the whole image as the face (centre ({self.cx:.0f}, {self.cy:.0f}) px, side {self.side:.0f} px)"
         return (f"box centre ({self.cx:.0f}, {self.cy:.0f}) px, side {self.side:.0f} px, {self.votes} detector "
                 f"run(s)")
 
@@ -76,7 +81,7 @@ class DetectConfig:
     rolls_deg: tuple = (0.0, -20.0, 20.0)
     scale_factor: float = 1.1
     min_neighbors: int = 3
-    min_votes: int = 2
+    min_votes: int = 2         # = MIN_VOTES
 
 
 _cascades: dict = {}
@@ -239,18 +244,26 @@ BOX_LANDMARK_EXTENT = 0.8
 BOX_LANDMARK_DROP = 0.15
 
 
-def pose_from_box(fm, box: FaceBox, base, camera):
+def pose_from_box(fm, box: FaceBox, base, camera, roll: bool = False):
     """A frontal start (``facepipe.render.Params``, in ``camera``, the original image's) whose
     mean-shape landmarks fill ``box`` as the detector's boxes hold faces (the constants
-    above): the model's known size gives the distance. ``base``: the default Params."""
+    above): the model's known size gives the distance. ``roll``: use the box's ``roll_deg``
+    as the start's roll (pose[2]; a face the model rolls by +r rad is found in the image
+    turned by about +r, checked on renders); off in the fit: the cascades find faces up to
+    ~15° from the turn they ran at, and on einstein the roll hint led the fit astray (NME 25
+    -> 61 %). ``base``: the default Params."""
     from facepipe.fit.init import frontal_guess
     from facepipe.render.geometry import F_AXES
 
     X = (fm.landmarks_mean @ F_AXES.T)[:, :2]            # camera axes (x right, y down), mm
     lo, hi = X.min(axis=0), X.max(axis=0)
     s = BOX_LANDMARK_EXTENT * box.side / float((hi - lo).max())
-    obs = (X - (lo + hi) / 2) * s + np.array([box.cx, box.cy + BOX_LANDMARK_DROP * box.side])
-    return frontal_guess(fm, obs, np.arange(X.shape[0]), camera, base)
+    r = np.radians(box.roll_deg) if roll else 0.0
+    R = np.array([[np.cos(r), -np.sin(r)], [np.sin(r), np.cos(r)]])     # image axes, y down
+    obs = ((X - (lo + hi) / 2) * s + [0.0, BOX_LANDMARK_DROP * box.side]) @ R.T + [box.cx, box.cy]
+    p = frontal_guess(fm, obs, np.arange(X.shape[0]), camera, base)
+    p.pose[2] = r
+    return p
 
 
 def image_box(width: int, height: int) -> FaceBox:
@@ -262,36 +275,51 @@ def image_box(width: int, height: int) -> FaceBox:
 IMAGE_FILL = 0.75     # a face crop's landmarks span about 0.6 of it: 0.8 x 0.75 (BOX_LANDMARK_EXTENT)
 
 
-def start_boxes(faces: list[FaceBox], width: int, height: int, min_votes: int = 2, weak: int = 2) -> list[FaceBox]:
-    """The boxes to start from: the chosen detection alone when it is well detected
-    (``min_votes``), else the ``weak`` best weak detections and the whole image
-    (:func:`image_box`), to be ranked by :func:`rank_starts`."""
-    if faces and faces[0].votes >= min_votes:
-        return [faces[0]]
-    return faces[:weak] + [image_box(width, height)]
+def start_boxes(faces: list[FaceBox], width: int, height: int, keep: int = 3) -> list[FaceBox]:
+    """The boxes to start from, to be ranked by :func:`rank_starts`: the ``keep`` first of
+    ``faces`` (:func:`detect_faces`' order: the chosen one, then by votes) and the whole image
+    (:func:`image_box`: a face crop; a cascade's hit may be a part of a face that fills the
+    image, or clutter that several runs agree on)."""
+    return faces[:keep] + [image_box(width, height)]
 
 
-def grid_ncc(obj, params, yaw_deg=(-20, -10, 0, 10, 20), shift_mm=(-30, -15, 0, 15, 30)) -> float:
-    """The best ``facepipe.fit.init.ncc_score`` over the start search's grid (yaw x tx x ty
-    around ``params``, at ``obj``'s current level): how well a face near this start explains
-    the photo, for ranking starts in different crops (NCC is invariant to gain and offset)."""
+def grid_ncc(obj, params, yaw_deg=(-20, 0, 20), shift_mm=(-20, 0, 20)) -> float:
+    """The best ``facepipe.fit.init.ncc_score`` over a coarse grid (yaw x tx x ty, 27 renders)
+    around ``params`` at ``obj``'s current level: how well a face near this start explains the
+    photo, for ranking starts in different crops (NCC is invariant to gain and offset)."""
     from facepipe.fit.init import _pose_grid, ncc_score
 
     return max(ncc_score(obj, p) for p in _pose_grid(params, yaw_deg, shift_mm))
 
 
-BOX_SCALES = (0.8, 1.0, 1.25, 1.56)   # the face's size against its box, tried (the search refines tz)
+BOX_SCALES = (0.8, 1.0, 1.25, 1.56)   # a weak box's or the whole image's face size against it, tried
 
 
-def rank_starts(fm, boxes: list[FaceBox], base, camera, score) -> list[tuple]:
-    """Every start ``pose_from_box`` gives for each of ``boxes`` with its side scaled by each of
-    ``BOX_SCALES`` (a detector's box holds faces of different sizes: its spread is wider than
-    the start search's reach in distance), scored by ``score(Params) -> float`` (higher is
+def rank_starts(fm, boxes: list[FaceBox], base, camera, score, min_votes: int = 2) -> list[tuple]:
+    """Every start ``pose_from_box`` gives for each of ``boxes``, a weak one's (fewer than
+    ``min_votes``) and the whole image's with the side scaled by each of ``BOX_SCALES``
+    (their faces' sizes vary more than the start search's reach in distance; a well-detected
+    box keeps the calibrated size: on the real photos ranking its scales by NCC chose a face
+    too large, einstein NME 25 -> 77 %), scored by ``score(Params) -> float`` (higher is
     better; :func:`grid_ncc` in the fit). Returns [(score, FaceBox, scale, Params)], best first."""
     out = []
     for b in boxes:
-        for k in BOX_SCALES:
+        for k in ((1.0,) if b.votes >= min_votes else BOX_SCALES):
             s0 = pose_from_box(fm, FaceBox(b.cx, b.cy, b.side * k, b.votes, b.roll_deg, b.runs), base, camera)
             out.append((float(score(s0)), b, k, s0))
     out.sort(key=lambda t: -t[0])
     return out
+
+
+def choose_start(ranked: list[tuple], faces: list[FaceBox], min_votes: int = 2):
+    """(start, fallback) of :func:`rank_starts`' entries: the start is the best-scoring scale
+    of the chosen face (``faces[0]``) when it is well detected (``min_votes``: on real photos
+    the cascades' agreement is the stronger evidence, the NCC of a rough start the weaker),
+    else the best entry of all; the fallback is the best entry of another box (None if none),
+    for a retry when the fit from a weak start is flagged."""
+    if faces and faces[0].votes >= min_votes:
+        start = next(t for t in ranked if t[1] is faces[0])
+    else:
+        start = ranked[0]
+    fallback = next((t for t in ranked if t[1] is not start[1]), None)
+    return start, fallback

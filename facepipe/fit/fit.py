@@ -365,6 +365,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     t0 = time.perf_counter()
     init_lm_cost = None
     face = None                      # the detected face's box (facepipe.fit.detect), no-landmark starts only
+    fallback = None                  # the next start, tried when the fit from the first is flagged
     candidates = []
     no_landmarks = start is None and lm_pts is None
     if no_landmarks and cfg.face_detect == "auto":
@@ -373,8 +374,8 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         faces = fdetect.detect_faces(img)
         boxes = fdetect.start_boxes(faces, W, H)
         if len(faces) > 1:
-            notes.append(f"{len(faces)} faces detected; started from {boxes[0]}; the others: "
-                         + "; ".join(str(b) for b in faces[1:6]))
+            notes.append(f"{len(faces)} faces detected (the largest well-detected first): "
+                         + "; ".join(str(b) for b in faces[:6]))
 
         def start_score(s0: Params) -> float:   # the best NCC of the start search's grid around s0
             q = project_vertices(fm, s0, cam0)
@@ -391,10 +392,10 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
                      + "; ".join(f"{b} x {k:g}: {c:.3f}" for c, b, k, _ in ranked[:6]))
         if not 1 - max(ranked[0][0], 0) ** 2 <= cfg.max_unexplained_start:
             raise fdetect.no_face_error(where, img.shape, ranked, cfg.max_unexplained_start)
-        _, face, _, start = ranked[0]
+        (_, face, _, start), fallback = fdetect.choose_start(ranked, faces)
     if start is not None:
         p0 = Params(start.pose.copy(), start.light.copy(), start.shape.copy(), start.texture.copy())
-        init_how = (f"start from {'the detected face' if face.votes else 'the image as the face'} ({face})"
+        init_how = (f"start from {'the detected face (' if face.votes else ''}{face}{')' if face.votes else ''}"
                     if face is not None else "given start")
         if cfg.start_search == "global":
             # a rough start: search around it on the lowest level of a wider crop (the face may
@@ -566,8 +567,27 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         unexplained = fdetect.unexplained_variance(obj, p)
         notes.append(f"the fitted face leaves {unexplained:.3f} of the photo's variance over it unexplained "
                      f"(1 - NCC² at {obj.levels[obj.level].camera.width} px; flagged above {cfg.max_unexplained})")
-        flags += fdetect.check_fit(lm2d, face if face is not None and face.votes else None, unexplained,
-                                   max_unexplained=cfg.max_unexplained)
+        found = fdetect.check_fit(lm2d, face if face is not None and face.votes else None, unexplained,
+                                  max_unexplained=cfg.max_unexplained)
+        flags += found
+        if found and fallback is not None and not (face is not None and face.votes >= fdetect.MIN_VOTES):
+            # flagged, from a weak start: the fit from the next start replaces it when that passes the
+            # checks (never a well-detected face's: on real photos the photometric fit explains the
+            # photo better from wrong starts too, e.g. takeo padded: the whole image's fit, NME 343 %)
+            alt = fit_image(image, fm, cfg, start=fallback[3], where=where)
+            aobj, _ = make_objective(alt.crop, with_landmarks=False)
+            aobj.set_level(0, alt.crop_params)
+            au = fdetect.unexplained_variance(aobj, alt.crop_params)
+            fb = fallback[1]
+            if not alt.flags and not fdetect.check_fit(alt.landmarks2d, fb if fb.votes else None, au,
+                                                       max_unexplained=cfg.max_unexplained):
+                alt.init = f"start from {fb} (the fit from {face} was flagged: {'; '.join(found)}), " + \
+                    alt.init.replace("given start, ", "")
+                alt.notes = notes + alt.notes + [f"the fitted face leaves {au:.3f} of the photo's variance over it "
+                                                 f"unexplained (1 - NCC² at {cfg.size} px)"]
+                alt.timings["total"] = time.perf_counter() - t_all
+                return alt
+            notes.append(f"the retry from {fb} was flagged too (1 - NCC² {au:.3f}); kept the first fit")
     timings["total"] = time.perf_counter() - t_all
     res = FitResult(orig, cam0, crop, p, final.cost, costs, stages, lm2d, flags, timings, bands, n_iter, n_eval,
                     amb, tex_solved, init_lm_cost, dict(obj.calls))
