@@ -63,7 +63,8 @@ class CleanupParams:
     surface_fit_reach_mm: float = 12.0  # ... first round's reach (mm), down to 0.4 x this in the last
     surface_fit_normal_dot: float = 0.6  # ... matched normals at least this parallel (|cos|)
     surface_fit_smoothing: float = 1000.0  # ... thin-plate regulariser of the fit's warp
-    surface_tolerance_mm: float = 25.0  # data farther than this from the warped prototype is dropped
+    surface_tolerance_mm: float = 12.0  # data farther than this (along the rays) from the fitted prototype is dropped
+    mouth_tolerance_mm: float = 25.0    # ... over the mouth (lips + mouth_margin_mm) this far
     border_slack_mm: float = 3.0        # data sideways beyond the warped prototype's border by more is dropped
     grid_mm: float = 1.5                # spacing of the radial fit's grid
     centre_drop: float = 0.5            # the rays' centre: from eye level (0) toward the mouth (1)
@@ -157,7 +158,7 @@ def crop_reach_mm(p: CleanupParams) -> float:
     """Distance (mm) from the warped prototype within which scan vertices are kept before
     repair: the radial tolerance plus the region's largest growth plus a slack for the
     prototype's sampling (a superset of what the face region keeps)."""
-    return float(p.surface_tolerance_mm + max(0.0, p.region_margin_mm, p.region_margin_mm + p.forehead_margin_mm)
+    return float(max(p.surface_tolerance_mm, p.mouth_tolerance_mm) + max(0.0, p.region_margin_mm, p.region_margin_mm + p.forehead_margin_mm)
                  + 10.0)
 
 
@@ -261,7 +262,14 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     H, Wd = grid.shape
     vi, vj = np.clip(np.rint(vr).astype(int), 0, H - 1), np.clip(np.rint(vc).astype(int), 0, Wd - 1)
     inb = (vr > -0.5) & (vr < H - 0.5) & (vc > -0.5) & (vc < Wd - 0.5)
-    vin = inb & region[vi, vj] & (np.abs(vrad - rproto[vi, vj]) < p.surface_tolerance_mm)
+    # the mouth keeps the wider band: the inside of an open mouth, or lips fused over a
+    # recessed sheet, is what tells an open mouth from a closed one (below)
+    mouth_zone = lipsmod.lip_polygon_mask(grid.shape, *grid.angles(W[L[lipsmod.OUTER_LIP]])[:2])
+    zone_nodes = max(int(round(p.mouth_margin_mm / (grid.rho * grid.step))), 0)
+    if zone_nodes:
+        mouth_zone = ndimage.binary_dilation(mouth_zone, iterations=zone_nodes)
+    tol = np.where(mouth_zone[vi, vj], max(p.mouth_tolerance_mm, p.surface_tolerance_mm), p.surface_tolerance_mm)
+    vin = inb & region[vi, vj] & (np.abs(vrad - rproto[vi, vj]) < tol)
     # ... and over the warped prototype in 3D: a point whose closest prototype point lies on
     # its border, sideways of it by more than the margin, is beyond the face (the neck below
     # a dropped jaw lies on the rays through the prototype's chin, within the radial band)
