@@ -206,6 +206,20 @@ def test_face_frame_warps_the_prototype_onto_the_landmarks():
     assert np.allclose(fr.to_scan(fr.to_face(lm["30"][None]))[0], lm["30"])
 
 
+def test_region_tps_is_scipys_linear_kernel_with_the_smoothing_negated():
+    """fit_tps (|r| kernel, smoothing on its diagonal) is SciPy's "linear" (-r) RBF warp with
+    smoothing -s, as its doc says; at 0 both interpolate the landmarks."""
+    from scipy.interpolate import RBFInterpolator
+
+    rng = np.random.default_rng(3)
+    src = rng.normal(0.0, 40.0, (13, 3))
+    dst = src + rng.normal(0.0, 2.0, (13, 3))
+    q = rng.normal(0.0, 50.0, (50, 3))
+    ref = RBFInterpolator(src, dst, kernel="linear", smoothing=-5.0, degree=1)(q)
+    assert np.abs(region.fit_tps(src, dst, 5.0)(q) - ref).max() < 1e-8
+    assert np.abs(region.fit_tps(src, dst, 0.0)(src) - dst).max() < 1e-8
+
+
 def test_surface_fit_follows_a_dropped_jaw_the_landmarks_miss():
     """The scan is the prototype with everything below the mouth turned 8 degrees down
     about a hinge behind the face; its landmarks are the prototype's except the chin (8),

@@ -54,7 +54,7 @@ class CleanupParams:
     min_piece_faces: int = 40           # pieces with fewer faces are dropped (outliers, bits)
     min_piece_area_mm2: float = 40.0    # ... or less area
     landmark_max_mm: float = 10.0       # a landmark farther than this from the surface is an error
-    tps_smoothing: float = 5.0          # thin-plate regularisation of the prototype warp (mm)
+    tps_smoothing: float = 5.0          # on the |r| kernel diagonal of the prototype warp (mm; see region.fit_tps)
     region_margin_mm: float = 0.0       # grow (+) or shrink (-) the prototype's outline
     forehead_margin_mm: float = 3.0     # extra growth above the brows
     chin_margin_mm: float = 0.0         # the fitted face ends this far (mm) below the prototype's own depth under the chin (8), scaled; < -100: off

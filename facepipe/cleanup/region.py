@@ -83,9 +83,15 @@ class Tps:
 
 
 def fit_tps(src: np.ndarray, dst: np.ndarray, smoothing: float = 5.0) -> Tps:
-    """Regularised 3D thin-plate spline with f(src) ≈ dst (K,3) each; ``smoothing`` in mm
-    (added on the kernel diagonal: larger follows noisy landmarks less). With fewer than 5
-    points only the rigid-plus-scale part can be trusted, so the kernel weights are zero."""
+    """3D thin-plate spline (kernel |r|, the biharmonic kernel of R³) with f(src) ≈ dst (K,3)
+    each; ``smoothing`` (mm) is added on the diagonal of the |r| kernel matrix. Note: that is
+    SciPy's RBFInterpolator with kernel "linear" (-r) and smoothing = -``smoothing`` (the same
+    warp to 1e-12 mm), so it does not regularise in SciPy's sense; the landmarks are not
+    matched exactly (about 1.5 mm at 5). The shared :func:`facepipe.geom.tps.tps_warp`
+    (r² log r) measured worse coverage with it (all 59 simulated scans, surface_tolerance_mm
+    25: 97.72 -> 97.61 %, outside 1.07 -> 1.01 %), and "linear" with a proper smoothing of
+    0.5-20 more outside on 15 scans, so the face region keeps this one. With fewer than 5 points only the
+    rigid-plus-scale part can be trusted, so the kernel weights are zero."""
     K = len(src)
     P = np.c_[src, np.ones(K)]
     if K < 5:
