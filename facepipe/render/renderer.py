@@ -3,11 +3,13 @@
 One ``Renderer`` owns an OpenCL context and queue (``facepipe.device.create_context``),
 the compiled programs (built once per context, source and options, cached at module level;
 pyopencl's on-disk binary cache makes later processes start fast) and the
-model's constant buffers (triangles, UVs, textures). Per call the host computes the
-per-vertex state in NumPy (``geometry.vertex_data``: 0.26 ms for 1.6k vertices; for the
-Jacobian also ``geometry.vertex_derivatives`` of the vertices its pixels use, ~1 ms) and the tile lists of both raster passes (``geometry.bin_triangles``,
-~0.3 ms each); the triangle edge functions and everything per pixel run in the kernels of
-``kernels/*.cl``. On PoCL's CPU device the host and the kernels do not overlap: a kernel's
+model's constant buffers (triangles, UVs, textures, shape modes). Per call the host computes
+the per-vertex state in NumPy (``geometry.vertex_data``: 0.26 ms for 1.6k vertices) and the
+tile lists of both raster passes (``geometry.bin_triangles``, ~0.3 ms each), prepared before
+either pass is enqueued; the triangle edge functions, the Jacobian's per-vertex derivative
+table (kernels/deriv.cl; ``geometry.vertex_derivatives`` is its NumPy twin) and everything per
+pixel run in the kernels of ``kernels/*.cl``, and a Jacobian of geometric columns alone sums
+its Gram matrix inside the Jacobian kernel (no J written). On PoCL's CPU device the host and the kernels do not overlap: a kernel's
 two pinned worker threads take both cores (the main thread is descheduled meanwhile, so
 in a profile an enqueue seems to cost the kernel's time), which is why transfers stay
 blocking (non-blocking ones with one sync per call measured no gain) and why host NumPy
