@@ -7,7 +7,8 @@ import pytest
 
 from facepipe.errors import InputError
 from facepipe.geom.frames import head_pose_rotation
-from facepipe.pdm.iterate import (PDMParams, Scan, extend_residual, fit_to_shape, graph_laplacian, iterate_pdm,
+from facepipe.geom.topology import graph_laplacian
+from facepipe.pdm.iterate import (PDMParams, Scan, extend_residual, fit_to_shape, iterate_pdm,
                                   placement_trusted)
 from facepipe.pdm.pca import fit_pca, generalisation, n_modes_for_fraction, principal_angles, specificity
 from facepipe.pdm.procrustes import fit_similarity, generalized_procrustes, robust_similarity

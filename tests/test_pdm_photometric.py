@@ -5,7 +5,8 @@ without colour is left alone, and the group step removes the group's common disp
 import numpy as np
 import pytest
 
-from facepipe.pdm.iterate import PDMParams, _appearance_update, graph_laplacian
+from facepipe.geom.topology import graph_laplacian
+from facepipe.pdm.iterate import PDMParams, _appearance_update
 from facepipe.pdm.photometric import ColourScan, patch_operator, photometric_step, reference_colours
 from tests.helpers import ict  # noqa: F401  (a module-scoped fixture)
 

@@ -163,3 +163,12 @@ def mesh_summary(vertices: np.ndarray, faces: np.ndarray) -> dict:
         "boundary_loops": n_components(boundary, np.unique(boundary)),
         "bbox_diag_mm": diag,
     }
+
+
+def graph_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """Uniform graph Laplacian L = D − A (N,N) of a triangle mesh's edges."""
+    f = np.asarray(faces, np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+    A.data[:] = 1.0
+    return (sp.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()

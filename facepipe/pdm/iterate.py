@@ -75,6 +75,7 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from facepipe.errors import InputError
+from facepipe.geom.topology import graph_laplacian
 from facepipe.pdm.pca import PCAModel, fit_pca
 from facepipe.pdm.photometric import ColourScan, patch_operator, photometric_step, reference_colours
 from facepipe.pdm.procrustes import check_shapes, fit_similarity, generalized_procrustes
@@ -272,15 +273,6 @@ def placement_trusted(shape: np.ndarray, scan: Scan, faces: np.ndarray, referenc
         ratio = _vertex_area(shape, faces) / np.maximum(reference_area, 1e-12)
         ok &= ratio > min_area_ratio * np.median(ratio)
     return ok
-
-
-def graph_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    """Uniform graph Laplacian L = D − A (N,N) of a triangle mesh's edges."""
-    f = np.asarray(faces, np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
-    A.data[:] = 1.0
-    return (sp.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
 
 
 def extend_residual(lap: sp.csr_matrix, residual: np.ndarray, known: np.ndarray) -> np.ndarray:

@@ -36,15 +36,9 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from facepipe.geom.topology import graph_laplacian
+
 COLOUR_EPS = 0.03
-
-
-def _uniform_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
-    f = np.asarray(faces, np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
-    A.data[:] = 1.0
-    return (sp.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
 
 
 class ColourScan:
@@ -60,7 +54,7 @@ class ColourScan:
         self.has_colour = colors is not None and len(colors) == len(self.V)
         if self.has_colour:
             f = np.log(np.clip(np.asarray(colors, np.float64), 0.0, 1.0) + COLOUR_EPS)
-            L = _uniform_laplacian(self.F, len(self.V))
+            L = graph_laplacian(self.F, len(self.V))
             eye = sp.identity(len(self.V), format="csc")
             f = f - spla.splu((eye + t_low * L).tocsc()).solve(f)
             if t_blur > 0:
@@ -98,7 +92,7 @@ def reference_colours(values: np.ndarray, placed: np.ndarray) -> tuple[np.ndarra
 
 def patch_operator(faces: np.ndarray, n: int) -> sp.csr_matrix:
     """(N,N) 0/1 matrix summing each vertex's value with its 1-ring neighbours' (faces (T,3))."""
-    L = _uniform_laplacian(faces, n)
+    L = graph_laplacian(faces, n)
     A = (sp.diags(L.diagonal()) - L).tocsr()
     return (A + sp.identity(n, format="csr")).tocsr()
 

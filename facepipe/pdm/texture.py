@@ -33,7 +33,7 @@ from scipy.optimize import least_squares
 
 from facepipe.errors import InputError
 from facepipe.geom.triangles import vertex_normals
-from facepipe.pdm.iterate import graph_laplacian
+from facepipe.geom.topology import graph_laplacian
 from facepipe.pdm.pca import PCAModel, fit_pca
 from facepipe.render import Camera, depth_and_ids
 

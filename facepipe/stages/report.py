@@ -129,7 +129,7 @@ def _register_section(path) -> Section | None:
                      for k in ("mean", "p95")] + [records.get(f"register_{m}_s_per_scan", float("nan"))]
         rows.append(row)
     fig = path.parent / "register_fig1.png"
-    return Section("Registration (paper 3.1 step 1)", "Correspondence error against the truth (mm) on the seen "
+    return Section("Registration benchmark (paper 3.1 step 1)", "Correspondence error against the truth (mm) on the seen "
                    "prototype vertices, per expression class, and seconds per scan (one core), from `make bench`. "
                    "`geodesic` is the stage's default (code method `dense`: Euclidean TPS + closest point + TPS "
                    "re-warp + ARAP refinement; it computes no geodesics). The geodesic-embedding candidates are "
