@@ -415,7 +415,7 @@ def figure(build: Path, item: str, out: Path) -> None:
     lm = read_landmarks(build / "clean" / f"{item}.pp")
     X = true_points(truth)
     seen = seen_mask(read_mesh(build / "scans" / f"{item}.ply").vertices, truth, X)
-    params = Params()
+    params = stage_params()  # the embedding shown: the stage file's first triple
     scan = ScanSide(mesh.vertices, mesh.faces, params)
     D = np.stack([scan.distances(int(np.argmin(np.linalg.norm(mesh.vertices - lm[n], axis=1))))
                   for n in params.triples[0]], 1)
