@@ -46,6 +46,11 @@ cost ~40 ms per call instead of ~120 ms (loaded VM). Profiled there, the ~300 ms
 host derivative table (vertex_derivatives ~125 ms, the normal derivatives 40-75 ms of it),
 the jacobian kernel 56 ms (3 chunks of 16 parameters), the Gram reduction 14 ms (55 columns),
 and transfers (the derivative table is 10 MB).
+The host derivative-table times above predate 0944a34: the table is now built on the device
+(kernels/deriv.cl; profiled at 256² on the paper mesh, 0.18 ms for the pose columns and 2.1 ms
+with 8 shape modes, against ~0.9 and ~5 ms in NumPy), and for steps with geometric columns only
+(pose, pose + up to 8 shape modes) the Gram sum is fused into the jacobian kernel (no J panels;
+the rowsum reduction 0.04 ms instead of the 0.95 ms Gram kernel).
 """
 
 from __future__ import annotations
