@@ -600,8 +600,6 @@ class Runner:
         for item in items:
             if not isinstance(item, str) or not ITEM_ID.match(item) or item == ALL:
                 raise ConfigError(spec.path, "items", f"bad item id {item!r}: use letters, digits, '.', '_', '-'")
-        if self.only_items is not None:
-            items = [i for i in items if i in self.only_items]
         return items
 
     def possible_items(self, stage: str) -> set[str]:
@@ -696,7 +694,10 @@ class Runner:
         code_digest, code_table = self._code[stage]
         upstream_done = {u: self.done_items(u) for u in spec.upstream}
         plans = []
-        for item in self.item_list(spec):
+        items = self.item_list(spec)
+        if self.only_items is not None and spec.per == "item":
+            items = [i for i in items if i in self.only_items]
+        for item in items:
             paths, in_hashes, blocked, left_out = self._resolve_inputs(spec, item, upstream_done)
             if blocked:
                 plans.append(ItemPlan(stage, item, "blocked", blocked))
@@ -789,11 +790,7 @@ class Runner:
 
     def _check_only_items(self, order: list[str]) -> None:
         """Every ``--items`` id must be an item of some per-item stage of the run, or it is a typo."""
-        saved, self.only_items = self.only_items, None
-        try:
-            known = set().union(*(self.possible_items(s) for s in order if self.p.stages[s].per == "item"))
-        finally:
-            self.only_items = saved
+        known = set().union(*(self.possible_items(s) for s in order if self.p.stages[s].per == "item"))
         unknown = sorted(self.only_items - known)
         if unknown:
             stages = ", ".join(s for s in order if self.p.stages[s].per == "item") or "none"
@@ -1002,12 +999,13 @@ class Runner:
         :meth:`possible_items` (a scan removed from the dataset). ``files``: its outputs
         as its manifest records them, the manifest, failure record and log, where they exist.
         """
+        possible = {stage: self.possible_items(stage) for stage in self.p.stages}
         kept = set()  # outputs a current item records: never removed, whatever an orphan's manifest says
         found: dict[tuple[str, str], list[Path]] = {}
         for kind in ("manifest", "failed"):
             for record in sorted((self.build.state / kind).glob("*/*.json")):
                 stage, item = record.parent.name, record.stem
-                current = stage in self.p.stages and item in self.possible_items(stage)
+                current = item in possible.get(stage, ())
                 manifest = read_record(record) if kind == "manifest" else None
                 outputs = [self.build.root / rel for rel in (manifest or {}).get("outputs", {}).values()]
                 if current:
