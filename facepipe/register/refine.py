@@ -42,6 +42,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from facepipe.geom.triangles import face_cross, face_normals
 from facepipe.register.surface import SurfaceQuery, beyond_boundary, on_surface
 
 
@@ -75,8 +76,11 @@ def edges_of(faces: np.ndarray) -> np.ndarray:
 
 
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (N,3)."""
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    """Area-weighted vertex normals (N,3), unit where the faces' normal sum is at least 1e-12
+    long; a shorter sum (faces that cancel, collapsed faces) stays that short, so its
+    point-to-plane rows carry almost no weight (``geom.triangles.vertex_normals`` would
+    normalise it to a unit vector of rounding noise)."""
+    fn = face_cross(V, F)
     n = np.zeros_like(V)
     for k in range(3):
         np.add.at(n, F[:, k], fn)
@@ -221,13 +225,11 @@ class ScanToPrototype:
     def system(self, Y: np.ndarray, robust_mm: float, cos_max: float, point_weight: float):
         """(A (3P,3P) sparse, rhs (3P,)) of the term at the current deformed prototype Y (P,3),
         in the interleaved x,y,z layout of :meth:`ArapSolver.solve`."""
-        from facepipe.register.surface import SurfaceQuery, beyond_boundary, on_surface
         P = len(Y)
         q = SurfaceQuery(Y, self.PF)
         d2, tri, bary = q.query(self.Q)
         C = on_surface(Y, self.PF, tri, bary)
-        fn = np.cross(Y[self.PF[:, 1]] - Y[self.PF[:, 0]], Y[self.PF[:, 2]] - Y[self.PF[:, 0]])
-        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+        fn = face_normals(Y, self.PF)
         w = self.b * tukey(np.sqrt(d2), robust_mm)
         w[(fn[tri] * self.N).sum(1) < cos_max] = 0.0
         w[beyond_boundary(self.Q, C, tri, bary, self.opposite, fn)] = 0.0
