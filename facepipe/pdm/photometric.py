@@ -24,9 +24,6 @@ see the same colour (up to lighting) on every scan. One step (:func:`photometric
    confidences, L_p the prototype's graph Laplacian), so textured regions carry the
    textureless ones; its normal part is removed and the moved points are projected back onto
    the scan surface (closest point).
-
-Measured on the sample (2-core VM; expression and identity scans, one step from the
-registration's placements, the correspondence error's tangential part): 10–18 % lower.
 """
 
 from __future__ import annotations
