@@ -287,9 +287,9 @@ def grid_ncc(obj, params, yaw_deg=(-20, 0, 20), shift_mm=(-20, 0, 20)) -> float:
     """The best ``facepipe.fit.init.ncc_score`` over a coarse grid (yaw x tx x ty, 27 renders)
     around ``params`` at ``obj``'s current level: how well a face near this start explains the
     photo, for ranking starts in different crops (NCC is invariant to gain and offset)."""
-    from facepipe.fit.init import _pose_grid, ncc_score
+    from facepipe.fit.init import ncc_search
 
-    return max(ncc_score(obj, p) for p in _pose_grid(params, yaw_deg, shift_mm))
+    return ncc_search(obj, params, yaw_deg, shift_mm)[1]
 
 
 BOX_SCALES = (0.8, 1.0, 1.25, 1.56)   # a weak box's or the whole image's face size against it, tried
