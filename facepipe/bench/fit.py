@@ -156,6 +156,13 @@ def finest_iteration_ms(res, clock: str = "seconds") -> float:
     return 1e3 * sum(s[clock] for s in st) / max(ev, 1)
 
 
+def point_nme_pct(fitted: np.ndarray, annotated: np.ndarray) -> np.ndarray:
+    """Per point (68,) the error of ``fitted`` (68,2; the fit's 0.5-offset pixel convention)
+    against ``annotated`` (68,2; the .pts file's) in % of the annotated outer-eye-corner distance."""
+    iod = np.linalg.norm(annotated[36] - annotated[45])
+    return 100 * np.linalg.norm(fitted - 0.5 - annotated, axis=1) / iod
+
+
 def real_nme(fm, build: Path, cfg, landmark_only: bool, detail: dict | None = None):
     """NME (% of the outer-eye-corner distance) of the 63 points not given, per photo, with the
     fit's jaw definition (``cfg.jaw_landmarks``). ``detail`` (a dict) receives, per photo, the
@@ -179,12 +186,11 @@ def real_nme(fm, build: Path, cfg, landmark_only: bool, detail: dict | None = No
             res = fit_image(img, fm, replace(c, light_search=False), lm, SUBSET5)
         else:
             res = fit_image(img, fm, cfg, lm, SUBSET5)
-        iod = np.linalg.norm(P[36] - P[45])
-        e = 100 * np.linalg.norm(res.landmarks2d - 0.5 - P, axis=1) / iod
+        e = point_nme_pct(res.landmarks2d, P)
         out[pts.stem] = float(e[others].mean())
         if detail is not None:
             o = Objective(None, [], res.bands, res.camera, fm, np.zeros((68, 2)), np.arange(68), jaw=other_def)
-            e2 = 100 * np.linalg.norm(o.landmark_residual(res.params)[0] - 0.5 - P, axis=1) / iod
+            e2 = point_nme_pct(o.landmark_residual(res.params)[0], P)
             detail[pts.stem] = {"jaw": float(e[jaw].mean()), "inner": float(e[inner].mean()),
                                 f"{other_def}_jaw_nme": float(e2[others].mean()),
                                 f"{other_def}_jaw_jaw": float(e2[jaw].mean())}
@@ -211,7 +217,7 @@ def real_nme_no_landmarks(fm, build: Path, cfg) -> dict:
             errors[pts.stem] = str(e)
             continue
         seconds[pts.stem] = time.perf_counter() - t0
-        e = 100 * np.linalg.norm(res.landmarks2d - 0.5 - P, axis=1) / np.linalg.norm(P[36] - P[45])
+        e = point_nme_pct(res.landmarks2d, P)
         per[pts.stem], flagged[pts.stem] = float(e.mean()), bool(res.flags)
     return rec("fit_real_nme_no_landmarks_pct", np.mean(list(per.values())) if per else float("nan"), "%", "lower",
                per_photo=per, flagged=flagged, errors=errors, seconds=seconds, given="no landmarks (68 points scored)",
