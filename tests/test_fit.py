@@ -425,9 +425,9 @@ def test_landmark_guard_only_beyond_three_sigma(fm):
         obs = q[idx].copy()
         obs[0] += shift                                         # point 36 off by |shift| px (sigma 2: guard at 6)
         make = lambda g: Objective(None, [], ("R", "G", "B"), cam, fm, obs, idx,   # noqa: E731
-                                   Weights(landmark_guard=g))
+                                   Weights(landmark_guard=g, guard_sigmas=3.0))
         on, off = make(100.0), make(0.0)
-        on.use_photo = off.use_photo = False
+        on.use_photo = off.use_photo = False              # the guard stays on (use_guard)
         a, b = on.evaluate(p, cols), off.evaluate(p, cols)
         if not active:
             assert a.parts["landmark_guard"] == 0.0 and a.cost == b.cost
@@ -468,3 +468,19 @@ def test_nlopt_generic_failure_keeps_the_start(monkeypatch):
     q, ev, tr = nlopt_refine(evaluate, p, cols, np.ones(16), np.full(16, -5.0), np.full(16, 5.0), 10)
     assert np.array_equal(q.to_vector(), p.to_vector()) and ev.cost == pytest.approx(0.29)
     assert "runtime_error" in tr.stop
+
+
+def test_given_landmarks_held_within_half_sigma_against_the_photometric_pull(fm):
+    """Where the photo and the given points disagree (as on real photos, where the photometric
+    term's pull is model mismatch), the default guard (FitConfig.landmark_guard_sigmas = 0.5)
+    keeps the given points near where they were given; the old 3-sigma guard let the
+    photometric term move them by the whole disagreement (here all 5 points given 3.5 px right
+    of the face the image shows; sigma_landmarks_px 2 working px)."""
+    img, truth, pts = synth(fm)
+    shifted = {k: v + np.array([3.5, 0.0]) for k, v in pts.items()}
+    given = np.array([shifted[str(k)] for k in SUBSET5])
+    off = {}
+    for g in (0.5, 3.0):
+        res = fit_image(img, fm, replace(CFG, landmark_guard_sigmas=g), shifted, SUBSET5)
+        off[g] = np.linalg.norm(res.landmarks2d[SUBSET5] - 0.5 - given, axis=1).max()
+    assert off[0.5] < 2.0 and off[3.0] > 3.0          # measured: 1.70 and 3.47 px (the farthest of the 5)

@@ -68,6 +68,7 @@ class FitConfig:
     sigma_image: float = 0.05
     landmark_weight: float = 1.0
     sigma_landmarks_px: float = 2.0
+    landmark_guard_sigmas: float = 0.5   # given points move freely within this x sigma_landmarks_px (objective.Weights)
     prior_weight: float = 1.0
     texture_min_ambient_ratio: float = 0.5
     light_search: bool = True
@@ -338,7 +339,7 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
     base = Params.default(cam0, K, L)
     base.pose[6] = cam0.fx
     weights = Weights(cfg.photo_weight, cfg.sigma_image, cfg.landmark_weight, cfg.sigma_landmarks_px,
-                      cfg.prior_weight)
+                      cfg.prior_weight, guard_sigmas=cfg.landmark_guard_sigmas)
     channels = fm.render.channels
     lo, hi = bounds(base, channels)
 

@@ -79,8 +79,8 @@ def from_landmarks(obj: Objective, base: Params, fit_identity: bool = True, iter
     if idx is None or idx.size < 4:
         raise InputError(None, f"pose from landmarks needs at least 4 points, got {0 if idx is None else idx.size}",
                          "landmarks")
-    use_photo = obj.use_photo
-    obj.use_photo = False
+    use_photo, use_guard = obj.use_photo, obj.use_guard
+    obj.use_photo = obj.use_guard = False          # the points against the priors alone (no guard)
     try:
         start = frontal_guess(fm, obs, idx, obj.fine_camera, base)
         lo, hi = bounds(start, 3)
@@ -96,7 +96,7 @@ def from_landmarks(obj: Objective, base: Params, fit_identity: bool = True, iter
                                                rtol=1e-7)
             found.append((p, ev.cost))
     finally:
-        obj.use_photo = use_photo
+        obj.use_photo, obj.use_guard = use_photo, use_guard
     found.sort(key=lambda pc: pc[1])
     out = []
     for p, c in found:

@@ -16,10 +16,19 @@ decides; but on a real photo the model explains the image only in part (hair, ba
 light the model lacks, a trained model from few scans) and the photometric term alone can
 pull the face into a wrong minimum (a head turned 40 degrees the wrong way) that leaves the
 given points 10-20 px away. The guard adds nothing while every given point lies within
-``g = Weights.guard_sigmas`` (3) annotation sigmas of its model point and grows
-quadratically beyond, with weight ``w_guard = Weights.landmark_guard`` (100 per point, not
-averaged): a point more than 3 sigma off is not annotation noise, so no photometric gain may
-buy it.
+``g = Weights.guard_sigmas`` annotation sigmas of its model point and grows quadratically
+beyond, with weight ``w_guard = Weights.landmark_guard`` (100 per point, not averaged).
+``g`` is 0.5 (``FitConfig.landmark_guard_sigmas``): on real photos the photometric term's
+pull is model mismatch (hair, glasses, beards, light, a texture model from few scans), not
+information, and every given point it moved by more than about half its annotation noise
+made the other points worse (3 photos, 5 given points, NME of the other 63: g = 3 -> 2 -> 1
+-> 0.5: 10.32 -> 10.03 -> 9.41 -> 8.89 %, landmark-only 9.53 %); with g = 0.5 the given
+points stay within about 1 px and the photometric term decides what they leave free (the
+identity, expression and the other points; on the synthetic photos, from exact landmarks,
+it lowered the pose error too, 0.96 -> 0.63 deg). The guard holds the points against the photometric
+term: the fit's landmark-only start (``Objective.use_guard`` off there) weighs them against the
+priors alone (with the half-sigma guard there, 5 exact points overfit the identity and turn the
+pose: test_five_landmarks_pose_fits_identity_with_its_prior).
 
 **Noise level.** ``sigma_I`` is ``Weights.sigma_image`` (0.05), or with ``adaptive_sigma``
 (the fit's schedule, ``FitConfig.adaptive_sigma``) at least the residual's robust scale over
@@ -124,7 +133,7 @@ class Weights:
     sigma_landmarks_px: float = 2.0
     prior: float = 1.0
     landmark_guard: float = 100.0
-    guard_sigmas: float = 3.0
+    guard_sigmas: float = 0.5
 
 
 class Objective:
@@ -159,6 +168,7 @@ class Objective:
         self.lm_obs = None if landmarks is None else np.asarray(landmarks, np.float64).reshape(-1, 2)
         self.lm_idx = None if landmark_index is None else np.asarray(landmark_index, np.int64)
         self.use_photo = True
+        self.use_guard = True            # the landmark guard (off in the landmark-only start)
         self.adaptive_sigma = False      # sigma_I >= the residual's robust scale (choose_support)
         self.sigma_image = self.w.sigma_image
         self.calls = {"jacobian": 0, "render": 0}
@@ -369,7 +379,7 @@ class Objective:
                 Jl = J.reshape(-1, P)[:, cols]
                 A += wl * Jl.T @ Jl
                 b += wl * Jl.T @ res.reshape(-1)
-            if self.w.landmark_guard > 0:
+            if self.w.landmark_guard > 0 and self.use_guard:
                 sl = self.w.sigma_landmarks_px
                 dist = np.linalg.norm(res, axis=1)
                 over = np.maximum(dist - self.w.guard_sigmas * sl, 0.0)        # (n,) px beyond the guard
