@@ -6,6 +6,7 @@ file and the key. See the README ("Stage files") for the schema.
 
 from __future__ import annotations
 
+import dataclasses
 import glob as globlib
 import importlib.util
 import math
@@ -79,6 +80,7 @@ class StageSpec:
     inputs: dict[str, InputSpec]
     outputs: dict[str, str]
     params: dict[str, ParamSpec]
+    absent: tuple[str, ...] = ()  # optional inputs from stages not in this chain: always None (see bind_to_chain)
 
     @property
     def upstream(self) -> set[str]:
@@ -491,6 +493,7 @@ def load_pipeline(path: str | Path, build_dir: str | Path | None = None,
             raise ConfigError(path, f"pipeline.stages[{n}]", f"no stage file {stage_file}")
         specs[name] = load_stage(stage_file)
 
+    specs = {name: bind_to_chain(spec, specs) for name, spec in specs.items()}
     for spec in specs.values():
         _check_references(spec, specs, entries)
 
@@ -515,6 +518,24 @@ def load_pipeline(path: str | Path, build_dir: str | Path | None = None,
 
     ordered = {name: specs[name] for name in _order(path, specs)}
     return Pipeline(path, root, build_dir, dataset, entries, ordered, params, executor, scheduler, retries)
+
+
+def bind_to_chain(spec: StageSpec, specs: dict[str, StageSpec]) -> StageSpec:
+    """``spec`` as it runs in the chain ``specs``: of several item stages (``items = { stage =
+    [...] }``) those in the chain, and optional inputs from stages not in the chain moved to
+    ``absent`` (None for every item). So a chain of one's own scans (``import_scans``,
+    ``cleanup``, ...) needs no simulated-scan stage. One item stage of a list must remain."""
+    changes: dict[str, Any] = {}
+    if spec.items and spec.items[0] == "stage" and isinstance(spec.items[1], tuple):
+        kept = tuple(s for s in spec.items[1] if s in specs)
+        if not kept:
+            raise ConfigError(spec.path, "items.stage", f"none of the stages {', '.join(spec.items[1])} is in the pipeline chain")
+        changes["items"] = ("stage", kept)
+    gone = [n for n, inp in spec.inputs.items() if inp.kind == "stage" and inp.optional and inp.ref not in specs]
+    if gone:
+        changes["inputs"] = {n: inp for n, inp in spec.inputs.items() if n not in gone}
+        changes["absent"] = tuple(gone)
+    return dataclasses.replace(spec, **changes) if changes else spec
 
 
 def _check_references(spec: StageSpec, specs: dict[str, StageSpec], entries: dict[str, DatasetEntry]) -> None:

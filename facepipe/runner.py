@@ -673,6 +673,8 @@ class Runner:
                                                f"(min_items = {spec.min_items})"), left_out
                     paths[inp.name] = files
                     hashes[inp.name] = {k: self.hashes.file(v) for k, v in files.items()}
+        for name in spec.absent:                   # an optional input from a stage not in this chain
+            paths[name] = hashes[name] = None
         return paths, hashes, None, left_out
 
     def _all_items_of(self, stage: str) -> list[str]:

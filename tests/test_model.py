@@ -249,3 +249,55 @@ def test_expression_offsets_shared_rigid_region_beats_per_scan_fit(ict):
     assert alone.max() > 2 * shared.max(), (alone, shared)
     with pytest.raises(InputError, match="rigid_fraction"):
         expression_offsets(neutral, posed, rigid_fraction=1.5)
+
+
+def test_who_is_who_one_expression_person_or_several():
+    from facepipe.stages.model import split_items
+
+    items = ["expr00", "expr01", "expr02", "id00", "id01"]
+    ident, groups, notes = split_items(items, np.ones(5, bool), "expr*", "expr00")
+    assert ident == ["id00", "id01", "expr00"] and groups == {"expr00": ["expr01", "expr02"]} and not notes
+    ident, groups, notes = split_items(items, np.array([0, 1, 1, 1, 1], bool), "expr*", "expr00")
+    assert groups == {} and "expr00" in notes[0] and "2 expression scans" in notes[0]
+    # several people: each person's expressions belong to their own neutral; a person without one is left out
+    items = ["ann_neutral", "ann_smile", "ann_jaw", "bob_smile", "cy_neutral", "dee", "ann_blink"]
+    pattern = r"(?P<person>[a-z]+)_(?P<expression>[a-z]+)"
+    ident, groups, notes = split_items(items, np.array([1, 1, 1, 1, 1, 1, 0], bool), "expr*", "expr00", pattern)
+    assert ident == ["dee", "ann_neutral", "cy_neutral"]
+    assert groups == {"ann_neutral": ["ann_smile", "ann_jaw"]}
+    assert len(notes) == 1 and "'bob'" in notes[0] and "1 expression scans" in notes[0]
+    for bad, words in (("(?P<person>[a-z]+", "not a regular expression"), (r"(?P<who>\w+)_(\w+)", "needs the groups")):
+        with pytest.raises(InputError, match=words):
+            split_items(items, np.ones(7, bool), "expr*", "expr00", bad)
+
+
+def test_pooled_offsets_are_each_persons_own(ict):
+    """Two people with the same expression: pooled offsets from each one's own neutral are the
+    same expression twice (up to the shared-region alignment), not one person's identity."""
+    from facepipe.pdm.model import pooled_expression_offsets
+
+    rng = np.random.default_rng(3)
+    ids = [rng.standard_normal(8) for _ in range(2)]
+    jaw = np.eye(53)[ict.expression_index("jawOpen")]
+    smile = np.eye(53)[ict.expression_index("mouthSmile_L")]
+    shapes = np.array([proto_shape(ict, ids[0]), proto_shape(ict, ids[0], jaw), proto_shape(ict, ids[0], smile),
+                       proto_shape(ict, ids[1]), proto_shape(ict, ids[1], jaw), proto_shape(ict, ids[1], smile)])
+    offsets, to_proto = pooled_expression_offsets(shapes, np.ones((6, N), bool), PROTO["vertices"], {0: [1, 2], 3: [4, 5]})
+    assert offsets.shape == (4, N, 3) and sorted(to_proto) == [0, 3]
+    jaw_size = np.linalg.norm(offsets[0], axis=1).max()
+    assert jaw_size > 5.0
+    assert np.linalg.norm(offsets[0] - offsets[2], axis=1).max() < 0.25 * jaw_size
+    mixed = shapes[4] - shapes[0]                      # the other person's jaw from the first one's neutral
+    assert np.linalg.norm(mixed, axis=1).max() > 2 * np.linalg.norm(offsets[0] - offsets[2], axis=1).max()
+
+
+def test_model_without_expression_scans(tmp_path, small_model):
+    model, _, _ = small_model
+    none = expression_model(np.zeros((0, N, 3)))
+    assert none.n_modes == 0 and none.dim == 3 * N
+    m = FaceModel(model.faces, model.uv, model.landmarks68, model.identity, none, model.color, model.texture, model.info)
+    for name, save in (("m.npz", save_npz), ("m.h5", save_h5)):
+        save(tmp_path / name, m)
+        assert load_model(tmp_path / name).expression.n_modes == 0
+    rm = to_render_model(m, 3, None, 2)
+    assert rm.n_shape == 3

@@ -86,6 +86,10 @@ def pocl_env(ctx):
     _record(ctx)
     ctx.outputs["out"].write_text(os.environ.get("POCL_MAX_PTHREAD_COUNT", "unset"))
 
+def pick(ctx):
+    _record(ctx)
+    ctx.outputs["out"].write_text(f"{ctx.inputs['text'].read_text()} other={ctx.inputs['other']}")
+
 def disk_full(ctx):
     import errno
     _record(ctx)
@@ -153,6 +157,21 @@ def make_project(tmp: Path, n_items: int = 4, stages=("upper", "combine"), extra
         stages = [{chain}]
         ''') + extra)
     return tmp / "pipeline.toml"
+
+
+PICK_TOML = '''
+name = "pick"
+doc = "Items of upper or of lower (a stage of another chain), reading whichever has it"
+per = "item"
+entry = "teststages:pick"
+[items]
+stage = ["upper", "lower"]
+[inputs]
+text = { stage = "upper", output = "out", optional = true }
+other = { stage = "lower", output = "out", optional = true }
+[outputs]
+out = "build/pick/{item}.txt"
+'''
 
 
 def runs(tmp: Path) -> list[str]:
@@ -731,3 +750,20 @@ def test_prune_removes_what_items_no_longer_in_the_dataset_left_and_nothing_else
     n = len(runs(tmp_path))
     assert run(tmp_path) == 0 and len(runs(tmp_path)) == n, "pruning leaves the current items up to date"
     assert Runner(load_pipeline(tmp_path / "pipeline.toml"), out=io.StringIO()).prune() == []
+
+
+def test_stage_of_several_item_stages_runs_in_a_chain_without_some_of_them(tmp_path):
+    """A chain of one's own scans has no simulated-scan stage: a stage reading the items of
+    either runs on those present, and an optional input from the absent one is None."""
+    make_project(tmp_path, stages=("upper", "pick"))
+    (tmp_path / "stages" / "pick.toml").write_text(PICK_TOML)
+    spec = load_pipeline(tmp_path / "pipeline.toml").stages["pick"]
+    assert spec.item_stages == ("upper",) and spec.absent == ("other",) and "other" not in spec.inputs
+    assert run(tmp_path) == 0
+    assert (tmp_path / "build/pick/t2.txt").read_text() == "TEXT NUMBER 2! other=None"
+    n = len(runs(tmp_path))
+    assert run(tmp_path) == 0 and len(runs(tmp_path)) == n
+    make_project(tmp_path / "alone", stages=("pick",))
+    (tmp_path / "alone" / "stages" / "pick.toml").write_text(PICK_TOML)
+    with pytest.raises(ConfigError, match=r"pick.toml: \[items.stage\]: none of the stages upper, lower is in the pipeline chain"):
+        load_pipeline(tmp_path / "alone" / "pipeline.toml")

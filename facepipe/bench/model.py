@@ -141,7 +141,7 @@ def model_measures(build: Path, truth: dict, model, shapes_npz) -> tuple[dict, l
     expression models; the true-offset/true-identity reconstruction errors and principal angles.
     Returns (curves (JSON-able), records)."""
     from facepipe.io.ict import load_ict
-    from facepipe.pdm.model import expression_offsets
+    from facepipe.pdm.model import pooled_expression_offsets
     from facepipe.pdm.pca import fit_pca, generalisation, specificity
     from facepipe.pdm.procrustes import fit_similarity, generalized_procrustes
     from facepipe import DATA_DIR
@@ -163,15 +163,14 @@ def model_measures(build: Path, truth: dict, model, shapes_npz) -> tuple[dict, l
     S, O = shapes_npz["shapes"], shapes_npz["observed"]
     N = len(P)
     info = model.info
-    ident_items, expr_items, neutral_item = info["identity_items"], info["expression_items"], info["neutral_item"]
+    ident_items, expr_items, people = info["identity_items"], info["expression_items"], info["expression_people"]
     curves: dict = {}
     recs: list[dict] = []
     # --- the training data exactly as the model stage builds it
     to_p = {it: fit_similarity(S[idx[it]], P, O[idx[it]].astype(float)) for it in ident_items}
     neutrals = generalized_procrustes(np.array([to_p[it].apply(S[idx[it]]) for it in ident_items])).aligned
-    Tn = to_p[neutral_item]
-    offsets = expression_offsets(Tn.apply(S[idx[neutral_item]]), np.array([Tn.apply(S[idx[it]]) for it in expr_items]),
-                                 O[[idx[it] for it in expr_items]])
+    offsets, _ = pooled_expression_offsets(S, O, P, {idx[n]: [idx[it] for it in g] for n, g in people.items()})
+    person_of = {it: n for n, g in people.items() for it in g}     # expression item -> its person's neutral item
     for name, pca, data, centred in (("identity", model.identity, neutrals.reshape(len(neutrals), -1), True),
                                      ("expression", model.expression, offsets.reshape(len(offsets), -1), False)):
         K = pca.n_modes
@@ -212,13 +211,15 @@ def model_measures(build: Path, truth: dict, model, shapes_npz) -> tuple[dict, l
                      "context": {"note": f"largest principal angle between the first {k5} learned identity modes and "
                                  "the span of the true neutral shapes", "mean_angle_vs_true_first_k_deg":
                                  round(mean_angle(B, Xt, k5), 1), **{f"k{k}": round(v, 1) for k, v in ang.items()}}})
-    exs = [it for it in expr_items if it in truth]
-    if exs and neutral_item in truth:
-        # ICT model frame of the person -> the model's frame: the neutral scan's pose, then the stage's alignment
-        Q = Tn.R @ np.asarray(truth[neutral_item][3]["rotation"])
-        ident = truth[neutral_item][3]["identity"]
-        base = at(ict.shape(ident, None))
-        T_ex = np.array([(at(ict.shape(ident, truth[it][3]["expression"])) - base) @ Q.T for it in exs])
+    exs = [it for it in expr_items if it in truth and person_of[it] in truth]
+    if exs:
+        def true_offset(it):   # ICT frame of the person -> the model's: the neutral scan's pose, then the stage's alignment
+            n = person_of[it]
+            Q = to_p[n].R @ np.asarray(truth[n][3]["rotation"])
+            ident = truth[n][3]["identity"]
+            return (at(ict.shape(ident, truth[it][3]["expression"])) - at(ict.shape(ident, None))) @ Q.T
+
+        T_ex = np.array([true_offset(it) for it in exs])
         Bx = model.expression.basis.reshape(N, 3, -1)[on].reshape(-1, model.expression.n_modes)
         rms = []
         for t in T_ex:

@@ -62,6 +62,10 @@ def expression_modes_figure(path: Path, model: FaceModel, identity_sd: np.ndarra
             axes[i, j].imshow(np.clip(_render(r, cam, ki + ke, c, distance), 0, 1))
             axes[i, j].set_axis_off()
             axes[i, j].set_title(f"mode {i + 1}, {sd:+.0f} sd", fontsize=8)
+    if ke == 0:
+        for ax in axes[0]:
+            ax.set_axis_off()
+        axes[0, len(sds) // 2].text(0.5, 0.5, "no expression modes\n(no expression scans)", ha="center", va="center")
     if title:
         fig.suptitle(title, fontsize=9)
     write_bytes(path, _png(fig))

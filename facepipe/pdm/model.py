@@ -25,7 +25,7 @@ import numpy as np
 
 from facepipe.errors import InputError
 from facepipe.pdm.pca import PCAModel, fit_pca, kept_modes, thin_svd
-from facepipe.pdm.procrustes import check_shapes, fit_similarity, generalized_procrustes, robust_similarity
+from facepipe.pdm.procrustes import Similarity, check_shapes, fit_similarity, generalized_procrustes, robust_similarity
 from facepipe.pdm.texture import TexturePCA
 from facepipe.render import RenderModel
 
@@ -122,14 +122,32 @@ def expression_offsets(neutral: np.ndarray, expressions: np.ndarray, observed: n
     return out
 
 
+def pooled_expression_offsets(shapes: np.ndarray, observed: np.ndarray, prototype: np.ndarray,
+                              groups: dict[int, list[int]]) -> tuple[np.ndarray, dict[int, Similarity]]:
+    """The expression model's training data: each person's expression scans as offsets from
+    that person's neutral (:func:`expression_offsets`), all in the prototype's frame, pooled.
+
+    shapes (S,N,3) mm, observed (S,N) bool, prototype (N,3); groups: {a person's neutral
+    shape index: that person's expression shape indices}. Returns (offsets (E,N,3) in the
+    order of the groups and their members; {neutral index: its similarity to the prototype})."""
+    offsets, to_proto = [np.zeros((0,) + prototype.shape)], {}
+    for neutral, members in groups.items():
+        T = to_proto[neutral] = fit_similarity(shapes[neutral], prototype, observed[neutral].astype(float))
+        offsets.append(expression_offsets(T.apply(shapes[neutral]), np.array([T.apply(shapes[e]) for e in members]),
+                                          observed[list(members)]))
+    return np.concatenate(offsets), to_proto
+
+
 def expression_model(offsets: np.ndarray, fraction: float = 1.0, max_modes: int | None = None) -> PCAModel:
     """PCA about the neutral (uncentred) of offsets (E,N,3) mm: mean 0, modes = right singular
     vectors of the offset matrix, variance = σ²/E (second moment about 0); total_variance =
-    the offsets' total second moment, so fractions are of the expressions' whole variability."""
-    D = check_shapes(offsets, "expression offsets")
+    the offsets' total second moment, so fractions are of the expressions' whole variability.
+    No offsets ((0,N,3)): a model without modes."""
+    D = np.asarray(offsets, np.float64)
+    if D.ndim == 3 and len(D) == 0:          # no expression scans: a model without modes
+        return PCAModel.empty(D.shape[1] * D.shape[2])
+    D = check_shapes(D, "expression offsets")
     E = len(D)
-    if E < 1:
-        raise InputError(None, "the expression model needs at least 1 expression scan", "expression")
     Xf = D.reshape(E, -1)
     sv, Vt = thin_svd(Xf)
     basis, var, total = kept_modes(sv ** 2 / E, Vt, fraction, max_modes)

@@ -245,7 +245,7 @@ def _load_h5(path: Path) -> FaceModel:
             if p2.shape != points.shape:
                 raise InputError(path, "/expression has another number of points than /shape")
         else:
-            expression = PCAModel(np.zeros(identity.dim), np.zeros((identity.dim, 0)), np.zeros(0), 0.0, 0)
+            expression = PCAModel.empty(identity.dim)
         color = _read_group(h5, "color", path, fp, "color")[0] if "color" in h5 else None
         if "uv" in fp:
             uv = np.asarray(fp["uv"], np.float64)

@@ -32,6 +32,11 @@ class PCAModel:
     total_variance: float
     n_samples: int
 
+    @classmethod
+    def empty(cls, dim: int) -> "PCAModel":
+        """A model of ``dim`` values with no modes (mean 0): e.g. no expression scans."""
+        return cls(np.zeros(dim), np.zeros((dim, 0)), np.zeros(0), 0.0, 0)
+
     @property
     def n_modes(self) -> int:
         return self.basis.shape[1]
