@@ -484,3 +484,24 @@ def test_given_landmarks_held_within_half_sigma_against_the_photometric_pull(fm)
         res = fit_image(img, fm, replace(CFG, landmark_guard_sigmas=g), shifted, SUBSET5)
         off[g] = np.linalg.norm(res.landmarks2d[SUBSET5] - 0.5 - given, axis=1).max()
     assert off[0.5] < 2.0 and off[3.0] > 3.0          # measured: 1.70 and 3.47 px (the farthest of the 5)
+
+
+def test_bench_scale_depth_separates_size_from_depth():
+    """bench.fit.scale_depth: a face fitted s times too large and s times too far (the
+    monocular scale-depth ambiguity) has depth error (s - 1) tz but a scale-corrected depth
+    error and a scale-free shape error of 0; a wrong depth at the right size is not excused."""
+    from types import SimpleNamespace
+
+    from facepipe.bench.fit import scale_depth
+
+    rng = np.random.default_rng(3)
+    M = rng.normal(0, 40, (50, 3)) + [0, 0, 80]
+    modes = np.stack([M - M.mean(axis=0), rng.normal(0, 5, (50, 3))])   # mode 0 scales about the centroid
+    fm = SimpleNamespace(render=SimpleNamespace(mean=M, shape_modes=modes))
+    true_pose, true_shape = np.array([0, 0, 0, 5, -3, 600.0]), np.array([0.0, 0.7])
+    s = 1.05
+    d = scale_depth(fm, np.r_[0, 0, 0, 5, -3, 600 * s], np.array([s - 1, 0.7 * s]), true_pose, true_shape)
+    assert d["size_ratio"] == pytest.approx(s, rel=1e-9) and d["depth_err_mm"] == pytest.approx(30.0)
+    assert d["depth_scaled_err_mm"] == pytest.approx(0.0, abs=1e-9) and d["shape_rms_scale_free_mm"] < 1e-9
+    d = scale_depth(fm, np.r_[0, 0, 0, 5, -3, 630.0], true_shape, true_pose, true_shape)
+    assert d["size_ratio"] == pytest.approx(1.0) and d["depth_scaled_err_mm"] == pytest.approx(30.0)

@@ -4,7 +4,9 @@ the band/pyramid study.
 
 Records: fit_s_256, fit_iteration_ms_256, fit_speedup_analytic_vs_numeric (and _cpu: by CPU time),
 fit_synth_pose_err_deg, fit_synth_trans_err_mm, fit_synth_light_err_deg,
-fit_synth_shape_rms_mm, fit_synth_success_pct, fit_real_nme_pct,
+fit_synth_shape_rms_mm, fit_synth_success_pct, fit_synth_trans_xy_err_mm, fit_synth_depth_err_mm,
+fit_synth_size_err_pct, fit_synth_depth_scaled_err_mm, fit_synth_shape_rms_scale_free_mm (the
+translation error is almost all depth, the scale-depth ambiguity: ``scale_depth``), fit_real_nme_pct,
 fit_real_nme_landmark_only_pct (with the fit stages' model, the trained one of build/model; the
 same two with the ICT-derived model: fit_real_nme_ict_pct, fit_real_nme_landmark_only_ict_pct),
 fit_nlopt_* and fit_study_* (per band set and pyramid). The synthetic records fit the ICT-derived
@@ -72,6 +74,28 @@ def shape_rms_mm(fm, a, b) -> float:
     return float(np.sqrt((d ** 2).sum(axis=1).mean()))
 
 
+def face_size_mm(fm, shape) -> float:
+    """RMS distance (mm) of the face's vertices (model frame, identity ``shape``) from their centroid."""
+    X = fm.render.mean + np.tensordot(np.asarray(shape, float), fm.render.shape_modes[:len(shape)], axes=1)
+    return float(np.sqrt(((X - X.mean(axis=0)) ** 2).sum(axis=1).mean()))
+
+
+def scale_depth(fm, fitted_pose, fitted_shape, true_pose, true_shape) -> dict:
+    """The monocular scale-depth ambiguity: a face s times larger and s times farther gives
+    nearly the same image (s X + s t = the same camera rays; only perspective cues differ).
+    size_ratio s = fitted / true face size (``face_size_mm``); depth_err_mm: tz_fit - tz_true
+    (signed); depth_scaled_err_mm: |tz_fit / s - tz_true|, the depth error a correctly sized
+    face would have; shape_rms_scale_free_mm: the shape error (RMS over the vertices, model
+    frame) with both centroids at the origin and the fitted face scaled by 1/s."""
+    s = face_size_mm(fm, fitted_shape) / face_size_mm(fm, true_shape)
+    A = fm.render.mean + np.tensordot(np.asarray(fitted_shape, float), fm.render.shape_modes[:len(fitted_shape)], 1)
+    B = fm.render.mean + np.tensordot(np.asarray(true_shape, float), fm.render.shape_modes[:len(true_shape)], 1)
+    A, B = (A - A.mean(axis=0)) / s, B - B.mean(axis=0)
+    return {"size_ratio": s, "depth_err_mm": float(fitted_pose[5] - true_pose[5]),
+            "depth_scaled_err_mm": float(abs(fitted_pose[5] / s - true_pose[5])),
+            "shape_rms_scale_free_mm": float(np.sqrt(((A - B) ** 2).sum(axis=1).mean()))}
+
+
 def synth_items(build: Path, n: int | None = None):
     items = sorted(p.stem for p in (build / "synth_images").glob("*.json"))
     return items[:n] if n else items
@@ -110,7 +134,8 @@ def synth_errors(fm, res, truth: dict, pts68: np.ndarray, jaw: str = "contour") 
             "shape_rms_mm": shape_rms_mm(fm, p.shape, truth["shape"]),
             "texture_rms": float(np.sqrt(np.mean((p.texture - np.array(truth["texture"][:p.texture.size])) ** 2)))
             if p.texture.size else 0.0,
-            "landmark_px": float(lm_err.mean()), "seconds": res.timings["total"], "cost": res.cost}
+            "landmark_px": float(lm_err.mean()), "seconds": res.timings["total"], "cost": res.cost,
+            **scale_depth(fm, p.pose, p.shape, np.asarray(truth["pose"], float), np.asarray(truth["shape"], float))}
 
 
 def run_synth(fm, build: Path, items, cfg, subset=SUBSET5, start_offsets=None):
@@ -286,6 +311,18 @@ def benchmarks(quick: bool = False) -> list[dict]:
                             ("landmark_px", "fit_synth_landmark_err_px", "px")):
         recs.append(rec(name, np.mean([e[key] for e in synth]), unit, "lower", **ctx,
                         median=float(np.median([e[key] for e in synth]))))
+    # the translation error is almost all depth: the scale-depth ambiguity (``scale_depth``)
+    size_err = [100 * abs(e["size_ratio"] - 1) for e in synth]
+    recs.append(rec("fit_synth_trans_xy_err_mm", np.mean([e["trans_xy_mm"] for e in synth]), "mm", "lower", **ctx))
+    recs.append(rec("fit_synth_depth_err_mm", np.mean([abs(e["depth_err_mm"]) for e in synth]), "mm", "lower", **ctx,
+                    signed=[round(e["depth_err_mm"], 1) for e in synth]))
+    recs.append(rec("fit_synth_size_err_pct", np.mean(size_err), "%", "lower", **ctx,
+                    note="|fitted / true face size - 1| (RMS radius of the vertices): the monocular scale-depth "
+                         "ambiguity, a face s times larger s times farther gives nearly the same image"))
+    recs.append(rec("fit_synth_depth_scaled_err_mm", np.mean([e["depth_scaled_err_mm"] for e in synth]), "mm",
+                    "lower", **ctx, note="|tz_fit / size ratio - tz_true|: the depth error of a correctly sized face"))
+    recs.append(rec("fit_synth_shape_rms_scale_free_mm", np.mean([e["shape_rms_scale_free_mm"] for e in synth]),
+                    "mm", "lower", **ctx, note="shape RMS after the fitted face is scaled to the true size"))
     # numeric vs analytic: the same fit (one level, one sweep) side by side
     # per iteration = the schedule's seconds / its objective evaluations (normal equations or a
     # trial), the same staged fit (one level, one sweep) from the same 5 landmarks, for both
