@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from facepipe.atomic import write_bytes
+from facepipe.geom.triangles import face_normals
 from facepipe.pdm.model import FaceModel, to_render_model
 from facepipe.render import Camera, Params, RenderModel, Renderer
 
@@ -145,8 +146,7 @@ def shapes_figure(path: Path, shapes: dict[str, tuple[np.ndarray, np.ndarray, np
         m = hit.tri_id >= 0
         t = np.asarray(faces)[hit.tri_id[m]]
         v = np.einsum("pk,pk->p", hit.bary[m], np.nan_to_num(np.asarray(value, float))[t])
-        n = np.cross(Y[t[:, 1]] - Y[t[:, 0]], Y[t[:, 2]] - Y[t[:, 0]])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        n = face_normals(Y, t)
         shade = 0.35 + 0.65 * np.abs(n[:, 2])
         img[m] = cm.viridis(np.clip(v / vmax, 0, 1))[:, :3] * shade[:, None]
         ax = axes.ravel()[k]

@@ -76,6 +76,7 @@ from scipy.spatial import cKDTree
 
 from facepipe.errors import InputError
 from facepipe.geom.topology import graph_laplacian
+from facepipe.geom.triangles import face_areas, face_normals
 from facepipe.pdm.pca import PCAModel, fit_pca
 from facepipe.pdm.photometric import ColourScan, patch_operator, photometric_step, reference_colours
 from facepipe.pdm.procrustes import check_shapes, fit_similarity, generalized_procrustes
@@ -133,9 +134,7 @@ class Scan:
         self.rim[b % n] = True
         self._tree = igl.AABB()          # built once, queried every iteration
         self._tree.init(self.vertices, self.faces)
-        fn = np.cross(self.vertices[self.faces[:, 1]] - self.vertices[self.faces[:, 0]],
-                      self.vertices[self.faces[:, 2]] - self.vertices[self.faces[:, 0]])
-        self._face_normals = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        self._face_normals = face_normals(self.vertices, self.faces)
         # the rim's edges sampled every RIM_STEP_MM (distances to the rim within that step)
         a, c = self.vertices[b // n], self.vertices[b % n]
         k = np.maximum(np.ceil(np.linalg.norm(c - a, axis=1) / RIM_STEP_MM).astype(int), 1)
@@ -251,7 +250,7 @@ def fit_to_shape(model: PCAModel, shape: np.ndarray, observed: np.ndarray, prior
 def _vertex_area(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(N,) mm²: the summed area of each vertex's incident triangles."""
     f = np.asarray(faces, np.int64)
-    a = 0.5 * np.linalg.norm(np.cross(vertices[f[:, 1]] - vertices[f[:, 0]], vertices[f[:, 2]] - vertices[f[:, 0]]), axis=1)
+    a = face_areas(vertices, f)
     out = np.zeros(len(vertices))
     for k in range(3):
         np.add.at(out, f[:, k], a)

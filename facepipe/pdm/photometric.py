@@ -34,6 +34,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from facepipe.geom.topology import graph_laplacian
+from facepipe.geom.triangles import face_normals
 
 COLOUR_EPS = 0.03
 
@@ -59,8 +60,7 @@ class ColourScan:
             self.values = f
         else:
             self.values = np.zeros((len(self.V), 3))
-        fn = np.cross(self.V[self.F[:, 1]] - self.V[self.F[:, 0]], self.V[self.F[:, 2]] - self.V[self.F[:, 0]])
-        self.normals = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+        self.normals = face_normals(self.V, self.F)
         self._tree = igl.AABB()
         self._tree.init(self.V, self.F)
 
