@@ -9,6 +9,8 @@
  * NL = 0 computes no light column (a pose, shape or texture step): the columns after the
  * light's move down by 7 (pose 0..6, shape 7..; in general pose (7 if G > 0), light (NL),
  * shape (K), texture (L), residual).
+ * pix: the listed pixels (kernels/compact.cl), npix_buf[0] of them (the launch covers an upper
+ * bound: work-items past them return).
  * Rows: the pixel block b = slot / 8 (slot: index in pix[]) has rows JROW(b, c) + lane for
  * channel c and lane = slot % 8, so one block's channel is 8 consecutive rows (one vstore8);
  * rows of lanes past npix are 0. Output J uses a panel layout: row r of column col is at
@@ -41,7 +43,7 @@
 /* store the 8 lanes of column col, channel c (0 in lanes past npix) */
 #define STORE(col, c, v) (J8[JIDX(JROW(blk, c), (col)) / 8] = SELECT((float8)0.0f, (v), valid))
 
-__kernel void jacobian(__global const int *pix, int npix, int width,
+__kernel void jacobian(__global const int *pix, __global const int *npix_buf, int width,
                        __global const int *tri_id, __global const float *bary,
                        __global const float *smap, int ssize, __constant float *sm, int use_shadow,
                        __global const int *tris, __global const float *q, __global const float *Y,
@@ -52,7 +54,7 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
                        __global const float *target, __global float *J, int nc, int fused,
                        __global float *P)
 {
-    int blk = get_global_id(0), s0 = 8 * blk;
+    int blk = get_global_id(0), s0 = 8 * blk, npix = npix_buf[0];
     __global float8 *J8 = (__global float8 *)J;     /* vload8/vstore8 are out-of-line calls in PoCL */
     if (s0 >= npix) return;
     int8 slot = s0 + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
@@ -143,10 +145,19 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
             na[k] = nx[k] * a1x + ny[k] * a1y + nz[k] * a1z + Yx[k] * b1x + Yy[k] * b1y + Yz[k] * b1z;
         float8 vm = SELECT((float8)0.0f, (float8)1.0f, valid);
         /* per channel, corner and entry of deriv's [dY(3), dq(2), dn(3)] the weight (lanes):
-         * dI_c/dp_g = sum_k sum_e Wt[c][k][e] deriv[v_k, e, g] */
-        float8 Wt[CHANNELS][3][8];
+         * dI_c/dp_g = sum_k sum_e Wt[c][k][e] deriv[v_k, e, g], where the dY and dn weights are
+         * one channel factor ct_c times a shared one (Wt[c][k][e] = ct_c Bw[k][e'] for dY_x,
+         * dY_y, dn; dY_z adds the channel's depth weight wz): so
+         *   dI_c/dp_g = ct_c sum_k (Bw[k] . [dY, dn]_k,g) + sum_k (Wr[c][k] . [dY_z, dq]_k,g),
+         * 6 + 3 C instead of 8 C products per corner and parameter. */
+        float8 Bw[3][6], Wr[CHANNELS][3][3], ctv[CHANNELS];
+        for (int k = 0; k < 3; ++k) {
+            Bw[k][0] = be[k] * b1x; Bw[k][1] = be[k] * b1y; Bw[k][2] = be[k] * b1z;
+            Bw[k][3] = be[k] * a1x; Bw[k][4] = be[k] * a1y; Bw[k][5] = be[k] * a1z;
+        }
         for (int c = 0; c < CHANNELS; ++c) {
             float8 ct = col[c] * T[c] * vm, lc = l[c] * vm;
+            ctv[c] = ct;
             float8 h[3], g[3], gl[3], hb = 0.0f, gll = 0.0f;
             for (int k = 0; k < 3; ++k) {
                 h[k] = ct * na[k] + lc * (Tu[c] * su[k] + Tv[c] * sv[k]);
@@ -163,11 +174,9 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
             for (int k = 0; k < 3; ++k) {
                 /* dE_k = cross2(db_k1, b_k2) + cross2(b_k1, db_k2), cross2(d, b) = d.x b.y - d.y b.x */
                 int k1 = (k + 1) % 3, k2 = (k + 2) % 3;
-                float8 cb = ct * be[k];
-                Wt[c][k][0] = cb * b1x; Wt[c][k][1] = cb * b1y; Wt[c][k][2] = cb * b1z + wz[k];
-                Wt[c][k][3] = ge[k2] * by[k1] - ge[k1] * by[k2];
-                Wt[c][k][4] = ge[k1] * bx[k2] - ge[k2] * bx[k1];
-                Wt[c][k][5] = cb * a1x; Wt[c][k][6] = cb * a1y; Wt[c][k][7] = cb * a1z;
+                Wr[c][k][0] = wz[k];
+                Wr[c][k][1] = ge[k2] * by[k1] - ge[k1] * by[k2];
+                Wr[c][k][2] = ge[k1] * bx[k2] - ge[k2] * bx[k1];
             }
         }
         /* per lane, 16 parameters at a time: float16 over g, scalar weights (no horizontal sums);
@@ -179,15 +188,17 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
             float8 gs[8];
             for (int g = 0; g < 8; ++g) gs[g] = 0.0f;
             for (int ln = 0; ln < 8; ++ln) {
-                float8 acc[CHANNELS];
+                float8 acc[CHANNELS], cm = 0.0f;
                 for (int c = 0; c < CHANNELS; ++c) acc[c] = 0.0f;
                 for (int k = 0; k < 3; ++k) {
                     __global const float8 *d = d8 + dr[k][ln] * 8;
-                    for (int e = 0; e < 8; ++e) {
-                        float8 de = d[e];
-                        for (int c = 0; c < CHANNELS; ++c) acc[c] += Wt[c][k][e][ln] * de;
-                    }
+                    float8 d2 = d[2], d3 = d[3], d4 = d[4];
+                    cm += Bw[k][0][ln] * d[0] + Bw[k][1][ln] * d[1] + Bw[k][2][ln] * d2
+                        + Bw[k][3][ln] * d[5] + Bw[k][4][ln] * d[6] + Bw[k][5][ln] * d[7];
+                    for (int c = 0; c < CHANNELS; ++c)
+                        acc[c] += Wr[c][k][0][ln] * d2 + Wr[c][k][1][ln] * d3 + Wr[c][k][2][ln] * d4;
                 }
+                for (int c = 0; c < CHANNELS; ++c) acc[c] += ctv[c][ln] * cm;
                 if (fused) {
                     for (int c = 0; c < CHANNELS; ++c) {
                         float8 a8 = acc[c];
@@ -217,15 +228,17 @@ __kernel void jacobian(__global const int *pix, int npix, int width,
         for (int ln = 0; ln < 8 && nchunk; ++ln) {
             int rl = JROW(blk, 0) + ln;
             for (int ch = 0; ch < nchunk; ++ch) {
-                float16 acc[CHANNELS];
+                float16 acc[CHANNELS], cm = 0.0f;
                 for (int c = 0; c < CHANNELS; ++c) acc[c] = 0.0f;
                 for (int k = 0; k < 3; ++k) {
                     __global const float16 *d = deriv + (dr[k][ln] * 8) * nchunk + ch;
-                    for (int e = 0; e < 8; ++e) {
-                        float16 de = d[e * nchunk];
-                        for (int c = 0; c < CHANNELS; ++c) acc[c] += Wt[c][k][e][ln] * de;
-                    }
+                    float16 d2 = d[2 * nchunk], d3 = d[3 * nchunk], d4 = d[4 * nchunk];
+                    cm += Bw[k][0][ln] * d[0] + Bw[k][1][ln] * d[nchunk] + Bw[k][2][ln] * d2
+                        + Bw[k][3][ln] * d[5 * nchunk] + Bw[k][4][ln] * d[6 * nchunk] + Bw[k][5][ln] * d[7 * nchunk];
+                    for (int c = 0; c < CHANNELS; ++c)
+                        acc[c] += Wr[c][k][0][ln] * d2 + Wr[c][k][1][ln] * d3 + Wr[c][k][2][ln] * d4;
                 }
+                for (int c = 0; c < CHANNELS; ++c) acc[c] += ctv[c][ln] * cm;
                 if (fused) {                                /* nchunk = 1, G <= 15 */
                     for (int c = 0; c < CHANNELS; ++c) {
                         float16 a16 = acc[c];

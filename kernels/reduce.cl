@@ -4,10 +4,12 @@
  * gives J^T r and r^T r). Work-item g sums the panels [g*chunk, (g+1)*chunk) of the upper
  * triangle: partial[g * npairs + k], k running over (a, b >= a) row by row. Blocks of 4 x 4
  * columns (a, b) share each load (8 loads per 16 products; 1 x 4 blocks were ~1.5x slower);
- * columns past nc - 1 are clamped to the last one and dropped. */
-__kernel void gram(__global const float *J, int nc, int nrows, int chunk, __global float *partial)
+ * columns past nc - 1 are clamped to the last one and dropped. The rows: jacobian.cl's, of npix[0]
+ * listed pixels in 8-pixel blocks of `channels` x 8 rows (work-items past them write zeros). */
+__kernel void gram(__global const float *J, int nc, __global const int *npix, int channels, int chunk,
+                   __global float *partial)
 {
-    int g = get_global_id(0);
+    int g = get_global_id(0), nrows = (npix[0] + 7) / 8 * 8 * channels;
     int p0 = g * chunk, p1 = min(p0 + chunk, (nrows + ROWBLOCK - 1) / ROWBLOCK);
     int npairs = nc * (nc + 1) / 2;
     __global float *out = partial + (long)g * npairs;
@@ -40,11 +42,12 @@ __kernel void gram(__global const float *J, int nc, int nrows, int chunk, __glob
     }
 }
 
-/* Partial sums of rows of 8 * width8 floats (jacobian.cl's fused per-work-item Gram matrices):
- * work-item (g, e) adds float8 e of rows [g*chunk, (g+1)*chunk) of P into out[g * width8 + e]. */
-__kernel void rowsum(__global const float8 *P, int nrows, int width8, int chunk, __global float8 *out)
+/* Partial sums of rows of 8 * width8 floats (jacobian.cl's fused per-work-item Gram matrices, one
+ * row per 8-pixel block of the npix[0] listed pixels): work-item (g, e) adds float8 e of rows
+ * [g*chunk, (g+1)*chunk) of P into out[g * width8 + e] (zero past the rows). */
+__kernel void rowsum(__global const float8 *P, __global const int *npix, int width8, int chunk, __global float8 *out)
 {
-    int g = get_global_id(0), e = get_global_id(1);
+    int g = get_global_id(0), e = get_global_id(1), nrows = (npix[0] + 7) / 8;
     int r0 = g * chunk, r1 = min(r0 + chunk, nrows);
     float8 acc = 0.0f;
     for (int r = r0; r < r1; ++r) acc += P[(long)r * width8 + e];

@@ -309,3 +309,31 @@ def test_fused_gram_matches_the_full_jacobian(kind, k, cols, pinhole, weak):
         np.testing.assert_allclose(ne.rtr, res @ res, rtol=1e-5)
         gone = np.setdiff1d(np.arange(ne[1].size), kept)
         assert not ne[0][gone].any() and not ne[0][:, gone].any() and not ne[1][gone].any()
+
+
+@pytest.mark.parametrize("kind", ["pinhole", "weak"])
+def test_device_pixel_and_vertex_lists_match_numpy(kind, pinhole, weak):
+    """The Jacobian's pixel and vertex lists built on the device (kernels/compact.cl) equal the
+    NumPy ones: the face pixels of the mask in raster order (flatnonzero), their count, the
+    sorted vertices of their triangles and each one's row, for random masks (a chunk boundary
+    crossed mid-run, an empty mask, no mask); the used-pixel mask and count of the result agree."""
+    r = pinhole if kind == "pinhole" else weak
+    p = make_params(r, "turned_side_light")
+    tri = r.render(p).tri_id
+    rng = np.random.default_rng(11)
+    tris = r.model.triangles
+    for mask in (rng.random((H, W)) < 0.6, np.zeros((H, W), bool), None, rng.random((H, W)) < 0.03):
+        sel = (tri >= 0) if mask is None else (tri >= 0) & mask
+        r._list_pixels(mask, H * W, True)
+        n = int(r._download("npix", (1,), np.int32)[0])
+        want_pix = np.flatnonzero(sel)
+        assert n == want_pix.size
+        assert np.array_equal(r._download("pix", (n,), np.int32), want_pix)
+        want_rows = np.unique(tris[tri.ravel()[want_pix]])
+        nv = int(r._download("nrows", (1,), np.int32)[0])
+        assert nv == want_rows.size
+        assert np.array_equal(r._download("drows", (nv,), np.int32), want_rows)
+        vrow = r._download("vrow", (r.model.mean.shape[0],), np.int32)
+        assert np.array_equal(vrow[want_rows], np.arange(nv))
+        ne = r.jacobian(p, None, mask, columns=np.arange(7))
+        assert np.array_equal(ne.used, sel) and ne.rows == r.model.channels * want_pix.size

@@ -9,11 +9,18 @@ tile lists of both raster passes (``geometry.bin_triangles``, ~0.3 ms each), pre
 either pass is enqueued; the triangle edge functions, the Jacobian's per-vertex derivative
 table (kernels/deriv.cl; ``geometry.vertex_derivatives`` is its NumPy twin) and everything per
 pixel run in the kernels of ``kernels/*.cl``, and a Jacobian of geometric columns alone sums
-its Gram matrix inside the Jacobian kernel (no J written). On PoCL's CPU device the host and the kernels do not overlap: a kernel's
-two pinned worker threads take both cores (the main thread is descheduled meanwhile, so
-in a profile an enqueue seems to cost the kernel's time), which is why transfers stay
-blocking (non-blocking ones with one sync per call measured no gain) and why host NumPy
-time adds directly to a render (see facepipe/bench/render.py for the budget).
+its Gram matrix inside the Jacobian kernel (no J written). The Jacobian's lists of used
+pixels and vertices are built on the device (kernels/compact.cl, the same lists as NumPy's
+flatnonzero), so with a mask a Jacobian waits for the device once, at its final read-back.
+Uploads do not block: their events (pyopencl's NannyEvent, which waits when it is dropped,
+so a discarded event made every upload blocking) are held until the next blocking download,
+which every public method ends with. On PoCL's CPU device the host and the kernels hardly
+overlap: a kernel's two pinned worker threads take both cores (the main thread is
+descheduled meanwhile, so in a profile an enqueue seems to cost the kernel's time), and
+host NumPy time adds directly to a render (see facepipe/bench/render.py for the budget).
+PoCL 3's CPU driver splits a kernel of fewer than a few hundred work-groups into one
+contiguous range per thread, so a launch wider than the work (idle work-groups at the end)
+leaves one thread most of it: launches are sized to the work or map their ids across groups.
 """
 
 from __future__ import annotations
@@ -51,10 +58,13 @@ PROGRAMS = {
                  ["-cl-mad-enable", f"-DROWBLOCK={ROWBLOCK}"] + constants.kernel_defines()),  # + -DCHANNELS
     "reduce": (("reduce.cl",), ["-cl-fast-relaxed-math", f"-DROWBLOCK={ROWBLOCK}"]),
     "deriv": (("deriv.cl",), ["-cl-mad-enable"]),
+    "compact": (("compact.cl",), []),
 }
 LOCAL = 128                  # work-group size of the 1-D per-pixel kernels (PoCL: 1 is ~2x slower)
+LOCAL_JACOBIAN = 64          # the Jacobian kernel's (PoCL, 256^2 fit: min kernel time 10-15 % below 128's)
 GRAM_PANELS = 16             # panels per partial Gram sum
 FUSED_CHUNK = 128            # 8-pixel blocks per partial sum of the fused Gram (kernels/reduce.cl rowsum)
+COMPACT_CHUNK = 256          # pixels / vertices per work-item of the device lists (kernels/compact.cl)
 _PROGRAMS: dict = {}
 
 
@@ -100,12 +110,14 @@ class Renderer:
         self.ctx, self.device, self.device_info = create_context(device)
         self.queue = cl.CommandQueue(self.ctx)
         kernels = {"render": ("edge_setup", "rasterize", "interpolate", "texture_lookup", "blur5", "pyr_down", "bands"),
-                   "reduce": ("gram", "rowsum"), "deriv": ("vertex_deriv",)}
+                   "reduce": ("gram", "rowsum"), "deriv": ("vertex_deriv",),
+                   "compact": ("count_pixels", "count_flags", "scan_counts", "compact_pixels", "compact_vertices")}
         self._k = {k: getattr(build_program(self.ctx, prog), k) for prog, ks in kernels.items() for k in ks}
         if model is not None:
             for prog in ("shade", "jacobian"):
                 self._k[prog] = getattr(build_program(self.ctx, prog, (f"-DCHANNELS={model.channels}",)), prog)
         self._pool: dict = {}
+        self._pending: list = []     # events of enqueued uploads (see _upload)
         self.model, self.camera, self.shadow_size = model, camera, shadow_size
         self._texture_key = None
         self._target_ref = None      # the read-only target array last uploaded (jacobian)
@@ -140,17 +152,54 @@ class Renderer:
         return buf
 
     def _upload(self, name: str, array: np.ndarray):
+        """Copy ``array`` into the pooled buffer ``name`` without waiting (the in-order queue
+        runs it before any later command; its event, which keeps the host array alive, is held
+        until the next blocking download, which every public method ends with)."""
         a = np.ascontiguousarray(array)
         buf = self._buf(name, a.nbytes)
         if a.nbytes:
-            self.cl.enqueue_copy(self.queue, buf, a)
+            self._pending.append(self.cl.enqueue_copy(self.queue, buf, a, is_blocking=False))
         return buf
 
     def _download(self, name: str, shape, dtype):
+        """Read the pooled buffer ``name`` back (blocking: everything enqueued before is done)."""
         out = np.empty(shape, dtype=dtype)
         if out.nbytes:
             self.cl.enqueue_copy(self.queue, out, self._pool[name])
+        self._pending.clear()
         return out
+
+    def _download_later(self, name: str, shape, dtype):
+        """Enqueue a read of the pooled buffer ``name`` without waiting: (array, event); the
+        array is valid after ``event.wait()`` (or after a later blocking ``_download``)."""
+        out = np.empty(shape, dtype=dtype)
+        ev = self.cl.enqueue_copy(self.queue, out, self._pool[name], is_blocking=False)
+        self._pending.append(ev)
+        return out, ev
+
+    def _list_pixels(self, mask: np.ndarray | None, n: int, vertices: bool):
+        """List on the device (kernels/compact.cl) the face pixels (tri >= 0) of ``mask`` (H,W)
+        bool (None: all) in raster order into buffer pix and their count into npix, and (if
+        ``vertices``) the vertices of their triangles into drows, vrow (vertex -> row) and the
+        count nrows: the same lists as NumPy's flatnonzero, without waiting for the device."""
+        m8 = np.ones(n, np.uint8) if mask is None else np.ascontiguousarray(mask).reshape(-1).view(np.uint8)
+        nv = self.model.mean.shape[0]
+        ch = COMPACT_CHUNK
+        npc, nvc = -(-n // ch), -(-nv // ch)
+        mbuf, counts = self._upload("cmask", m8), self._buf("ccounts", 4 * max(npc, nvc))
+        vflag = self._buf("vflag", 4 * nv)
+        if vertices:
+            self._pending.append(self.cl.enqueue_fill_buffer(self.queue, vflag, np.int32(0), 0, 4 * nv))
+        tri = self._pool["main_tri"]
+        self._k["count_pixels"](self.queue, (npc,), None, mbuf, tri, np.int32(n), np.int32(ch), counts)
+        self._k["scan_counts"](self.queue, (1,), None, counts, np.int32(npc), self._buf("npix", 4))
+        self._k["compact_pixels"](self.queue, (npc,), None, mbuf, tri, np.int32(n), np.int32(ch), counts,
+                                  self._buf("pix", 4 * n), self._pool["tris"], vflag)
+        if vertices:
+            self._k["count_flags"](self.queue, (nvc,), None, vflag, np.int32(nv), np.int32(ch), counts)
+            self._k["scan_counts"](self.queue, (1,), None, counts, np.int32(nvc), self._buf("nrows", 4))
+            self._k["compact_vertices"](self.queue, (nvc,), None, vflag, np.int32(nv), np.int32(ch), counts,
+                                        self._buf("drows", 4 * nv), self._buf("vrow", 4 * nv))
 
     # ---- rasterization ---------------------------------------------------------------------
     def _raster(self, prefix: str, q, z, triangles, tris_buf, camera: Camera, keep=None, want_bary=True):
@@ -331,20 +380,16 @@ class Renderer:
             self._forward(params, vd, shade=False, key=key)
         else:
             self._texture(params)
-        tri = self._download("main_tri", (h, w), np.int32)
-        sel = tri >= 0
         if mask is not None:
             mask = np.asarray(mask, dtype=bool)
             if mask.shape != (h, w):
                 raise InputError(None, f"mask must be {(h, w)}, got {mask.shape}", "jacobian")
-            sel &= mask
         if target is None:
             target = np.zeros((h, w, C), np.float32)
         target = np.asarray(target, dtype=np.float32)
         if target.shape != (h, w, C):
             raise InputError(None, f"target must be {(h, w, C)}, got {target.shape}", "jacobian")
-        pix = np.flatnonzero(sel).astype(np.int32)
-        npix, K, Lm = pix.size, params.shape.size, params.texture.size
+        K, Lm = params.shape.size, params.texture.size
         ncol = 14 + K + Lm
         Kd, Ld, geometric, light = K, Lm, True, True    # shape / texture / pose / light columns the kernel computes
         if columns is not None:
@@ -358,21 +403,21 @@ class Renderer:
                                np.arange(7, 14) if light else np.zeros(0, np.int64),
                                14 + np.arange(Kd), 14 + K + np.arange(Ld)]).astype(np.int64)
         nc = phys.size + 1                              # + residual column
-        nblk = -(-npix // 8)                            # 8-pixel blocks (kernels/jacobian.cl)
-        nrows = nblk * 8 * C                            # device rows, those past npix pixels 0
+        # the used pixels (face pixels of the mask) and their triangles' vertices are listed on
+        # the device (kernels/compact.cl), so the host does not wait for the raster passes here:
+        # the kernels are launched for the mask's pixels (an upper bound; the fit's support is
+        # nearly all face) and read the counts. Without a mask the count is read back (one wait):
+        # the whole image would be a poor bound (PoCL's CPU threads each take a contiguous range
+        # of work-groups, so idle groups at the end leave one thread most of the work)
+        self._list_pixels(mask, h * w, geometric)
+        nmax = int(np.count_nonzero(mask)) if mask is not None else int(self._download("npix", (1,), np.int32)[0])
+        nblk = -(-nmax // 8)                            # 8-pixel blocks (kernels/jacobian.cl), at most
+        nrows = nblk * 8 * C                            # device rows, those past the used pixels 0
         npanels = max(1, -(-nrows // ROWBLOCK))
-        self._upload("pix", pix)
         if geometric:
-            # derivative table of the vertices of the used pixels' triangles only; vrow: vertex -> table row
-            used_tri = np.zeros(m.triangles.shape[0], bool)
-            used_tri[tri.ravel()[pix]] = True
-            used_vtx = np.zeros(m.mean.shape[0], bool)
-            used_vtx[m.triangles[used_tri].ravel()] = True
-            rows = np.flatnonzero(used_vtx)
-            vrow = np.zeros(m.mean.shape[0], np.int32)
-            vrow[rows] = np.arange(rows.size, dtype=np.int32)
-            self._upload("vrow", vrow)
-            self._derivative_table(params, vd, rows, Kd)
+            # derivative table of the vertices of the used pixels' triangles only (rows and
+            # vrow: vertex -> table row, listed on the device)
+            self._derivative_table(params, vd, None, Kd)
         else:
             self._buf("vrow", 4)                         # not read by the kernel (G = 0)
             self._buf("deriv", 4)
@@ -388,8 +433,8 @@ class Renderer:
         jbuf = self._buf("J", 4 if fused else 4 * npanels * ROWBLOCK * nc)
         pbuf = self._buf("P", 4 * width * width * nblk if fused else 4)
         th, tw, _ = m.texture_mean.shape
-        if npix:
-            self._k["jacobian"](self.queue, (_pad(nblk),), (LOCAL,), self._pool["pix"], np.int32(npix), np.int32(w),
+        if nmax:
+            self._k["jacobian"](self.queue, (_pad(nblk),), (LOCAL_JACOBIAN,), self._pool["pix"], self._pool["npix"], np.int32(w),
                                 self._pool["main_tri"], self._pool["main_bary"], self._pool["shadow_depth"],
                                 np.int32(self.shadow_size), self._pool["sm"], np.int32(self.shadow_size > 0),
                                 self._pool["tris"],
@@ -401,25 +446,36 @@ class Renderer:
         if fused:
             nchunks = max(1, -(-nblk // FUSED_CHUNK))
             w8 = width * width // 8
-            self._k["rowsum"](self.queue, (nchunks, w8), None, pbuf, np.int32(nblk if npix else 0), np.int32(w8),
+            self._k["rowsum"](self.queue, (nchunks, w8), None, pbuf, self._pool["npix"], np.int32(w8),
                               np.int32(FUSED_CHUNK), self._buf("partial", 4 * width * width * nchunks))
+            tri, done = self._download_later("main_tri", (h, w), np.int32)
             sums = self._download("partial", (nchunks, width, width), np.float32).astype(np.float64).sum(axis=0)
             keep = np.r_[0:G, width - 1]                # the computed columns, then the residual
             g = sums[np.ix_(keep, keep)]
         else:
             nchunks = -(-npanels // GRAM_PANELS)
             npairs = nc * (nc + 1) // 2
-            self._k["gram"](self.queue, (nchunks,), (1,), jbuf, np.int32(nc), np.int32(nrows),
+            self._k["gram"](self.queue, (nchunks,), (1,), jbuf, np.int32(nc), self._pool["npix"], np.int32(C),
                             np.int32(GRAM_PANELS), self._buf("partial", 4 * nchunks * npairs))
+            tri, done = self._download_later("main_tri", (h, w), np.int32)
             partial = self._download("partial", (nchunks, npairs), np.float32)
             g = np.zeros((nc, nc))
             g[np.triu_indices(nc)] = partial.astype(np.float64).sum(axis=0)
             g = g + np.triu(g, 1).T
+        done.wait()
+        sel = tri >= 0
+        if mask is not None:
+            sel &= mask
+        pix = np.flatnonzero(sel)
+        npix = pix.size
         full_idx = np.append(phys, ncol)
         gram = np.zeros((ncol + 1, ncol + 1))
         gram[np.ix_(full_idx, full_idx)] = g
         J = residual = None
         if full:
+            nblk = -(-npix // 8)
+            nrows = nblk * 8 * C
+            npanels = max(1, -(-nrows // ROWBLOCK))
             panels = self._download("J", (npanels, nc, ROWBLOCK), np.float32)
             block = panels.transpose(0, 2, 1).reshape(npanels * ROWBLOCK, nc)[:nrows]
             Jc = block.reshape(nblk, C, 8, nc).transpose(0, 2, 1, 3).reshape(nblk * 8, C, nc)[:npix]
@@ -431,11 +487,13 @@ class Renderer:
         return NormalEquations(gram[:ncol, :ncol], gram[:ncol, ncol], J, float(gram[ncol, ncol]), npix * C, sel,
                                residual)
 
-    def _derivative_table(self, params: Params, vd: geo.VertexData, rows: np.ndarray, k: int):
+    def _derivative_table(self, params: Params, vd: geo.VertexData, rows: np.ndarray | None, k: int):
         """The Jacobian's per-vertex derivative table (len(rows), 8, GP) of the vertices ``rows``
         for the pose and the first ``k`` shape modes into the device buffer ``deriv``, computed
         on the device (kernels/deriv.cl; ``geometry.vertex_derivatives`` is its NumPy twin, in
-        float64: the tables agree to float32 rounding, tests/test_render_jacobian.py)."""
+        float64: the tables agree to float32 rounding, tests/test_render_jacobian.py).
+        ``rows`` None: the vertices listed on the device by ``_list_pixels`` (buffers drows,
+        vrow and the count nrows; the launch covers all vertices)."""
         G = 7 + k
         GP = 8 if G <= 8 else -(-G // 16) * 16
         R, dR = geo.euler(params.pose[:3])
@@ -443,9 +501,14 @@ class Renderer:
         dRF = dR @ geo.F_AXES                                           # (3,3,3): d RF / d r_j
         cam = vd.camera
         pc = np.concatenate([RF.ravel(), dRF.ravel(), [cam.fx, cam.fy]]).astype(np.float32)
-        n = rows.size
-        self._k["vertex_deriv"](self.queue, (_pad(n),), (LOCAL,), self._upload("drows", rows.astype(np.int32)),
-                                np.int32(n), self._upload("X", vd.X.astype(np.float32)), self._pool["Y"],
+        if rows is None:
+            n = self.model.mean.shape[0]
+        else:
+            n = rows.size
+            self._upload("drows", rows.astype(np.int32))
+            self._upload("nrows", np.array([n], np.int32))
+        self._k["vertex_deriv"](self.queue, (_pad(n),), (LOCAL,), self._pool["drows"],
+                                self._pool["nrows"], self._upload("X", vd.X.astype(np.float32)), self._pool["Y"],
                                 self._pool["nrm"], self._upload("nlen", vd.normal_len.astype(np.float32)),
                                 self._pool["shape_modes"], np.int32(vd.X.shape[0]), self._pool["tris"],
                                 self._pool["vf_start"], self._pool["vf_face"], self._upload("dpc", pc),
