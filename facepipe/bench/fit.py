@@ -326,21 +326,34 @@ def benchmarks(quick: bool = False) -> list[dict]:
     # numeric vs analytic: the same fit (one level, one sweep) side by side
     # per iteration = the schedule's seconds / its objective evaluations (normal equations or a
     # trial), the same staged fit (one level, one sweep) from the same 5 landmarks, for both
+    # repeated in interleaved pairs (order alternating): on this shared machine one pair's ratio
+    # moves by +-15 % with the other sessions' load; the records are the median pair's ratio
     one = replace(cfg, levels=1, max_sweeps=1)
-    a = run_synth(fm, build, items[:1], one)[0]
-    n = run_synth(fm, build, items[:1], replace(one, jacobian="numeric"))[0]
-    ra, rn = finest_iteration_ms(a["result"]), finest_iteration_ms(n["result"])
+    pairs = []
+    for k in range(1 if quick else 3):
+        modes = ("analytic", "numeric") if k % 2 == 0 else ("numeric", "analytic")
+        got = {m: run_synth(fm, build, items[:1], replace(one, jacobian=m))[0] for m in modes}
+        pairs.append((got["analytic"], got["numeric"]))
+    per = [{c: (finest_iteration_ms(a["result"], c), finest_iteration_ms(n["result"], c))
+            for c in ("seconds", "cpu_seconds")} for a, n in pairs]
+    ratios = {c: [q[c][1] / q[c][0] for q in per] for c in ("seconds", "cpu_seconds")}
+    mid = {c: int(np.argsort(ratios[c])[len(pairs) // 2]) for c in ratios}
+    a, n = pairs[mid["seconds"]]
+    ra, rn = per[mid["seconds"]]["seconds"]
     recs.append(rec("fit_speedup_analytic_vs_numeric", rn / ra, "x", "higher", analytic_ms=ra, numeric_ms=rn,
+                    pair_ratios=ratios["seconds"], pairs=len(pairs),
                     analytic_evaluations=a["result"].evaluations, numeric_evaluations=n["result"].evaluations,
                     analytic_s=a["seconds"], numeric_s=n["seconds"],
                     analytic_rot_err=a["rot_deg"], numeric_rot_err=n["rot_deg"], item=items[0], levels=1,
-                    note="numeric differentiates only each step's active columns (6-8 in the pose and light "
-                         "steps); the analytic Jacobian skips shape/texture columns a step does not use"))
-    ca, cn = finest_iteration_ms(a["result"], "cpu_seconds"), finest_iteration_ms(n["result"], "cpu_seconds")
+                    note="median of interleaved analytic/numeric pairs; numeric differentiates only each "
+                         "step's active columns (6-8 in the pose and light steps); the analytic Jacobian "
+                         "skips shape/texture columns a step does not use"))
+    ca, cn = per[mid["cpu_seconds"]]["cpu_seconds"]
     recs.append(rec("fit_speedup_analytic_vs_numeric_cpu", cn / ca, "x", "higher", analytic_cpu_ms=ca,
-                    numeric_cpu_ms=cn, item=items[0], levels=1, load_1min=os.getloadavg()[0],
-                    note="the same two fits as fit_speedup_analytic_vs_numeric, per evaluation by this "
-                         "process's CPU time (OpenCL CPU device threads included) instead of the wall clock"))
+                    numeric_cpu_ms=cn, pair_ratios=ratios["cpu_seconds"], pairs=len(pairs), item=items[0],
+                    levels=1, load_1min=os.getloadavg()[0],
+                    note="the same fits as fit_speedup_analytic_vs_numeric (median pair), per evaluation by "
+                         "this process's CPU time (OpenCL CPU device threads included) instead of the wall clock"))
     recs.append(full_jacobian_speedup(fm, build, items[0]))
     # success from perturbed starts, no landmarks
     # two random starts per image (the first draw is the one of earlier benches)
