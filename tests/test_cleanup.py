@@ -281,6 +281,57 @@ def test_chin_floor_stays_under_the_chin_when_the_jaw_drops():
     assert region.chin_floor_mm(fr, P, margin_mm=-200.0) is None
 
 
+def test_geodesics_on_the_grid_and_the_prototype_measure_along_the_surface():
+    """On a sphere of radius 100 mm the grid's distance along the surface is the great
+    circle's to within the 8-neighbour paths' few percent, a band cut out of the mask is
+    walked around, and nodes it cuts off are unreachable; the mesh's edge distance on a flat
+    grid is the plane distance to within the same bound (every edge counted once)."""
+    g = surface.Grid(np.zeros(3), -0.5, -0.5, 0.01, (101, 101), 100.0)
+    mask = np.ones(g.shape, bool)
+    r = np.full(g.shape, 100.0)
+    d = surface.grid_geodesic_mm(g, mask, r, (50, 50))
+    I, J = np.mgrid[0:101, 0:101]
+    P = g.points(I, J, r)
+    great = 100.0 * np.arccos(np.clip((P * P[50, 50]).sum(-1) / 1e4, -1, 1))
+    ratio = d[great > 10] / great[great > 10]
+    assert ratio.min() >= 0.999 and ratio.max() < 1.09
+    cut = mask.copy()
+    cut[60, :90] = False                                   # a wall with a way round at its end
+    d2 = surface.grid_geodesic_mm(g, cut, r, (50, 50))
+    assert d2[70, 50] > d[70, 50] + 40.0
+    cut[60, :] = False
+    assert np.isinf(surface.grid_geodesic_mm(g, cut, r, (50, 50))[70, 50])
+    V, F = grid_mesh(21, 2.0)
+    dm = region.mesh_geodesic_mm(V, F, 0)
+    plane = np.linalg.norm(V - V[0], axis=1)
+    assert np.all(dm[1:] >= plane[1:] - 1e-9) and np.all(dm[1:] < 1.09 * plane[1:])
+
+
+def test_chin_region_reaches_the_prototypes_length_down_the_throat_not_the_neck():
+    """The ICT neutral with its head and neck, closed like a scan: the warped prototype's
+    straight extrapolation stops short under the chin, while the surface within the
+    prototype's own distance from the chin along it (chin_reach_mm) covers the face's
+    underside down to the throat; the neck below stays off."""
+    import igl
+
+    model = load_ict(DATA_DIR / "ict-face" / "ict_face_lite.npz")
+    closed = Closure(model).close(model.neutral)
+    V, F = closed.vertices, closed.faces
+    lm = {n: V[model.landmarks68[int(n)]] for n in CANON}
+    nf, N0 = model.narrow_face, model.neutral
+    under = np.flatnonzero(nf & (N0[:, 1] < N0[model.landmarks68[8], 1] - 12.0))
+    neck = np.flatnonzero((model.region == 1) & (N0[:, 1] < N0[nf, 1].min() - 15.0) & (N0[:, 2] > -20.0))
+    covered = {}
+    for reach in (0.0, 25.0):
+        p = CleanupParams(grid_mm=1.5, target_vertices=4000, remesh_iterations=2, chin_reach_mm=reach)
+        out = clean_scan(Mesh(V, F), lm, p).mesh
+        for name, idx in (("under", under), ("neck", neck)):
+            d = np.sqrt(igl.point_mesh_squared_distance(V[idx], out.vertices, out.faces.astype(np.int64))[0])
+            covered[name, reach] = float((d < 1.0).mean())
+    assert covered["under", 0.0] < 0.8 and covered["under", 25.0] > 0.85
+    assert covered["neck", 0.0] < 0.02 and covered["neck", 25.0] < 0.02
+
+
 def test_fill_continues_the_curvature():
     """A hole in a sphere cap filled by the faired fit lies on the sphere, not on a flat patch."""
     g = surface.Grid(np.zeros(3), -0.5, -0.5, 0.01, (101, 101), 100.0)
@@ -345,7 +396,8 @@ def test_crop_keeps_the_face_and_drops_what_is_far():
     away = fr.warped[:1] + np.array([0.0, -400.0, 0.0])           # the torso far below
     keep = crop_mask(fr, fr.to_scan(np.concatenate([fr.warped, near, away])), reach)
     assert keep[:2 * len(fr.warped)].all() and not keep[-1]
-    assert crop_reach_mm(P(region_margin_mm=5.0)) == reach + 5.0
+    assert crop_reach_mm(P(region_margin_mm=5.0, chin_reach_mm=0.0)) == crop_reach_mm(P(chin_reach_mm=0.0)) + 5.0
+    assert reach >= P().chin_reach_mm + P().chin_tolerance_mm + 10.0     # the throat under the chin is kept
     assert not crop_mask(fr, np.array([[np.nan, 0.0, 0.0]]), reach).any()
 
 

@@ -33,11 +33,12 @@ from scipy.spatial import cKDTree
 
 from facepipe.cleanup import lips as lipsmod
 from facepipe.cleanup.region import (Prototype, chin_floor_mm, drop_small_pieces, face_frame,
-                                     fit_to_surface, load_prototype)
+                                     fit_to_surface, load_prototype, lower_border, mesh_geodesic_mm,
+                                     size_ratio)
 from facepipe.cleanup.remesh import remesh
 from facepipe.cleanup.repair import check_input, repair, unit_scale
-from facepipe.cleanup.surface import (cell_faces, fair_fit, fix_pinches, make_grid, prototype_radius,
-                                      region_mask, subdivide, support_mask, surface_mask)
+from facepipe.cleanup.surface import (cell_faces, fair_fit, fix_pinches, grid_geodesic_mm, make_grid,
+                                      prototype_radius, region_mask, subdivide, support_mask, surface_mask)
 from facepipe.errors import InputError
 from facepipe.io import Mesh
 from facepipe.geom.topology import mesh_summary
@@ -58,6 +59,9 @@ class CleanupParams:
     region_margin_mm: float = 0.0       # grow (+) or shrink (-) the prototype's outline
     forehead_margin_mm: float = 3.0     # extra growth above the brows
     chin_margin_mm: float = 0.0         # the fitted face ends this far (mm) below the prototype's own depth under the chin (8), scaled; < -100: off
+    chin_reach_mm: float = 25.0         # under the chin the region may reach this far (mm) beyond the warped prototype's border ...
+    chin_tolerance_mm: float = 25.0     # ... with this radial band (mm) there ...
+    chin_geodesic_margin_mm: float = 0.0  # ... and ends where the surface lies farther from the chin (8), along the surface, than the prototype's border (scaled) plus this (mm); chin_reach_mm 0: off
     jaw_drop_factor: float = 1.0        # ... less this times the jaw's drop (chin 8 below subnasale 33, beyond the prototype's, mm)
     surface_fit_rounds: int = 3         # rounds of fitting the warped prototype onto the scan's surface (0: landmarks only)
     surface_fit_reach_mm: float = 12.0  # ... first round's reach (mm), down to 0.4 x this in the last
@@ -156,10 +160,13 @@ def beyond_border_mm(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
 
 def crop_reach_mm(p: CleanupParams) -> float:
     """Distance (mm) from the warped prototype within which scan vertices are kept before
-    repair: the radial tolerance plus the region's largest growth plus a slack for the
-    prototype's sampling (a superset of what the face region keeps)."""
-    return float(max(p.surface_tolerance_mm, p.mouth_tolerance_mm) + max(0.0, p.region_margin_mm, p.region_margin_mm + p.forehead_margin_mm)
-                 + 10.0)
+    repair: the radial tolerance plus the region's largest growth (under the chin: its band
+    plus its reach, chin_reach_mm) plus a slack for the prototype's sampling (a superset of
+    what the face region keeps)."""
+    face = max(p.surface_tolerance_mm, p.mouth_tolerance_mm) + max(0.0, p.region_margin_mm,
+                                                                   p.region_margin_mm + p.forehead_margin_mm)
+    chin = max(p.chin_tolerance_mm, p.surface_tolerance_mm) + p.chin_reach_mm if p.chin_reach_mm > 0 else 0.0
+    return float(max(face, chin) + 10.0)
 
 
 def crop_mask(frame, vertices: np.ndarray, reach_mm: float) -> np.ndarray:
@@ -256,6 +263,24 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     grid = make_grid(W, eye_mid + p.centre_drop * (mouth_mid - eye_mid), eye_width, p.grid_mm)
     brow_row = grid.angles(0.5 * (W[L[19]] + W[L[24]])[None])[0][0]
     region = region_mask(grid, W, proto.border, p.region_margin_mm, p.forehead_margin_mm, brow_row)
+    cell_mm = grid.rho * grid.step
+    # under the chin the face ends on the neck, where neither the landmarks nor the scan say
+    # where (the warp's extrapolation below the chin depends on the head's pitch and the
+    # jaw): there the region reaches chin_reach_mm beyond the warped border, and is trimmed
+    # after the fit by the distance from the chin along the fitted surface (below)
+    lower_zone = np.zeros(grid.shape, bool)
+    chin_ext = np.zeros(grid.shape, bool)
+    br, bc, _ = grid.angles(W[proto.border])
+    I0, J0 = np.mgrid[0:grid.shape[0], 0:grid.shape[1]]
+    _, nearest_b = cKDTree(np.c_[br, bc]).query(np.c_[I0.ravel(), J0.ravel()])
+    nearest_b = nearest_b.reshape(grid.shape)           # the closest border vertex of each node (grid angles)
+    out_mm = ndimage.distance_transform_edt(~region) * cell_mm
+    if p.chin_reach_mm > 0 and "8" in frame.landmarks:
+        # below the chin (8) only, on rays whose closest border vertex is one under the chin
+        row8 = grid.angles(frame.landmarks["8"][None])[0][0]
+        lower_zone = np.isin(nearest_b, lower_border(proto)) & (I0 < row8)
+        chin_ext = lower_zone & ~region & (out_mm <= p.chin_reach_mm)
+    region_all = region | chin_ext
     rproto = prototype_radius(grid, W)
     Q = frame.to_face(V)
     vr, vc, vrad = grid.angles(Q)
@@ -269,11 +294,14 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     if zone_nodes:
         mouth_zone = ndimage.binary_dilation(mouth_zone, iterations=zone_nodes)
     tol = np.where(mouth_zone[vi, vj], max(p.mouth_tolerance_mm, p.surface_tolerance_mm), p.surface_tolerance_mm)
-    vin = inb & region[vi, vj] & (np.abs(vrad - rproto[vi, vj]) < tol)
+    tol = np.where(chin_ext[vi, vj], max(p.chin_tolerance_mm, p.surface_tolerance_mm), tol)
+    vin = inb & region_all[vi, vj] & (np.abs(vrad - rproto[vi, vj]) < tol)
     # ... and over the warped prototype in 3D: a point whose closest prototype point lies on
     # its border, sideways of it by more than the margin, is beyond the face (the neck below
-    # a dropped jaw lies on the rays through the prototype's chin, within the radial band)
-    vin[vin] = beyond_border_mm(Q[vin], W, proto.faces) <= max(p.region_margin_mm, 0.0) + p.border_slack_mm
+    # a dropped jaw lies on the rays through the prototype's chin, within the radial band);
+    # not under the chin's extension, which the distance along the surface trims instead
+    side = vin & ~chin_ext[vi, vj]
+    vin[side] = beyond_border_mm(Q[side], W, proto.faces) <= max(p.region_margin_mm, 0.0) + p.border_slack_mm
     # outward-facing only: the rays leave the face through its outside
     Fr = Fk[vin[Fk].all(1)]
     if len(Fr) < 100:
@@ -288,7 +316,6 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     lap("region")
 
     # 3. one surface: holes and gaps filled by the faired fit
-    cell_mm = grid.rho * grid.step
     lm_nodes = np.zeros(grid.shape, bool)
     lr, lc, _ = grid.angles(np.array(list(frame.landmarks.values())))
     ok = (lr >= 0) & (lr < H) & (lc >= 0) & (lc < Wd)
@@ -306,10 +333,10 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     margin_nodes = max(int(round(p.mouth_margin_mm / cell_mm)), 0)
     if margin_nodes:
         mouth_nodes = ndimage.binary_dilation(mouth_nodes, iterations=margin_nodes)
-    mask, holes = surface_mask(support, region, gap_nodes, int(p.max_hole_mm2 / cell_mm ** 2), lm_nodes,
+    mask, holes = surface_mask(support, region_all, gap_nodes, int(p.max_hole_mm2 / cell_mm ** 2), lm_nodes,
                                force=mouth_nodes, bridge_nodes=int(round(p.bridge_mm / cell_mm)),
                                min_piece_nodes=max(int(p.bridge_piece_mm2 / cell_mm ** 2), 1))
-    mouth_filled = mouth_nodes & region & ~ndimage.binary_dilation(support)
+    mouth_filled = mouth_nodes & region_all & ~ndimage.binary_dilation(support)
     if mouth_filled.any():
         warnings.append(f"no scan data over {mouth_filled.sum() * cell_mm ** 2:.0f} mm² around the mouth: "
                         "filled by fairing")
@@ -354,6 +381,33 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
             n_before = int(nodes.sum())
             cells, nodes = face_cells(nodes & ~below)
             chin_trimmed = n_before - int(nodes.sum())
+    # ... and, under the chin, where it lies farther from the chin (8) along the fitted surface
+    # than the prototype's border does on the prototype (scaled to the scan): the skin under
+    # the chin keeps its length when the head tilts or the jaw drops, the warp's straight
+    # extrapolation does not (the chin's shadow: measured across it over the warped prototype)
+    geo_trimmed = 0
+    if lower_zone.any():
+        cr, cc, _ = grid.angles(frame.landmarks["8"][None])
+        seed = (int(np.clip(round(cr[0]), 0, H - 1)), int(np.clip(round(cc[0]), 0, Wd - 1)))
+        if not nodes[seed]:
+            ii, jj = np.nonzero(nodes)
+            k = int(np.argmin((ii - cr[0]) ** 2 + (jj - cc[0]) ** 2))
+            seed = (int(ii[k]), int(jj[k]))
+        # along the fitted surface, and over the warped prototype where the scanner left a
+        # gap (the chin's shadow between the chin and the throat)
+        along = grid_geodesic_mm(grid, nodes | region_all, np.where(nodes, rfit, rproto), seed)
+        limit = size_ratio(frame, proto) * mesh_geodesic_mm(proto.vertices, proto.faces, proto.landmarks68[8])[
+            proto.border] + p.chin_geodesic_margin_mm
+        far = nodes & lower_zone & (along > limit[nearest_b]) & ~mouth_nodes
+        far &= ~ndimage.binary_fill_holes(nodes & ~far)     # trimmed from the border inwards only: no new holes
+        if far.any():
+            n_before = int(nodes.sum())
+            cells, nodes = face_cells(nodes & ~far)
+            geo_trimmed = n_before - int(nodes.sum())
+    gap = nodes & ~np.isfinite(rfit)
+    if gap.any():   # a node the pinch repair (fix_pinches) added after a trim was not fitted: its nearest fitted radius
+        idx = ndimage.distance_transform_edt(~np.isfinite(rfit), return_distances=False, return_indices=True)
+        rfit = np.where(gap, rfit[tuple(idx)], rfit)
     node_index = -np.ones(grid.shape, np.int64)
     ni, nj = np.nonzero(nodes)
     node_index[ni, nj] = np.arange(len(ni))
@@ -444,6 +498,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         "holes_filled_mm2": [round(h * cell_mm ** 2, 1) for h in holes],
         "filled_area_mm2": round(float(filled_nodes.sum()) * cell_mm ** 2, 1),
         "chin_trimmed_mm2": round(chin_trimmed * cell_mm ** 2, 1),
+        "chin_geodesic_trimmed_mm2": round(geo_trimmed * cell_mm ** 2, 1),
         "mouth_area_filled_mm2": round(float(mouth_filled.sum()) * cell_mm ** 2, 1),
         "mouth": "open" if mouth_open else "closed",
         "lip_cut_length_mm": round(cut_len, 2),

@@ -255,3 +255,39 @@ def chin_floor_mm(frame: FaceFrame, proto: Prototype, margin_mm: float = 0.0, ja
             proto.vertices[proto.landmarks68[33], 1] - y8)
         depth -= jaw_drop_factor * max(drop, 0.0)
     return float(frame.landmarks["8"][1] - depth - margin_mm)
+
+
+def size_ratio(frame: FaceFrame, proto: Prototype) -> float:
+    """The scan's face size over the prototype's: the rms spread of the landmarks used, in
+    the face frame, over the spread of the same landmarks on the prototype (dimensionless)."""
+    names = [n for n in frame.used if n in frame.landmarks]
+    q = np.array([frame.landmarks[n] for n in names])
+    P0 = proto.vertices[proto.landmarks68[[int(n) for n in names]]]
+    return float(np.sqrt(((q - q.mean(0)) ** 2).sum() / max(((P0 - P0.mean(0)) ** 2).sum(), 1e-12)))
+
+
+def mesh_geodesic_mm(vertices: np.ndarray, faces: np.ndarray, source: int) -> np.ndarray:
+    """Distance (N,) mm along the edges of the mesh (vertices (N,3) mm, faces (M,3)) from
+    vertex ``source`` (Dijkstra; inf where not connected). Edge paths overestimate the true
+    geodesic by a few percent, as the grid's 8-neighbour paths (:func:`facepipe.cleanup.surface.grid_geodesic_mm`)
+    it is compared with do."""
+    from scipy import sparse
+    from scipy.sparse.csgraph import dijkstra
+
+    F = np.asarray(faces, np.int64)
+    e = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    w = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
+    n = len(vertices)
+    A = sparse.csr_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
+    return dijkstra(A, indices=int(source))
+
+
+def lower_border(proto: Prototype, below_chin_mm: float = 5.0) -> np.ndarray:
+    """Positions (into ``proto.border``) of the border vertices under the chin: more than
+    ``below_chin_mm`` below the prototype's chin landmark 8 (its y, mm). The face ends there
+    on the throat, where neither the landmarks nor the scan's edges say where (5 mm: the
+    border along the jaw's sides, above, is left to the warp; on 12 simulated scans
+    +10/-5/-12 mm gave coverage 98.24/98.07/97.98 % and outside 2.98/2.06/1.99 %)."""
+    y8 = proto.vertices[proto.landmarks68[8], 1]
+    return np.flatnonzero(proto.vertices[proto.border, 1] < y8 - below_chin_mm)
+

@@ -331,3 +331,31 @@ def node_area_sum(grid: Grid, mask: np.ndarray, r: np.ndarray) -> float:
     """Area (mm²) covered by ``mask`` nodes at the fitted radius r."""
     a = grid.node_area(np.where(mask, np.nan_to_num(r), 0.0))
     return float(a[mask].sum())
+
+
+def grid_geodesic_mm(grid: Grid, mask: np.ndarray, r: np.ndarray, seed: tuple[int, int]) -> np.ndarray:
+    """Distance (rows, cols) mm along the fitted surface from node ``seed`` (row, col): the
+    shortest path through ``mask`` nodes (rows, cols) bool, 8-neighbour steps, each as long
+    as the straight line between the two nodes' surface points at radius r (rows, cols) mm
+    (Dijkstra; inf off the mask or where not connected, and everywhere if the seed is off it)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    H, W = grid.shape
+    out = np.full((H, W), np.inf)
+    if not mask[seed]:
+        return out
+    I, J = np.mgrid[0:H, 0:W]
+    P = grid.points(I, J, np.where(mask, r, grid.rho))
+    idx = np.arange(H * W).reshape(H, W)
+    a, b, w = [], [], []
+    for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        i0, i1 = max(0, -di), H - max(0, di)
+        j0, j1 = max(0, -dj), W - max(0, dj)
+        m = mask[i0:i1, j0:j1] & mask[i0 + di:i1 + di, j0 + dj:j1 + dj]
+        a.append(idx[i0:i1, j0:j1][m])
+        b.append(idx[i0 + di:i1 + di, j0 + dj:j1 + dj][m])
+        w.append(np.linalg.norm(P[i0:i1, j0:j1][m] - P[i0 + di:i1 + di, j0 + dj:j1 + dj][m], axis=1))
+    a, b, w = np.concatenate(a), np.concatenate(b), np.concatenate(w)
+    A = sparse.csr_matrix((np.r_[w, w] + 1e-9, (np.r_[a, b], np.r_[b, a])), shape=(H * W, H * W))
+    d = dijkstra(A, indices=int(idx[seed]))
+    return np.where(mask.ravel(), d, np.inf).reshape(H, W)
