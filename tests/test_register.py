@@ -438,3 +438,24 @@ def test_symmetric_term_covers_a_ridge_the_prototype_vertices_straddle():
                             solver=ArapSolver(PV, PF, "cotan"), boundary_opposite=boundary_opposite(SF))
         gap[sym] = float(np.sqrt(SurfaceQuery(Y, PF).query(SV[crest])[0]).mean())
     assert gap[1.0] < 0.85 * gap[0.0], gap
+
+
+def test_refinement_from_a_given_start(proto, deformed_scan):
+    """``register(start=...)``: the dense refinement starts from the given placement (the bench
+    starts it at the true correspondence to measure where the refinement's energy has its
+    minimum). From the known answer it ends nearer to it than from the landmark warp, and it
+    does drift: measured 1.20 mm mean from the answer against 1.26 from the landmark warp (the
+    energy's minimum is not the known deformation: ARAP holds the prototype's local shape
+    against the 12 mm jaw drop and the 4 % widening). A start of NaN rows keeps the method's
+    own candidates (same result as no start); a start of the wrong shape is refused."""
+    V, F, lm, truth = deformed_scan
+    base = register(V, F, lm, proto, Params(method="dense"))
+    near = register(V, F, lm, proto, Params(method="dense"), start=truth)
+    e_base = np.linalg.norm(base.vertices - truth, axis=1).mean()
+    e_near = np.linalg.norm(near.vertices - truth, axis=1).mean()
+    assert e_near < e_base - 0.03, (e_near, e_base)
+    assert np.abs(near.vertices - base.vertices).max() > 0.2      # measured 0.42 mm
+    none = register(V, F, lm, proto, Params(method="dense"), start=np.full_like(truth, np.nan))
+    np.testing.assert_allclose(none.vertices, base.vertices, atol=1e-9)
+    with pytest.raises(ValueError, match="start must be"):
+        register(V, F, lm, proto, Params(method="dense"), start=truth[:10])

@@ -27,6 +27,11 @@ geodesic-embedding candidates), ``geodesic_no_refine`` (no ARAP refinement) and
 1 mm / 2.5 mm still used, i.e. vertices beyond the scan's border snapped inwards onto it) and
 ``geodesic_rest13`` (the day-2 starting default, border rule ``face`` included: rest shape aligned on all 13 landmarks,
 pull 0.05, uniform ARAP edge weights, unweighted closest-point terms).
+Diagnostic row ``geodesic_from_truth``: the stage's configuration with its dense refinement
+started AT the true correspondence (``register(start=...)``): where the refinement's energy
+has its minimum, i.e. the error no better start can remove. The stage default's error is also
+broken down by the true point's distance to the scan's outer border
+(``register_geodesic_near_border_mean_mm``, bands in its context).
 Sanity check (:func:`truth_check`): the truth itself, put through the scorer, scores ~0,
 and the true points computed here agree with the raw scan's own record of where each of
 its vertices lies on the model (so the pose, units and correspondence conventions match).
@@ -67,7 +72,11 @@ ABLATIONS = {"geodesic_embeddings": {"method": "geodesic"},       # started from
                                                     "57", "8"), "arap_prior_weight": 0.05,
                                  "arap_weights": "uniform", "arap_area_weights": False, "border": "face",
                                  "arap_symmetric_weight": 0.0, "arap_landmark_weight": 5.0}}
-ALL_METHODS = METHODS + tuple(ABLATIONS)
+# diagnostic rows: the stage's configuration with its dense refinement started AT the true
+# correspondence (register's ``start``): how far the refinement's energy has its minimum from the truth
+DIAGNOSTICS = ("geodesic_from_truth",)
+ALL_METHODS = METHODS + tuple(ABLATIONS) + DIAGNOSTICS
+BORDER_BANDS_MM = (0.0, 5.0, 10.0, 20.0, 40.0, np.inf)
 STAGE_FILE = PROJECT_ROOT / "stages" / "register.toml"
 NICP_STEPS = [[0.02, 10, 0.5, 10], [0.007, 5, 0.5, 10], [0.002, 2.5, 0.5, 10], [0.001, 0.5, 0.5, 10]]
 NICP_DISTANCE_THRESHOLD = 0.05      # in units of the source mesh's bounding-box diagonal (≈ 12 mm here)
@@ -139,7 +148,7 @@ def stage_params(**over) -> Params:
 def method_params(name: str) -> Params:
     """Params of a benchmark method name (``geodesic`` = the stage's default, an ablation =
     the stage's with :data:`ABLATIONS`' changes, others = that code method)."""
-    if name == "geodesic":
+    if name == "geodesic" or name in DIAGNOSTICS:
         return stage_params()
     return stage_params(**ABLATIONS[name]) if name in ABLATIONS else stage_params(method=name)
 
@@ -274,7 +283,8 @@ def prototype_regions() -> tuple[np.ndarray, tuple[str, ...]]:
 def error_parts(vertices: np.ndarray, X: np.ndarray, seen: np.ndarray, faces: np.ndarray) -> dict:
     """The registration error split per prototype region and into its component along the
     true surface normal and the tangential rest: {region: (S_r, 3) rows (error, |normal|,
-    tangential)} over the seen vertices (mm)."""
+    tangential)} over the seen vertices (mm); under ``"shift:" + region`` (1,3) the region's
+    mean error vector on this scan (a coherent shift of the region, mm)."""
     from facepipe.geom.triangles import vertex_normals
 
     Xt = np.nan_to_num(X)
@@ -285,7 +295,9 @@ def error_parts(vertices: np.ndarray, X: np.ndarray, seen: np.ndarray, faces: np
     et = np.sqrt(np.maximum(e ** 2 - en ** 2, 0.0))
     reg, names = prototype_regions()
     rs = reg[seen]
-    return {r: np.stack([e[rs == r], en[rs == r], et[rs == r]], 1) for r in names}
+    out = {r: np.stack([e[rs == r], en[rs == r], et[rs == r]], 1) for r in names}
+    out.update({f"shift:{r}": d[rs == r].mean(0)[None] for r in names if (rs == r).any()})
+    return out
 
 
 def region_records(parts: list[dict], ctx: dict) -> list[dict]:
@@ -293,6 +305,10 @@ def region_records(parts: list[dict], ctx: dict) -> list[dict]:
     the total error and mean normal / tangential parts in the context, over all scans."""
     names = prototype_regions()[1]
     cat = {r: np.concatenate([p[r] for p in parts]) for r in names}
+    # the length of the region's mean error vector per scan, averaged over the scans: how much
+    # of the region's error is one coherent shift (e.g. the chin dragged up, the forehead down)
+    shift = {r: float(np.mean([np.linalg.norm(p[f"shift:{r}"]) for p in parts if f"shift:{r}" in p]))
+             for r in names if any(f"shift:{r}" in p for p in parts)}
     total = sum(c[:, 0].sum() for c in cat.values())
     allrows = np.concatenate(list(cat.values()))
     out = [{"name": "register_geodesic_tangential_mean_mm", "value": float(allrows[:, 2].mean()), "unit": "mm",
@@ -306,8 +322,26 @@ def region_records(parts: list[dict], ctx: dict) -> list[dict]:
                         "better": "lower", "context": dict(ctx, share_of_error=round(float(c[:, 0].sum() / total), 3),
                                                            normal_mm=round(float(c[:, 1].mean()), 3),
                                                            tangential_mm=round(float(c[:, 2].mean()), 3),
+                                                           coherent_shift_mm=round(shift.get(r, float("nan")), 3),
                                                            vertices=len(c))})
     return out
+
+
+def border_records(rows: np.ndarray, ctx: dict) -> list[dict]:
+    """Records of the stage default's error by the distance of the true point to the scan's
+    outer border: rows (S,2) (distance mm, error mm) over all scans; the value: the mean error
+    within 10 mm of the border, the bands of :data:`BORDER_BANDS_MM` in the context."""
+    bands = {}
+    for lo, hi in zip(BORDER_BANDS_MM[:-1], BORDER_BANDS_MM[1:]):
+        m = (rows[:, 0] >= lo) & (rows[:, 0] < hi)
+        if m.any():
+            bands[f"{lo:g}-{hi:g} mm"] = {"vertices": int(m.sum()), "mean_mm": round(float(rows[m, 1].mean()), 3),
+                                          "p95_mm": round(float(np.percentile(rows[m, 1], 95)), 3)}
+    near = rows[:, 0] < 10.0
+    return [{"name": "register_geodesic_near_border_mean_mm",
+             "value": float(rows[near, 1].mean()) if near.any() else float("nan"), "unit": "mm", "better": "lower",
+             "context": dict(ctx, what="the stage default's error where the true point lies within 10 mm of the "
+                                       "scan's outer border, all classes", bands=bands)}]
 
 
 def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> dict:
@@ -321,6 +355,7 @@ def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> di
     secs = {m: [] for m in errs}
     classes = {c: [] for c in CLASSES}
     parts: list[dict] = []
+    border: list[np.ndarray] = []
     flagged = {m: 0 for m in errs}
     failed = {m: [] for m in errs}
     for item in items:
@@ -339,7 +374,8 @@ def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> di
         for m in run:
             t0 = time.perf_counter()
             try:
-                reg = register(mesh.vertices, mesh.faces, lm, proto, method_params(m))
+                reg = register(mesh.vertices, mesh.faces, lm, proto, method_params(m),
+                               start=X if m == "geodesic_from_truth" else None)
             except RegistrationError as e:    # e.g. an embedding whose triple lost a landmark: counted, skipped
                 failed[m].append(f"{item}: {e}")
                 continue
@@ -347,6 +383,9 @@ def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> di
             errs[m][cls].append(score(reg.vertices, X, seen))
             if m == "geodesic":
                 parts.append(error_parts(reg.vertices, X, seen, proto.faces))
+                # the error by the true point's distance to the scan's outer border (mm)
+                bd = ScanSide(mesh.vertices, mesh.faces, params).outer_border_distance(X[seen])
+                border.append(np.stack([bd, errs[m][cls][-1]], 1))
             flagged[m] += int(np.count_nonzero(reg.flags[seen]))
         if "nicp" in methods:
             t0 = time.perf_counter()
@@ -363,7 +402,7 @@ def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> di
         if log:
             log(item, cls, {m: round(float(errs[m][cls][-1].mean()), 2) for m in errs if errs[m][cls]})
     return {"errors": errs, "seconds": secs, "classes": classes, "flagged_seen": flagged, "failed": failed,
-            "parts": parts}
+            "parts": parts, "border": border}
 
 
 def _stats(e: list[np.ndarray]) -> tuple[float, float, float]:
@@ -466,6 +505,8 @@ def benchmarks(quick: bool = False) -> list[dict]:
     out = records(res, ctx)
     if res["parts"]:
         out += region_records(res["parts"], {"items": len(items), "method": "geodesic (the stage default)"})
+    if res["border"]:
+        out += border_records(np.concatenate(res["border"]), {"items": len(items)})
     rms = [c["raw_vertex_rms_mm"] for c in checks.values()]
     out.append({"name": "register_truth_self_mean_mm", "value": max(c["truth_self_mean_mm"] for c in checks.values()),
                 "unit": "mm", "better": "lower", "context": {

@@ -528,11 +528,15 @@ def embedding_candidate(scan: ScanSide, proto: Prototype, triple, used, scan_lm,
 
 
 def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: dict[str, np.ndarray],
-             proto: Prototype, params: Params | None = None, scan: ScanSide | None = None) -> Registration:
+             proto: Prototype, params: Params | None = None, scan: ScanSide | None = None,
+             start: np.ndarray | None = None) -> Registration:
     """Register ``proto`` onto the scan (vertices (N,3) mm, faces (M,3), landmarks {name: (3,)}).
 
-    ``params.method`` picks the method (module doc). Raises RegistrationError when the
-    landmarks cannot define a registration (too few usable, degenerate).
+    ``params.method`` picks the method (module doc). ``start`` (P,3) mm, methods ``dense``
+    and ``geodesic`` with ``refine = "arap"``: the dense refinement starts from this placement
+    (e.g. an earlier registration of the same scan) instead of the method's candidates; its rows
+    that are not finite keep the candidates'. Raises RegistrationError when the landmarks
+    cannot define a registration (too few usable, degenerate).
     """
     params = params or Params()
     t0 = time.perf_counter()
@@ -588,6 +592,11 @@ def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: 
     elif method in ("dense", "geodesic"):
         trs = triples() if method == "geodesic" else []
         X, spread, flags, W = _geodesic(scan, proto, used, scan_landmarks, params, W, Ce, cands, cache, trs)
+        if start is not None:
+            start = np.asarray(start, np.float64)
+            if start.shape != X.shape:
+                raise ValueError(f"start must be ({P}, 3) like the prototype's vertices, got {start.shape}")
+            X = np.where(np.isfinite(start).all(1)[:, None], start, X)
         if params.refine == "arap":
             X, flags = _arap(scan, proto, used, scan_landmarks, params, X, flags)
         d2 = np.zeros(P)
