@@ -20,7 +20,7 @@ from facepipe.fit.objective import Objective
 from facepipe.render import Params, Renderer, procedural_texture
 
 ICT = PROJECT_ROOT / "data" / "ict-face" / "ict_face_lite.npz"
-CFG = FitConfig(size=128, levels=2, iterations=(6, 4, 4, 4), max_sweeps=2)
+CFG = FitConfig(size=128, levels=2, iterations=(6, 4, 4), max_sweeps=2)
 SUBSET5 = [36, 45, 30, 48, 54]
 
 
@@ -505,3 +505,53 @@ def test_bench_scale_depth_separates_size_from_depth():
     assert d["depth_scaled_err_mm"] == pytest.approx(0.0, abs=1e-9) and d["shape_rms_scale_free_mm"] < 1e-9
     d = scale_depth(fm, np.r_[0, 0, 0, 5, -3, 630.0], true_shape, true_pose, true_shape)
     assert d["size_ratio"] == pytest.approx(1.0) and d["depth_scaled_err_mm"] == pytest.approx(30.0)
+
+
+def test_global_search_seeds_the_nod_turned_about_the_face(fm, monkeypatch):
+    """global_search refines seeds turned up and down (pitch +-nod_deg) about the face
+    (init.turned_about_face: the mean landmarks' centroid stays put in the camera frame) from
+    the winner so far: a start nodded 14 deg off (a nod traded against a vertical shift, as
+    the synthetic bench's img00 start ended without it: 16 deg) comes back within 3 deg when
+    the scripted score is lowest nearest the truth; nod_deg=0: it stays at 14 deg."""
+    from facepipe.fit import init as finit
+    from facepipe.fit.crop import Crop, resample
+    from facepipe.fit.fit import build_levels
+    from facepipe.fit.objective import bounds
+    from facepipe.render.geometry import F_AXES, euler
+
+    img, truth, _ = synth(fm, seed=12)
+    cam = original_camera(128, 128, CFG.focal_factor)
+    start = finit.turned_about_face(fm, truth, 0, np.radians(14.0))
+    c = fm.landmarks_mean.mean(axis=0)
+    at = lambda p: euler(p.pose[:3])[0] @ F_AXES @ c + p.pose[3:6]   # noqa: E731
+    np.testing.assert_allclose(at(start), at(truth), atol=1e-9)
+    assert abs(np.degrees(start.pose[0] - truth.pose[0]) - 14.0) < 1e-9 and abs(start.pose[4] - truth.pose[4]) > 5
+    r = Renderer(fm.render, cam)
+    crop = Crop(0.0, 0.0, 128.0, 128)
+    obj = Objective(r, build_levels(r, *resample(img, crop), cam, 2, ("R", "G", "B")), ("R", "G", "B"), cam, fm)
+    obj.set_level(1, truth)
+    lo, hi = bounds(truth, 3)
+
+    def scripted(o, params, lo_, hi_, rounds=4, iterations=8):
+        return params, 1.0 + abs(np.degrees(params.pose[0] - truth.pose[0]))
+
+    monkeypatch.setattr(finit, "refined_score", scripted)
+    best, _ = finit.global_search(obj, start, lo, hi)
+    assert abs(np.degrees(best.pose[0] - truth.pose[0])) < 3.0
+    best0, _ = finit.global_search(obj, start, lo, hi, nod_deg=0.0)
+    assert abs(np.degrees(best0.pose[0] - truth.pose[0]) - 14.0) < 1e-6
+
+
+def test_pose_and_identity_solved_together_fix_the_size_and_depth(fm):
+    """The default schedule solves pose and identity in one LM (``pose+identity``): the paper's
+    pose-then-identity steps crawl along the valley where a larger face farther away looks the
+    same and stop with the depth and the identity off (here 18 mm and a first identity
+    coefficient 0.07 for 0.8); together they come within a few mm (measured: 0.0 mm, 0.72)."""
+    img, truth, pts = synth(fm)
+    assert CFG.schedule == ("pose+identity", "light", "texture+expression")
+    errs = {}
+    for sched, its in ((CFG.schedule, CFG.iterations), (("pose", "identity", "light", "texture+expression"), (6, 4, 4, 4))):
+        res = fit_image(img, fm, replace(CFG, schedule=sched, iterations=its), pts, SUBSET5)
+        errs[sched[0]] = (abs(res.params.pose[5] - truth.pose[5]), abs(res.params.shape[0] - truth.shape[0]))
+    assert errs["pose+identity"][0] < 6.0 and errs["pose+identity"][1] < 0.3
+    assert errs["pose"][0] > 12.0 and errs["pose"][1] > 0.5

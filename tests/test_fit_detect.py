@@ -20,7 +20,7 @@ from facepipe.fit.objective import Objective
 from facepipe.render import Params, Renderer, procedural_texture
 
 ICT = PROJECT_ROOT / "data" / "ict-face" / "ict_face_lite.npz"
-CFG = FitConfig(size=128, levels=2, iterations=(6, 4, 4, 4), max_sweeps=2)
+CFG = FitConfig(size=128, levels=2, iterations=(6, 4, 4), max_sweeps=2)
 
 
 def synth(fm, width=128, height=128, seed=0, tx=5.0, ty=8.0, tz=600.0):
@@ -154,7 +154,7 @@ def test_whole_image_coarse_search_tries_faces_that_fit_the_image(fm):
 
     finit.unexplained = spy
     try:
-        res = fit_image(img, fm, replace(CFG, face_detect="off", max_sweeps=1, iterations=(2, 1, 1, 1)))
+        res = fit_image(img, fm, replace(CFG, face_detect="off", max_sweeps=1, iterations=(2, 1, 1)))
     finally:
         finit.unexplained = orig
     f = original_camera(128, 128, CFG.focal_factor).fx

@@ -37,7 +37,7 @@ from facepipe.errors import InputError
 from facepipe.fit.lm import levenberg_marquardt
 from facepipe.fit.objective import Objective, bounds, typical_scales
 from facepipe.render import Camera, Params
-from facepipe.render.geometry import F_AXES
+from facepipe.render.geometry import F_AXES, euler
 
 POSE_COLS = np.arange(6)
 INTENSITY_COLS = np.array([9, 10, 11])
@@ -313,9 +313,24 @@ def refined_score(obj: Objective, params: Params, lo, hi, rounds: int = 4, itera
     return p, obj.evaluate(p, np.zeros(0, np.int64), jac=False).parts.get("photo", c)
 
 
+def turned_about_face(fm, params: Params, axis: int, angle: float) -> Params:
+    """``params`` with pose angle ``axis`` (0: pitch, the nod; 1: yaw) changed by ``angle``
+    (rad) and the translation moved so that the centroid of the model's mean landmarks stays
+    where it was in the camera frame: the head turned about its face instead of about the
+    model's origin (which lies behind the face), the move a photo barely tells from a shift."""
+    c = np.asarray(fm.landmarks_mean, np.float64).mean(axis=0)
+    x = params.to_vector()
+    R0 = euler(x[:3])[0] @ F_AXES
+    x[axis] += angle
+    R1 = euler(x[:3])[0] @ F_AXES
+    x[3:6] += R0 @ c - R1 @ c
+    return params.from_vector(x)
+
+
 def global_search(obj: Objective, params: Params, lo, hi, yaw_deg=(-20, -10, 0, 10, 20),
                   shift_mm=(-30, -15, 0, 15, 30), keep: int = 4, rounds: int = 4, iterations: int = 8,
-                  ridge_deg: float = 8.0, ridge_mm_per_deg: float = 2.2, finer: int = 3, finer_rounds: int = 3):
+                  ridge_deg: float = 8.0, ridge_mm_per_deg: float = 2.2, finer: int = 3, finer_rounds: int = 3,
+                  nod_deg: float = 12.0):
     """Coarse-to-fine pose search around a rough ``params`` at the current (lowest) level.
 
     1. every yaw offset x tx offset x ty offset of the grid is scored by ``ncc_score`` (one
@@ -323,7 +338,10 @@ def global_search(obj: Objective, params: Params, lo, hi, yaw_deg=(-20, -10, 0, 
        eroded silhouette, so no assumption about the background);
     2. the ``keep`` best distinct candidates (10° or 10 mm apart) are refined by
        ``refined_score`` (pose LM with the light's intensities solved linearly);
-    3. the lowest refined score wins (ties to the better NCC);
+    3. seeds either side of the winner along the two ridges where a turn trades against a
+       shift are refined too: yaw +-``ridge_deg`` with tx -+``ridge_mm_per_deg`` per degree,
+       and the nod +-``nod_deg`` turned about the face (``turned_about_face``; 0: off); the
+       lowest refined score wins (ties to the better NCC);
     4. multi-start (``finer`` > 0, when the objective has a finer level): the ``finer`` best
        distinct refined candidates (5° or 5 mm apart) are refined again by ``refined_score``
        one pyramid level finer (``finer_rounds`` rounds; the lowest level's cost has local
@@ -353,6 +371,17 @@ def global_search(obj: Objective, params: Params, lo, hi, yaw_deg=(-20, -10, 0, 
         x[3] += sgn * ridge_deg * ridge_mm_per_deg * (1 if x[5] > 0 else -1)
         q, cq = refined_score(obj, best.from_vector(x), lo, hi, rounds, iterations)
         refined.append((cq, -s, q))
+    # the grid holds the nod (pitch) at the start's, and a nod traded against a vertical shift
+    # explains the blurred face about as well: seeds turned up and down about the face from the
+    # winner so far (the yaw ridge's seeds included); the better one replaces the winner (so the
+    # finer multi-start still gets distinct turns and shifts, not three nods of one candidate)
+    refined.sort(key=lambda t: (t[0], t[1]))
+    c, s, best = refined[0]
+    for sgn in ((-1.0, 1.0) if nod_deg else ()):
+        q, cq = refined_score(obj, turned_about_face(obj.fm, best, 0, sgn * np.radians(nod_deg)), lo, hi, rounds,
+                              iterations)
+        if cq < refined[0][0]:
+            refined[0] = (cq, -s, q)
     refined.sort(key=lambda t: (t[0], t[1]))
     c, s, best = refined[0]
     info = {"candidates": len(cands), "refined": len(refined), "ncc": -s, "score": c,
