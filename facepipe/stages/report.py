@@ -135,7 +135,9 @@ def _register_section(path) -> Section | None:
                    "re-warp + ARAP refinement; it computes no geodesics). The geodesic-embedding candidates are "
                    "measured and off by default: `geodesic_embeddings` is the same refinement started from them "
                    "(conditioning-gated); the other `geodesic_*` rows are ablations of the default "
-                   "(facepipe/bench/register.py says what each changes).",
+                   "(facepipe/bench/register.py says what each changes), except `geodesic_from_truth`: the "
+                   "default's refinement started at the true correspondence, where its energy has its minimum "
+                   "(what no better start can remove).",
                    [("one extreme scan: a geodesic embedding; Euclidean-only, paper and project results by error",
                      fig)] if fig.is_file() else [],
                    ["method", "neutral mean", "neutral p95", "moderate mean", "moderate p95", "extreme mean",
