@@ -200,3 +200,34 @@ def test_flagged_fit_from_a_weak_start_is_retried_from_the_next_start(fm, monkey
     assert "was flagged" in res.init and "whole image" in res.init
     assert not res.flags
     assert landmark_err(res, pts) < 2.0
+
+
+def test_the_larger_tilted_face_beside_an_upright_one_is_chosen(fm):
+    """A small upright face and, beside it, one twice as large turned 25° in plane: the upright
+    runs find only the small one (well, >= 2 votes), the turned runs the large one; they always
+    run, and the largest well-detected face is chosen (before: the turned runs ran only when the
+    upright ones agreed on nothing, and the small face was chosen)."""
+    small, _, _ = synth(fm, 160, 160, seed=2, tx=0.0, ty=0.0, tz=900.0)
+    big, _, _ = synth(fm, 160, 160, seed=1, tx=0.0, ty=0.0, tz=500.0)
+    canvas = np.full((200, 360, 3), 0.45, np.float32)
+    canvas[20:180, 10:170] = small
+    canvas[20:180, 190:350] = ndimage.rotate(big, 25, reshape=False, order=1, mode="nearest")
+    upright = detect.group(detect.raw_detections(canvas, detect.DetectConfig(), [0.0]))
+    assert all(np.hypot(b.cx - 270, b.cy - 100) > 60 for b in upright if b.votes >= 2)   # only the small one
+    assert any(b.votes >= 2 and np.hypot(b.cx - 90, b.cy - 100) < 30 for b in upright)
+    faces = detect.detect_faces(canvas)
+    assert faces[0].votes >= 2 and np.hypot(faces[0].cx - 270, faces[0].cy - 100) < 0.3 * faces[0].side
+    assert faces[0].side > 1.5 * min(b.side for b in faces if np.hypot(b.cx - 90, b.cy - 100) < 30)
+    assert detect.ambiguity_note(faces) is None                      # 2x the size: no doubt
+
+
+def test_ambiguity_note_for_two_faces_of_similar_size():
+    a = detect.FaceBox(100, 100, 120, 3)
+    b = detect.FaceBox(300, 100, 110, 2)
+    weak = detect.FaceBox(500, 100, 118, 1)
+    small = detect.FaceBox(500, 300, 60, 4)
+    note = detect.ambiguity_note([a, b, small])
+    assert note and "ambiguous" in note and "(300, 100)" in note
+    assert detect.ambiguity_note([a, weak, small]) is None           # a single run's hit is no rival
+    assert detect.ambiguity_note([a, small]) is None
+    assert detect.ambiguity_note([weak, a]) is None                   # the chosen one weak: no claim

@@ -6,11 +6,14 @@ not over the whole image.
 **Detector.** OpenCV's bundled Viola-Jones (Haar) cascades, whose XML files ship inside the
 ``opencv-python-headless`` wheel (``cv2.data.haarcascades``; nothing is downloaded): the two
 frontal cascades (``frontalface_default``, ``frontalface_alt2``) and the profile cascade on
-the image and its mirror (the cascade knows one side only), upright and, only when those
-runs agree on no face, on the image turned in plane by ``rolls_deg`` (faces tilted by up to
-~30° are found), on a grey copy whose longer
-edge is at most ``max_side`` px (a face must be at least ``min_face`` px of it). Every hit
-is a square box (centre, side, in original pixels).
+the image and its mirror (the cascade knows one side only), upright and on the image turned
+in plane by each of ``rolls_deg`` (faces tilted by up to ~30° are found; the turned runs always
+run: a tilted face beside an upright one is found only by them), on a grey copy whose longer
+edge is at most ``max_side`` px (at 480 px a tilted three-quarter face 370 px across in a
+1920-px photo was found by one run only, at 960 px by two); a face must be at least
+``min_face`` px and ``min_face_fraction`` of that image's longer edge (1/24: the faces the
+former 480-px working size with 20 px found, at less than half the cost of searching smaller
+ones at 960 px). Every hit is a square box (centre, side, in original pixels).
 
 **Voting.** Hits of the same face from different runs (cascade x turn x mirror) are grouped:
 a hit joins a group when its centre lies within half the group's side of the group's centre
@@ -22,7 +25,9 @@ often clutter, several runs agreeing seldom are.
 portrait or a snapshot the subject is the largest face. The fit starts from the best of it,
 the next two groups and the whole image (a face crop), each at 4 box scales, by how well a
 face near each start explains the photo (:func:`rank_starts`, :func:`grid_ncc`). All groups
-are reported (``FitResult.notes``) so a user sees when a photo holds several faces.
+are reported (``FitResult.notes``) so a user sees when a photo holds several faces, and
+:func:`ambiguity_note` says when another well-detected face is nearly as large as the chosen
+one (the choice between them is then uncertain).
 
 **Checks of the result** (:func:`check_fit`): a fit from a detected box is flagged when the
 fitted face's projected landmarks are centred more than ``max_offset`` box sides from the box's
@@ -72,12 +77,14 @@ class FaceBox:
 @dataclass
 class DetectConfig:
     """max_side: the detector's working image's longer edge (px; larger images are shrunk,
-    smaller are not enlarged); min_face: the smallest face (px of that image); rolls_deg: the
+    smaller are not enlarged); min_face: the smallest face (px of that image), and at least
+    min_face_fraction of its longer edge; rolls_deg: the
     in-plane turns tried; scale_factor, min_neighbors: OpenCV's ``detectMultiScale``
     parameters; min_votes: votes a group needs to be preferred."""
 
-    max_side: int = 480
+    max_side: int = 960
     min_face: int = 20
+    min_face_fraction: float = 1.0 / 24.0
     rolls_deg: tuple = (0.0, -20.0, 20.0)
     scale_factor: float = 1.1
     min_neighbors: int = 3
@@ -121,6 +128,7 @@ def raw_detections(image: np.ndarray, cfg: DetectConfig | None = None, rolls_deg
         g = cv2.resize(g, (max(1, round(W * s)), max(1, round(H * s))), interpolation=cv2.INTER_AREA)
     s_x, s_y = g.shape[1] / W, g.shape[0] / H
     h, w = g.shape
+    mf = max(int(cfg.min_face), int(round(cfg.min_face_fraction * max(h, w))))
     hits = []
     for roll in (cfg.rolls_deg if rolls_deg is None else rolls_deg):
         M = cv2.getRotationMatrix2D((w / 2, h / 2), float(roll), 1.0)
@@ -131,7 +139,7 @@ def raw_detections(image: np.ndarray, cfg: DetectConfig | None = None, rolls_deg
                 im = np.ascontiguousarray(R[:, ::-1]) if mirror else R
                 boxes = _cascade(name).detectMultiScale(im, scaleFactor=cfg.scale_factor,
                                                         minNeighbors=cfg.min_neighbors,
-                                                        minSize=(cfg.min_face, cfg.min_face))
+                                                        minSize=(mf, mf))
                 run = f"{name}{' mirrored' if mirror else ''} turned {roll:+.0f}"
                 for x, y, bw, bh in np.reshape(boxes, (-1, 4)):
                     if mirror:
@@ -166,16 +174,27 @@ def detect_faces(image: np.ndarray, cfg: DetectConfig | None = None) -> list[Fac
     """The faces in ``image`` (H,W[,C]) float in [0, 1], the chosen one first (module
     docstring, "Choice"), then the others by votes; [] when the detector finds none."""
     cfg = cfg or DetectConfig()
-    upright = [r for r in cfg.rolls_deg if r == 0]
-    hits = raw_detections(image, cfg, upright)
-    if not any(b.votes >= cfg.min_votes for b in group(hits)):        # the turned runs only when needed
-        hits += raw_detections(image, cfg, [r for r in cfg.rolls_deg if r != 0])
-    boxes = group(hits)
+    boxes = group(raw_detections(image, cfg))
     if not boxes:
         return []
     strong = [b for b in boxes if b.votes >= cfg.min_votes] or boxes
     best = max(strong, key=lambda b: b.side)
     return [best] + [b for b in boxes if b is not best]
+
+
+def ambiguity_note(faces: list[FaceBox], min_votes: int = MIN_VOTES, similar: float = 0.8) -> str | None:
+    """A note (None if none) when another well-detected face (``min_votes``) of
+    :func:`detect_faces`' list ``faces`` (the chosen one first) is at least ``similar`` x the
+    chosen one's side: two faces of about the same size, so "the largest" may not be the one
+    meant."""
+    if not faces or faces[0].votes < min_votes:
+        return None
+    rivals = [b for b in faces[1:] if b.votes >= min_votes and b.side >= similar * faces[0].side]
+    if not rivals:
+        return None
+    return (f"ambiguous face choice: {len(rivals)} other well-detected face(s) at least {similar:g} x the chosen "
+            f"one's size ({faces[0]}): " + "; ".join(str(b) for b in rivals[:3])
+            + "; give landmarks (--landmarks) or a crop to fit another")
 
 
 def search_crop(box: FaceBox, size: int, margin: float = 2.2):
@@ -249,9 +268,8 @@ def pose_from_box(fm, box: FaceBox, base, camera, roll: bool = False):
     mean-shape landmarks fill ``box`` as the detector's boxes hold faces (the constants
     above): the model's known size gives the distance. ``roll``: use the box's ``roll_deg``
     as the start's roll (pose[2]; a face the model rolls by +r rad is found in the image
-    turned by about +r, checked on renders); off in the fit: the cascades find faces up to
-    ~15° from the turn they ran at, and on einstein the roll hint led the fit astray (NME 25
-    -> 61 %). ``base``: the default Params."""
+    turned by about +r, checked on renders; the cascades find faces up to ~15° from the turn
+    they ran at). ``base``: the default Params."""
     from facepipe.fit.init import frontal_guess
     from facepipe.render.geometry import F_AXES
 
@@ -295,17 +313,21 @@ def grid_ncc(obj, params, yaw_deg=(-20, 0, 20), shift_mm=(-20, 0, 20)) -> float:
 BOX_SCALES = (0.8, 1.0, 1.25, 1.56)   # a weak box's or the whole image's face size against it, tried
 
 
-def rank_starts(fm, boxes: list[FaceBox], base, camera, score, min_votes: int = 2) -> list[tuple]:
+def rank_starts(fm, boxes: list[FaceBox], base, camera, score, min_votes: int = 2, roll: bool = True) -> list[tuple]:
     """Every start ``pose_from_box`` gives for each of ``boxes``, a weak one's (fewer than
     ``min_votes``) and the whole image's with the side scaled by each of ``BOX_SCALES``
     (their faces' sizes vary more than the start search's reach in distance; a well-detected
     box keeps the calibrated size: on the real photos ranking its scales by NCC chose a face
     too large, einstein NME 25 -> 77 %), scored by ``score(Params) -> float`` (higher is
-    better; :func:`grid_ncc` in the fit). Returns [(score, FaceBox, scale, Params)], best first."""
+    better; :func:`grid_ncc` in the fit). ``roll``: each start rolled by its box's
+    ``roll_deg`` (:func:`pose_from_box`; with the turned runs always on, the photos' NME without
+    landmarks breakingbad/einstein/takeo 106/42.5/7.0 % unrolled, 86.6/20.7/7.4 % rolled; at
+    480 px with the turned runs only when the upright ones agreed on nothing the roll had led
+    einstein astray, 25 -> 61 %). Returns [(score, FaceBox, scale, Params)], best first."""
     out = []
     for b in boxes:
         for k in ((1.0,) if b.votes >= min_votes else BOX_SCALES):
-            s0 = pose_from_box(fm, FaceBox(b.cx, b.cy, b.side * k, b.votes, b.roll_deg, b.runs), base, camera)
+            s0 = pose_from_box(fm, FaceBox(b.cx, b.cy, b.side * k, b.votes, b.roll_deg, b.runs), base, camera, roll)
             out.append((float(score(s0)), b, k, s0))
     out.sort(key=lambda t: -t[0])
     return out

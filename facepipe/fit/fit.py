@@ -379,6 +379,9 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
         if len(faces) > 1:
             notes.append(f"{len(faces)} faces detected (the largest well-detected first): "
                          + "; ".join(str(b) for b in faces[:6]))
+        amb = fdetect.ambiguity_note(faces)
+        if amb:
+            notes.append(amb)
 
         def start_score(s0: Params) -> float:   # the best NCC of the start search's grid around s0
             q = project_vertices(fm, s0, cam0)
