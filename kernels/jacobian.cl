@@ -42,6 +42,26 @@
 #define JROW(b, c) (((b) * CHANNELS + (c)) * 8)
 /* store the 8 lanes of column col, channel c (0 in lanes past npix) */
 #define STORE(col, c, v) (J8[JIDX(JROW(blk, c), (col)) / 8] = SELECT((float8)0.0f, (v), valid))
+/* corner k's part of lane ln's derivatives (VT: float8 or float16 over the parameters), from
+ * its derivative-table row d, entry e at d[e * stride]: the shared dY/dn part into cm, each
+ * channel's depth and texture-coordinate part into acc[c] (the weights Bw, Wr: see below) */
+#define ADD_CORNER(VT, d, stride) do { \
+        VT d2 = (d)[2 * (stride)], d3 = (d)[3 * (stride)], d4 = (d)[4 * (stride)]; \
+        cm += Bw[k][0][ln] * (d)[0] + Bw[k][1][ln] * (d)[stride] + Bw[k][2][ln] * d2 \
+            + Bw[k][3][ln] * (d)[5 * (stride)] + Bw[k][4][ln] * (d)[6 * (stride)] + Bw[k][5][ln] * (d)[7 * (stride)]; \
+        for (int c = 0; c < CHANNELS; ++c) \
+            acc[c] += Wr[c][k][0][ln] * d2 + Wr[c][k][1][ln] * d3 + Wr[c][k][2][ln] * d4; \
+    } while (0)
+/* fused: lane ln's rows [derivatives, residual in the last slot LAST of the W-wide VT] added
+ * to the W x W Gram sum gsum (W rows of VT) */
+#define ADD_GRAM(VT, W, LAST, gsum) do { \
+        for (int c = 0; c < CHANNELS; ++c) { \
+            VT av = acc[c]; \
+            av.LAST = res[c][ln]; \
+            const float *a = (const float *)&av; \
+            for (int g = 0; g < (W); ++g) (gsum)[g] += a[g] * av; \
+        } \
+    } while (0)
 
 __kernel void jacobian(__global const int *pix, __global const int *npix_buf, int width,
                        __global const int *tri_id, __global const float *bary,
@@ -192,20 +212,11 @@ __kernel void jacobian(__global const int *pix, __global const int *npix_buf, in
                 for (int c = 0; c < CHANNELS; ++c) acc[c] = 0.0f;
                 for (int k = 0; k < 3; ++k) {
                     __global const float8 *d = d8 + dr[k][ln] * 8;
-                    float8 d2 = d[2], d3 = d[3], d4 = d[4];
-                    cm += Bw[k][0][ln] * d[0] + Bw[k][1][ln] * d[1] + Bw[k][2][ln] * d2
-                        + Bw[k][3][ln] * d[5] + Bw[k][4][ln] * d[6] + Bw[k][5][ln] * d[7];
-                    for (int c = 0; c < CHANNELS; ++c)
-                        acc[c] += Wr[c][k][0][ln] * d2 + Wr[c][k][1][ln] * d3 + Wr[c][k][2][ln] * d4;
+                    ADD_CORNER(float8, d, 1);
                 }
                 for (int c = 0; c < CHANNELS; ++c) acc[c] += ctv[c][ln] * cm;
                 if (fused) {
-                    for (int c = 0; c < CHANNELS; ++c) {
-                        float8 a8 = acc[c];
-                        a8.s7 = res[c][ln];
-                        const float *a = (const float *)&a8;
-                        for (int g = 0; g < 8; ++g) gs[g] += a[g] * a8;
-                    }
+                    ADD_GRAM(float8, 8, s7, gs);
                     continue;
                 }
                 for (int c = 0; c < CHANNELS; ++c) {
@@ -232,20 +243,11 @@ __kernel void jacobian(__global const int *pix, __global const int *npix_buf, in
                 for (int c = 0; c < CHANNELS; ++c) acc[c] = 0.0f;
                 for (int k = 0; k < 3; ++k) {
                     __global const float16 *d = deriv + (dr[k][ln] * 8) * nchunk + ch;
-                    float16 d2 = d[2 * nchunk], d3 = d[3 * nchunk], d4 = d[4 * nchunk];
-                    cm += Bw[k][0][ln] * d[0] + Bw[k][1][ln] * d[nchunk] + Bw[k][2][ln] * d2
-                        + Bw[k][3][ln] * d[5 * nchunk] + Bw[k][4][ln] * d[6 * nchunk] + Bw[k][5][ln] * d[7 * nchunk];
-                    for (int c = 0; c < CHANNELS; ++c)
-                        acc[c] += Wr[c][k][0][ln] * d2 + Wr[c][k][1][ln] * d3 + Wr[c][k][2][ln] * d4;
+                    ADD_CORNER(float16, d, nchunk);
                 }
                 for (int c = 0; c < CHANNELS; ++c) acc[c] += ctv[c][ln] * cm;
                 if (fused) {                                /* nchunk = 1, G <= 15 */
-                    for (int c = 0; c < CHANNELS; ++c) {
-                        float16 a16 = acc[c];
-                        a16.sf = res[c][ln];
-                        const float *a = (const float *)&a16;
-                        for (int g = 0; g < 16; ++g) gs16[g] += a[g] * a16;
-                    }
+                    ADD_GRAM(float16, 16, sf, gs16);
                     continue;
                 }
                 int gn = min(16, G - 16 * ch);
