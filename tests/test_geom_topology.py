@@ -70,3 +70,12 @@ def test_mesh_summary_of_two_squares_and_a_tetrahedron():
     assert s["boundary_edges"] == 8 and np.isclose(s["bbox_diag_mm"], np.linalg.norm([6, 6, 5]))
     tet_v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
     assert mesh_summary(tet_v, TET_F)["boundary_edges"] == 0
+
+
+def test_edge_length_graph_counts_a_shared_edge_once():
+    from facepipe.geom.topology import edge_length_graph
+
+    V = np.array([[0.0, 0, 0], [3, 0, 0], [0, 4, 0], [3, 4, 0]])
+    A = edge_length_graph(V, np.array([[0, 1, 2], [1, 3, 2]]))
+    assert A.shape == (4, 4) and A.nnz == 10 and (A != A.T).nnz == 0
+    assert A[1, 2] == 5.0 and A[0, 1] == 3.0 and A[3, 2] == 3.0 and A[0, 3] == 0.0

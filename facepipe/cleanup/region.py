@@ -23,7 +23,7 @@ import numpy as np
 from facepipe import DATA_DIR
 from facepipe.errors import InputError
 from facepipe.geom.align import similarity
-from facepipe.geom.topology import connected_components
+from facepipe.geom.topology import connected_components, edge_length_graph
 from facepipe.geom.triangles import face_areas, vertex_normals
 
 DEFAULT_PROTOTYPE = DATA_DIR / "prototype" / "prototype.npz"
@@ -271,15 +271,9 @@ def mesh_geodesic_mm(vertices: np.ndarray, faces: np.ndarray, source: int) -> np
     vertex ``source`` (Dijkstra; inf where not connected). Edge paths overestimate the true
     geodesic by a few percent, as the grid's 8-neighbour paths (:func:`facepipe.cleanup.surface.grid_geodesic_mm`)
     it is compared with do."""
-    from scipy import sparse
     from scipy.sparse.csgraph import dijkstra
 
-    F = np.asarray(faces, np.int64)
-    e = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
-    w = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
-    n = len(vertices)
-    A = sparse.csr_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
-    return dijkstra(A, indices=int(source))
+    return dijkstra(edge_length_graph(vertices, faces), indices=int(source))
 
 
 def lower_border(proto: Prototype, below_chin_mm: float = 5.0) -> np.ndarray:

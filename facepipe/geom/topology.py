@@ -165,6 +165,16 @@ def mesh_summary(vertices: np.ndarray, faces: np.ndarray) -> dict:
     }
 
 
+def edge_length_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """Symmetric (N,N) adjacency of the mesh's edges, each once, weighted by its length (input
+    units; vertices (N,3)): the graph for Dijkstra distances along the edges."""
+    e, _ = unique_edges(faces, len(vertices))
+    v = np.asarray(vertices, np.float64)
+    w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    n = len(v)
+    return sp.csr_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
+
+
 def graph_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
     """Uniform graph Laplacian L = D − A (N,N) of a triangle mesh's edges."""
     f = np.asarray(faces, np.int64)
