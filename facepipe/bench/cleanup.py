@@ -40,12 +40,11 @@ from pathlib import Path
 
 import igl
 import numpy as np
-from scipy import sparse
 from scipy.spatial import cKDTree
 
 from facepipe import DATA_DIR
 from facepipe.bench import build_dir
-from facepipe.geom.topology import boundary_loops, connected_components, manifoldness
+from facepipe.geom.topology import boundary_loops, connected_components, edge_length_graph, manifoldness
 from facepipe.geom.triangles import face_areas
 from facepipe.io import read_mesh
 from facepipe.io.ict import load_ict
@@ -75,12 +74,8 @@ class TrueScene:
         # inner-lip edge, within LIP_MM of it
         from scipy.sparse.csgraph import dijkstra
 
-        F = self.model.faces
-        V0 = self.model.neutral
         n = self.model.n_vertices
-        e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-        w = np.linalg.norm(V0[e[:, 0]] - V0[e[:, 1]], axis=1)
-        A = sparse.csr_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
+        A = edge_length_graph(self.model.neutral, self.model.faces)
         du = dijkstra(A, indices=self.closure.mouth_upper, min_only=True, limit=LIP_MM)
         dl = dijkstra(A, indices=self.closure.mouth_lower, min_only=True, limit=LIP_MM)
         label = np.zeros(n, np.int8)
