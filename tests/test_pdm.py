@@ -9,7 +9,7 @@ from facepipe.errors import InputError
 from facepipe.geom.frames import head_pose_rotation
 from facepipe.geom.topology import graph_laplacian
 from facepipe.pdm.iterate import (PDMParams, Scan, extend_residual, fit_to_shape, iterate_pdm,
-                                  placement_trusted)
+                                  leave_out_models, placement_trusted)
 from facepipe.pdm.pca import fit_pca, generalisation, n_modes_for_fraction, principal_angles, specificity
 from facepipe.pdm.procrustes import fit_similarity, generalized_procrustes, robust_similarity
 from tests.helpers import PROTO, ict, proto_shape  # noqa: F401  (ict: a module-scoped fixture)
@@ -188,6 +188,23 @@ def test_iterated_pdm_fills_missing_vertices(ict):
     assert r.accepted.all() and list(r.subset) == [0, 1, 2, 3, 4]
 
 
+def test_leave_out_models_exclude_the_member_and_cap_the_pca_count():
+    rng = np.random.default_rng(3)
+    flat = rng.normal(size=(9, 12)) + np.arange(12)
+    exact = leave_out_models(flat, PDMParams(leave_out_folds=64))   # 9 members <= 64: leave-one-out
+    assert sorted(exact) == list(range(9)) and len({id(m) for m in exact.values()}) == 9
+    for j, m in exact.items():
+        assert m.n_samples == 8
+        np.testing.assert_allclose(m.mean, np.delete(flat, j, 0).mean(0))
+    folds = leave_out_models(flat, PDMParams(leave_out_folds=4))    # 9 members, 4 folds: j mod 4
+    assert sorted(folds) == list(range(9)) and len({id(m) for m in folds.values()}) == 4
+    for j, m in folds.items():
+        fold = np.arange(j % 4, 9, 4)
+        assert folds[int(fold[0])] is m and m.n_samples == 9 - len(fold)
+        np.testing.assert_allclose(m.mean, np.delete(flat, fold, 0).mean(0))
+    assert leave_out_models(flat, PDMParams(leave_one_out=False)) == {}
+
+
 def test_iterated_pdm_bad_input():
     faces = PROTO["faces"]
     n = len(PROTO["vertices"])
@@ -199,6 +216,9 @@ def test_iterated_pdm_bad_input():
     x3[1, 5] = np.nan
     with pytest.raises(InputError, match="non-finite"):
         iterate_pdm(x3, np.ones((3, n), bool), np.zeros(3), [scan] * 3, faces)
+    with pytest.raises(InputError, match="leave_out_folds"):
+        iterate_pdm(np.repeat(PROTO["vertices"][None], 3, 0), np.ones((3, n), bool), np.zeros(3), [scan] * 3,
+                    faces, PDMParams(leave_out_folds=1))
 
 
 def _cut_scan(ict, ident, keep):

@@ -29,7 +29,10 @@ A. **Appearance** (``photometric``, with the scans' colours; the first
    member does not observe are filled by EM: fit b on the observed ones, take the model's
    value, refit the PCA (``em_rounds`` times).
 2. **Fit** the model to every scan (``leave_one_out``: a member of the model is fitted by
-   the PCA of the other members, so a scan's fill is predicted, not copied from itself):
+   the PCA of the other members, so a scan's fill is predicted, not copied from itself;
+   with more than ``leave_out_folds`` members they are dealt round-robin into that many
+   folds and each fold is fitted by the PCA of the others, so an iteration costs at most
+   that many PCAs instead of one per member):
    rigid pose on the observed vertices (Kabsch), then
    ``b = (ΦᵀΦ)⁻¹Φᵀ(x − x̄)`` over the observed coordinates, optionally with a Tikhonov prior
    ``prior`` (mm²) on b/√λ; pose and b alternate ``fit_rounds`` times (``robust`` > 0:
@@ -99,6 +102,7 @@ class PDMParams:
     em_rounds: int = 3
     fit_rounds: int = 3
     leave_one_out: bool = True
+    leave_out_folds: int = 64
     robust: float = 0.0
     rim_mm: float = 1.0
     min_area_ratio: float = 0.3
@@ -210,6 +214,23 @@ def _em_pca(aligned: np.ndarray, observed: np.ndarray, fraction: float, rounds: 
             X[i] = np.where(W[i] > 0, X[i], model.reconstruct(b))
         model = fit_pca(X, fraction)
     return model, X.reshape(M, N, 3)
+
+
+def leave_out_models(flat: np.ndarray, params: PDMParams) -> dict[int, PCAModel]:
+    """Per member row of ``flat`` (M,D) (the EM-filled, aligned members) the PCA it is
+    fitted by: the PCA of the members outside its fold. Up to ``params.leave_out_folds``
+    members each is its own fold (leave-one-out); beyond, member j is in fold
+    j mod leave_out_folds. {} when ``params.leave_one_out`` is off."""
+    if not params.leave_one_out:
+        return {}
+    M = len(flat)
+    folds = min(M, params.leave_out_folds)
+    out = {}
+    for f in range(folds):
+        rows = np.arange(f, M, folds)
+        model = fit_pca(np.delete(flat, rows, 0), params.variance_fraction)
+        out.update({int(j): model for j in rows})
+    return out
 
 
 def fit_to_shape(model: PCAModel, shape: np.ndarray, observed: np.ndarray, prior: float = 0.0,
@@ -408,6 +429,8 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
     p = params
     if p.model_weight < 0:
         raise InputError(None, f"model_weight must be >= 0, got {p.model_weight}", "iterate_pdm")
+    if p.leave_out_folds < 2:
+        raise InputError(None, f"leave_out_folds must be >= 2, got {p.leave_out_folds}", "iterate_pdm")
     lap = graph_laplacian(faces, N)
     ref_area = None if reference is None else _vertex_area(check_shapes(reference[None], "reference", N)[0], faces)
     reg_obs = obs.copy()
@@ -455,12 +478,10 @@ def iterate_pdm(shapes: np.ndarray, observed: np.ndarray, quality: np.ndarray, s
         n_modes.append(model.n_modes)
         new, new_obs = cur.copy(), cur_obs.copy()
         row = {int(k): j for j, k in enumerate(members)}
-        flat = filled.reshape(len(members), -1)
+        held_out = leave_out_models(filled.reshape(len(members), -1), p) if len(members) > 3 else {}
         fits = []
         for s in range(S):
-            model_s = model
-            if p.leave_one_out and s in row and len(members) > 3:
-                model_s = fit_pca(np.delete(flat, row[s], 0), p.variance_fraction)
+            model_s = held_out.get(row[s], model) if s in row else model
             m, _, rms[s], w = fit_to_shape(model_s, cur[s], cur_obs[s], p.prior, p.fit_rounds, p.robust)
             fits.append((m, w))
         ref_rms2 = float(np.median(rms[members] ** 2))

@@ -23,7 +23,7 @@ def params_of(p: dict) -> PDMParams:
     return PDMParams(subset_fraction=p["subset_fraction"], variance_fraction=p["variance_fraction"],
                      prior=p["prior_mm2"], model_weight=p["model_weight"], max_distance_mm=p["max_distance_mm"],
                      tol_mm=p["tol_mm"], max_iterations=p["max_iterations"], poor_rms_mm=p["poor_rms_mm"],
-                     leave_one_out=p["leave_one_out"], robust=p["robust"], rim_mm=p["rim_mm"],
+                     leave_one_out=p["leave_one_out"], leave_out_folds=p["leave_out_folds"], robust=p["robust"], rim_mm=p["rim_mm"],
                      min_area_ratio=p["min_area_ratio"], keep_flags=p["keep_flags"],
                      replace_outliers=p["replace_outliers"], fill_shrinkage=p["fill_shrinkage"],
                      photometric=p["photometric"], photo_radius_mm=p["photo_radius_mm"],
