@@ -177,8 +177,7 @@ def edge_length_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
 
 def graph_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
     """Uniform graph Laplacian L = D − A (N,N) of a triangle mesh's edges."""
-    f = np.asarray(faces, np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = _half_edges(faces)
     A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
     A.data[:] = 1.0
     return (sp.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()
