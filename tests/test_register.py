@@ -459,3 +459,90 @@ def test_refinement_from_a_given_start(proto, deformed_scan):
     np.testing.assert_allclose(none.vertices, base.vertices, atol=1e-9)
     with pytest.raises(ValueError, match="start must be"):
         register(V, F, lm, proto, Params(method="dense"), start=truth[:10])
+
+
+def test_bench_noise_free_landmarks_are_the_true_points_of_the_prototype_landmarks(proto):
+    """The bench's diagnostic rows ``geodesic_true_landmarks`` / ``geodesic_from_truth_true_landmarks``
+    give the stage the noise-free landmarks: each name of the scan's landmark set placed at the
+    true point of its prototype vertex; names the prototype lacks, or whose true point does not
+    exist (NaN: the eye caps), are left out; the rows run the stage's own parameters."""
+    from facepipe.bench.register import DIAGNOSTICS, method_params, stage_params, true_landmarks
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(len(proto.vertices), 3)) * 50.0
+    X[proto.landmarks["8"]] = np.nan
+    noisy = {n: X[proto.landmarks[n]] + 1.5 for n in CANON}
+    noisy["not_a_landmark"] = np.zeros(3)
+    got = true_landmarks(noisy, X, proto)
+    assert set(got) == set(CANON) - {"8"}
+    for n, p in got.items():
+        np.testing.assert_array_equal(p, X[proto.landmarks[n]])
+    assert {"geodesic_true_landmarks", "geodesic_from_truth_true_landmarks"} <= set(DIAGNOSTICS)
+    assert method_params("geodesic_true_landmarks") == stage_params()
+
+
+def _band_sheet(edge_mm: float, dark: float = 0.15, skin: float = 0.6, width_mm: float = 8.0):
+    """A flat sheet (x lateral, y up, mm, 0.5 mm grid) with a dark horizontal band, ``width_mm``
+    wide, darkest in its middle (a cos² dip from ``skin`` to ``dark``), whose upper half-way
+    crossing (its upper edge) is at y = ``edge_mm``; skin elsewhere."""
+    xs = np.arange(-30.0, 30.01, 0.5)
+    ys = np.arange(-30.0, 40.01, 0.5)
+    gx, gy = np.meshgrid(xs, ys)
+    V = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1)
+    nx = len(xs)
+    i = np.arange(len(ys) - 1)[:, None] * nx + np.arange(nx - 1)[None]
+    i = i.ravel()
+    F = np.concatenate([np.stack([i, i + 1, i + nx], 1), np.stack([i + 1, i + nx + 1, i + nx], 1)])
+    c = edge_mm - width_mm / 4.0
+    u = (V[:, 1] - c) / width_mm
+    lum = np.where(np.abs(u) < 0.5, skin - (skin - dark) * np.cos(np.pi * u) ** 2, skin)
+    return V, F, lum
+
+
+def test_brow_detector_finds_the_bands_upper_edge_and_refuses_faint_or_lone_ones():
+    """detect_brows on a sheet with a dark band (upper edge at y = 10 mm): from predictions
+    6 mm too low and 5 mm too high it returns points on the edge (within 0.5 mm: the 2 mm
+    smoothing is symmetric about it); a band of 10 % contrast (below min_contrast) gives
+    nothing; a point whose shift disagrees with the rest of its brow is dropped."""
+    from facepipe.register.brows import detect_brows
+    from facepipe.register.surface import SurfaceQuery
+
+    V, F, lum = _band_sheet(10.0)
+    q = SurfaceQuery(V, F)
+    pred = np.array([[-10.0, 4.0, 0.0], [0.0, 4.0, 0.0], [10.0, 15.0, 0.0], [12.0, 15.0, 0.0]])
+    pts, c = detect_brows(q, lum, pred, np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]))
+    assert np.isfinite(pts).all()
+    np.testing.assert_allclose(pts[:, 1], 10.0, atol=0.5)
+    np.testing.assert_allclose(pts[:, 0], pred[:, 0], atol=1e-6)     # searched along the up axis only
+    assert (c > 0.6).all()
+    faint = np.where(lum < 0.5, 0.55, 0.6)
+    pts, c = detect_brows(q, faint, pred, np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]))
+    assert np.isnan(pts).all() and (c == 0).all()
+    # one point of the second brow on a band raised 8 mm: it disagrees with its brow's other point
+    V2, F2, lum2 = _band_sheet(10.0)
+    V3, _, lum3 = _band_sheet(18.0)
+    lum2[V2[:, 0] > 11.0] = lum3[V2[:, 0] > 11.0]
+    pts, _ = detect_brows(SurfaceQuery(V2, F2), lum2, pred, np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]))
+    assert np.isfinite(pts[:2]).all() and np.isnan(pts[2:]).all()
+
+
+def test_per_landmark_weights_in_the_arap_solve(proto):
+    """ArapSolver.solve takes one landmark weight or one per landmark: equal per-landmark weights
+    give the scalar's solution; a landmark of weight 0 has no pull (the same as leaving it out)."""
+    from facepipe.register.refine import ArapSolver
+
+    S = ArapSolver(proto.vertices, proto.faces, "cotan")
+    R = np.repeat(np.eye(3)[None], len(proto.vertices), 0)
+    P = len(proto.vertices)
+    w = np.zeros(P)
+    N = np.tile([0.0, 0.0, 1.0], (P, 1))
+    li = np.array([proto.landmarks[n] for n in ("36", "45", "8")])
+    lp = proto.vertices[li] + np.array([[0, 3.0, 0], [0, 3.0, 0], [0, -5.0, 0]])
+    kw = dict(prior=proto.vertices, prior_weight=0.01)
+    a = S.solve(R, 1.0, w, proto.vertices, N, 0.1, li, lp, 20.0, **kw)
+    b = S.solve(R, 1.0, w, proto.vertices, N, 0.1, li, lp, np.full(3, 20.0), **kw)
+    np.testing.assert_allclose(a, b, atol=1e-9)
+    c = S.solve(R, 1.0, w, proto.vertices, N, 0.1, li, lp, np.array([20.0, 20.0, 0.0]), **kw)
+    d = S.solve(R, 1.0, w, proto.vertices, N, 0.1, li[:2], lp[:2], 20.0, **kw)
+    np.testing.assert_allclose(c, d, atol=1e-9)
+    assert np.abs(c - a).max() > 1.0

@@ -21,7 +21,8 @@ the landmark-similarity-aligned prototype, with the same landmarks; settings in 
 context), and the ablations (:data:`ABLATIONS`): ``geodesic_embeddings`` (code method
 ``geodesic``: the stage's configuration started from the conditioning-gated
 geodesic-embedding candidates), ``geodesic_no_refine`` (no ARAP refinement) and
-``geodesic_prior02`` (the refinement's first pull towards its start, 0.2),
+``geodesic_prior02`` (the refinement's first pull towards its start, 0.2), ``geodesic_no_brows``
+(no eyebrows from the scan's colour: the default before day 5),
 ``geodesic_one_sided`` (the day-3 starting default: no scan-to-prototype term, landmark weight 5) and
 ``geodesic_border_face`` (the earlier border rule: closest points on a border triangle within
 1 mm / 2.5 mm still used, i.e. vertices beyond the scan's border snapped inwards onto it) and
@@ -29,7 +30,10 @@ geodesic-embedding candidates), ``geodesic_no_refine`` (no ARAP refinement) and
 pull 0.05, uniform ARAP edge weights, unweighted closest-point terms).
 Diagnostic row ``geodesic_from_truth``: the stage's configuration with its dense refinement
 started AT the true correspondence (``register(start=...)``): where the refinement's energy
-has its minimum, i.e. the error no better start can remove. The stage default's error is also
+has its minimum, i.e. the error no better start can remove. ``geodesic_true_landmarks``: the
+stage's configuration given the noise-free landmarks (:func:`true_landmarks`: the true points of
+the prototype's landmark vertices, the cleaned scan's landmark names): the error the annotation
+noise causes; ``geodesic_from_truth_true_landmarks``: both (the refinement's energy alone). The stage default's error is also
 broken down by the true point's distance to the scan's outer border
 (``register_geodesic_near_border_mean_mm``, bands in its context).
 Sanity check (:func:`truth_check`): the truth itself, put through the scorer, scores ~0,
@@ -61,6 +65,7 @@ CLASSES = ("neutral", "moderate", "extreme")
 METHODS = ("paper", "geodesic", "euclidean", "single_embedding", "rigid_icp", "nicp")
 # ablation rows: the stage's configuration with these parameters changed
 ABLATIONS = {"geodesic_embeddings": {"method": "geodesic"},       # started from the gated embeddings
+             "geodesic_no_brows": {"brow_weight": 0.0},            # before day 5: no brows from the colour
              "geodesic_border_face": {"border": "face"},           # before: near-border closest points snapped inwards
              "geodesic_no_refine": {"refine": "none"},            # TPS + closest point + TPS re-warp only
              # day-3 starting default: one-sided closest-point term, landmark weight 5
@@ -74,7 +79,11 @@ ABLATIONS = {"geodesic_embeddings": {"method": "geodesic"},       # started from
                                  "arap_symmetric_weight": 0.0, "arap_landmark_weight": 5.0}}
 # diagnostic rows: the stage's configuration with its dense refinement started AT the true
 # correspondence (register's ``start``): how far the refinement's energy has its minimum from the truth
-DIAGNOSTICS = ("geodesic_from_truth",)
+# ``geodesic_true_landmarks``: the stage's configuration given the noise-free landmarks (each used
+# landmark at the true point of its prototype vertex, the same names as the cleaned scan's .pp):
+# "landmark noise" against "energy/method" as the cause of the error; ``geodesic_from_truth_true_landmarks``:
+# both, i.e. the refinement's energy alone (perfect start, perfect landmarks)
+DIAGNOSTICS = ("geodesic_from_truth", "geodesic_true_landmarks", "geodesic_from_truth_true_landmarks")
 ALL_METHODS = METHODS + tuple(ABLATIONS) + DIAGNOSTICS
 BORDER_BANDS_MM = (0.0, 5.0, 10.0, 20.0, 40.0, np.inf)
 STAGE_FILE = PROJECT_ROOT / "stages" / "register.toml"
@@ -117,6 +126,14 @@ def seen_mask(raw_vertices: np.ndarray, truth, X: np.ndarray) -> np.ndarray:
     sel = (np.asarray(truth["kind"]) == 0) & ~np.asarray(truth["outlier"], bool)
     d, _ = cKDTree(raw_vertices[sel]).query(np.nan_to_num(X, nan=1e9))
     return np.isfinite(X[:, 0]) & (d < 2.0)
+
+
+def true_landmarks(lm: dict[str, np.ndarray], X: np.ndarray, proto) -> dict[str, np.ndarray]:
+    """The noise-free version of a scan's landmarks ``lm`` {name: (3,)}: each at the true point
+    (X (P,3), :func:`true_points`) of its prototype landmark vertex, for the names of ``lm``
+    that the prototype has and whose true point exists (mm)."""
+    return {n: X[proto.landmarks[n]] for n in lm
+            if n in proto.landmarks and np.isfinite(X[proto.landmarks[n]]).all()}
 
 
 def nicp(V, F, lm, proto, used):
@@ -239,7 +256,8 @@ def james_check(build: Path) -> dict | None:
     out = {}
     for key, names in (("13", canon), ("12_no_chin", [n for n in canon if n != "8"])):
         params = stage_params(landmarks=tuple(names))
-        reg = register(mesh.vertices, mesh.faces, {n: given[n] for n in names if n in given}, proto, params)
+        reg = register(mesh.vertices, mesh.faces, {n: given[n] for n in names if n in given}, proto, params,
+                       scan_colors=mesh.colors)
         e = np.array([np.linalg.norm(reg.vertices[proto.output_landmarks[n]] - ann[n]) for n in others])
         out[key] = {"others": len(others), "mean_mm": float(e.mean()), "median_mm": float(np.median(e)),
                     "max_mm": float(e.max()), "worst": others[int(np.argmax(e))], "seconds": reg.seconds,
@@ -373,9 +391,10 @@ def evaluate(build: Path, items: list[str], methods=ALL_METHODS, log=None) -> di
             run += ["embedding:0", "embedding:1", "embedding:2"]
         for m in run:
             t0 = time.perf_counter()
+            given = true_landmarks(lm, X, proto) if m.endswith("_true_landmarks") else lm
             try:
-                reg = register(mesh.vertices, mesh.faces, lm, proto, method_params(m),
-                               start=X if m == "geodesic_from_truth" else None)
+                reg = register(mesh.vertices, mesh.faces, given, proto, method_params(m),
+                               start=X if m.startswith("geodesic_from_truth") else None, scan_colors=mesh.colors)
             except RegistrationError as e:    # e.g. an embedding whose triple lost a landmark: counted, skipped
                 failed[m].append(f"{item}: {e}")
                 continue
@@ -465,7 +484,7 @@ def figure(build: Path, item: str, out: Path) -> None:
     ax[0].scatter(mesh.vertices[:, 0], mesh.vertices[:, 1], c=np.clip(D, 0, 1), s=0.5)
     ax[0].set_title(f"{item}: embedding {'/'.join(params.triples[0])}")
     for k, m in enumerate(("euclidean", "paper", "geodesic")):
-        reg = register(mesh.vertices, mesh.faces, lm, proto, method_params(m))
+        reg = register(mesh.vertices, mesh.faces, lm, proto, method_params(m), scan_colors=mesh.colors)
         e = np.linalg.norm(reg.vertices - X, axis=1)
         a = ax[k + 1]
         a.triplot(mesh.vertices[:, 0], mesh.vertices[:, 1], mesh.faces[::7], lw=0.1, color="0.8")

@@ -79,7 +79,7 @@ def register_scan(scan_path: str | Path, landmarks_path: str | Path, proto: Prot
     mesh = read_mesh(scan_path)
     lm = read_landmarks(landmarks_path)
     try:
-        reg = register(mesh.vertices, mesh.faces, lm, proto, params)
+        reg = register(mesh.vertices, mesh.faces, lm, proto, params, scan_colors=mesh.colors)
     except RegistrationError as e:
         raise InputError(scan_path, str(e), item) from None
     spread = np.nan_to_num(reg.spread, nan=0.0)

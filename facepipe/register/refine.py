@@ -153,10 +153,11 @@ class ArapSolver:
 
     def solve(self, R: np.ndarray, stiffness: float, data_w: np.ndarray, targets: np.ndarray,
               normals: np.ndarray, point_weight: float, lm_idx: np.ndarray, lm_pos: np.ndarray,
-              lm_weight: float, prior: np.ndarray | None = None, prior_weight: float = 0.0,
+              lm_weight: float | np.ndarray, prior: np.ndarray | None = None, prior_weight: float = 0.0,
               x0: np.ndarray | None = None,
               extra: tuple[sp.spmatrix, np.ndarray] | None = None) -> np.ndarray:
         """Global step: the Y (P,3) minimising the energy for fixed rotations R (P,3,3);
+        ``lm_weight``: one weight for every landmark or one per landmark (K,);
         ``prior`` (P,3) pulled towards with ``prior_weight``; ``x0`` (P,3): start of the
         iterative solve (None: a direct sparse solve)."""
         i, j = self.E[:, 0], self.E[:, 1]
@@ -169,8 +170,9 @@ class ArapSolver:
         if prior is not None and prior_weight > 0:
             blk += prior_weight * np.eye(3)[None]
             rhs_d += prior_weight * prior
-        blk[lm_idx] += lm_weight * np.eye(3)[None]
-        rhs_d[lm_idx] += lm_weight * lm_pos
+        lw = np.broadcast_to(np.asarray(lm_weight, np.float64), (len(lm_idx),))   # scalar or per landmark
+        blk[lm_idx] += lw[:, None, None] * np.eye(3)[None]
+        rhs_d[lm_idx] += lw[:, None] * lm_pos
         rows = (3 * np.arange(self.P)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, 2)
         cols = (3 * np.arange(self.P)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, 1)
         D = sp.coo_matrix((blk.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * self.P, 3 * self.P))
@@ -257,11 +259,13 @@ def tukey(r: np.ndarray, c: float) -> np.ndarray:
 def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_border_face: np.ndarray,
                 rest: np.ndarray, faces: np.ndarray, Y0: np.ndarray, lm_idx: np.ndarray, lm_pos: np.ndarray,
                 params: RefineParams, exclude: np.ndarray | None = None, solver: ArapSolver | None = None,
-                boundary_opposite: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                boundary_opposite: np.ndarray | None = None,
+                lm_weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Deform the prototype (rest (P,3) mm, faces (T,3)) from ``Y0`` (P,3) onto the scan.
 
     scan_query: the scan's surface queries; scan_face_normals (M,3) unit; scan_border_face
-    (M,) bool. lm_idx (K,) prototype vertices with scan positions lm_pos (K,3) (soft).
+    (M,) bool. lm_idx (K,) prototype vertices with scan positions lm_pos (K,3) (soft), each of
+    weight ``lm_weight`` (K,) when given, else ``params.landmark_weight``.
     exclude (P,) bool: vertices never given a data term. boundary_opposite (M,3) bool
     (:func:`~facepipe.register.surface.boundary_opposite` of the scan): when given, a vertex
     has no data term where its closest point is clamped onto the scan's boundary with the
@@ -298,7 +302,8 @@ def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_bo
                 w = w * S.area
             R = S.rotations(Y)
             extra = sym.system(Y, params.robust_mm, cos_max, params.point_weight) if sym is not None else None
-            Y = S.solve(R, lam, w, C, n_s, params.point_weight, lm_idx, lm_pos, params.landmark_weight,
+            Y = S.solve(R, lam, w, C, n_s, params.point_weight, lm_idx, lm_pos,
+                        params.landmark_weight if lm_weight is None else lm_weight,
                         Y0, params.prior_weight, x0=Y, extra=extra)
     d2, tri, bary = scan_query.query(Y)
     C = on_surface(scan_query.V, scan_query.F, tri, bary)

@@ -109,6 +109,14 @@ class Params:
     the scan's outer border falls linearly to 0.25 at the border (:func:`_confidence`; 0: off).
     arap_symmetric_weight / arap_symmetric_samples: the refinement's scan-to-prototype data
     term (:class:`~facepipe.register.refine.ScanToPrototype`; weight 0: off) and its number of scan samples.
+    brow_weight: weight of each eyebrow point found in the scan's colour
+    (:func:`~facepipe.register.brows.detect_brows`, prototype landmarks 18-25) as an extra soft
+    landmark of the dense refinement (the annotated landmarks have ``arap_landmark_weight``);
+    0, or a scan without colour: none. brow_gate_mm > 0: the refinement runs first without
+    them, the brows are searched near its result, and a brow (one half's points) is used, in a
+    second refinement from the same start, only where its median shift along the face's up
+    axis exceeds this (the search errs ~1.6 mm per point: a brow the geometry already placed
+    is left alone); 0: the brows searched near the start and always used.
     """
 
     method: str = "dense"
@@ -144,6 +152,8 @@ class Params:
     arap_symmetric_weight: float = 1.0
     border_confidence_mm: float = 10.0
     arap_symmetric_samples: int = 2000
+    brow_weight: float = 0.0
+    brow_gate_mm: float = 0.0
 
 
 @dataclass
@@ -529,8 +539,12 @@ def embedding_candidate(scan: ScanSide, proto: Prototype, triple, used, scan_lm,
 
 def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: dict[str, np.ndarray],
              proto: Prototype, params: Params | None = None, scan: ScanSide | None = None,
-             start: np.ndarray | None = None) -> Registration:
+             start: np.ndarray | None = None, scan_colors: np.ndarray | None = None) -> Registration:
     """Register ``proto`` onto the scan (vertices (N,3) mm, faces (M,3), landmarks {name: (3,)}).
+
+    ``scan_colors`` (N,3) per-vertex RGB in [0, 1] (or [0, 255]), optional: with
+    ``params.brow_weight`` > 0 the dense refinement also holds the eyebrows found in it
+    (:mod:`facepipe.register.brows`).
 
     ``params.method`` picks the method (module doc). ``start`` (P,3) mm, methods ``dense``
     and ``geodesic`` with ``refine = "arap"``: the dense refinement starts from this placement
@@ -598,7 +612,17 @@ def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: 
                 raise ValueError(f"start must be ({P}, 3) like the prototype's vertices, got {start.shape}")
             X = np.where(np.isfinite(start).all(1)[:, None], start, X)
         if params.refine == "arap":
-            X, flags = _arap(scan, proto, used, scan_landmarks, params, X, flags)
+            if params.brow_gate_mm > 0:
+                # the refinement without the brows; the brows searched near its result and used
+                # (a second refinement from the same start) only where a brow as a whole sits
+                # more than brow_gate_mm off along the face's up axis
+                X1, flags1 = _arap(scan, proto, used, scan_landmarks, params, X, flags)
+                extra = _brows(scan, proto, used, scan_landmarks, params, X1, scan_colors, notes,
+                               gate_mm=params.brow_gate_mm)
+                X, flags = _arap(scan, proto, used, scan_landmarks, params, X, flags, extra) if extra else (X1, flags1)
+            else:
+                extra = _brows(scan, proto, used, scan_landmarks, params, X, scan_colors, notes)
+                X, flags = _arap(scan, proto, used, scan_landmarks, params, X, flags, extra)
         d2 = np.zeros(P)
     elif method == "rigid_icp":
         src = proto.vertices[[proto.landmarks[n] for n in used]]
@@ -677,16 +701,56 @@ def rest_similarity(proto: Prototype, used, scan_lm, params: Params) -> tuple[fl
     return similarity(proto.vertices[[proto.landmarks[n] for n in names]], np.array([scan_lm[n] for n in names]))
 
 
-def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start: np.ndarray, flags: np.ndarray):
+def _brows(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: np.ndarray,
+           colors: np.ndarray | None, notes: list[str], gate_mm: float = 0.0) -> dict[str, tuple[np.ndarray, float]]:
+    """The eyebrow points found in the scan's colour near their places in ``X`` (P,3) (the
+    refinement's start), as extra landmarks {name: (position (3,) mm, weight)}; empty without
+    colour, with ``brow_weight`` 0, or where the prototype has no brow landmarks. The names
+    already among the used (annotated) landmarks are not searched."""
+    from facepipe.register.brows import BROW_NAMES, detect_brows, luminance
+
+    names = [n for n in BROW_NAMES if n in proto.landmarks and n not in used]
+    if params.brow_weight <= 0 or colors is None or not names:
+        return {}
+    colors = np.asarray(colors)
+    if colors.ndim != 2 or len(colors) != len(scan.V) or colors.shape[1] < 3:
+        notes.append(f"brows: scan colours of shape {colors.shape} do not match its {len(scan.V)} vertices, not used")
+        return {}
+    _, R, _ = rest_similarity(proto, used, scan_lm, params)        # the prototype's axes: x left, y up
+    pts, contrast = detect_brows(scan.query, luminance(colors), X[[proto.landmarks[n] for n in names]],
+                                 R[:, 1], R[:, 0])
+    n_found = int(np.isfinite(pts).all(1).sum())
+    gated = ""
+    if gate_mm > 0:                  # per brow (the points of one half): keep it only if it sits off as a whole
+        X_b = X[[proto.landmarks[n] for n in names]]
+        shift = ((pts - X_b) * R[:, 1]).sum(1)
+        half = np.arange(len(names)) < len(names) // 2
+        for h in (half, ~half):
+            f = h & np.isfinite(shift)
+            if f.any() and abs(float(np.median(shift[f]))) < gate_mm:
+                pts[h] = np.nan
+        gated = f"; a brow within {gate_mm:g} mm of the refinement's along the face's up axis is not used"
+    found = {n: (p, params.brow_weight) for n, p in zip(names, pts) if np.isfinite(p).all()}
+    notes.append(f"brows from the scan's colour: {n_found} of {len(names)} points found, used "
+                 f"{', '.join(found) or 'none'}{gated}")
+    return found
+
+
+def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start: np.ndarray, flags: np.ndarray,
+          extra: dict[str, tuple[np.ndarray, float]] | None = None):
     """Dense ARAP refinement (:func:`facepipe.register.refine.arap_refine`) from ``start``
     (P,3), the rest shape the prototype similarity-aligned to the stable landmarks
     (:func:`rest_similarity`); then every
     vertex with the scan under it snapped onto the scan surface, the others (FLAG_MISSING:
     farther than ``missing_mm`` from the scan, or off its border) placed by the deformation
-    alone. Returns (X (P,3), flags (P,) with FLAG_MISSING recomputed, FLAG_DISAGREE kept)."""
+    alone. ``extra`` {name: (position (3,), weight)}: further soft landmarks (the brows found in
+    the colour), beside the used ones of weight ``arap_landmark_weight``. Returns (X (P,3),
+    flags (P,) with FLAG_MISSING recomputed, FLAG_DISAGREE kept)."""
     from facepipe.register.refine import RefineParams, arap_refine
-    li = np.array([proto.landmarks[n] for n in used])
-    lp = np.array([scan_lm[n] for n in used])
+    extra = extra or {}
+    li = np.array([proto.landmarks[n] for n in used] + [proto.landmarks[n] for n in extra])
+    lp = np.array([scan_lm[n] for n in used] + [p for p, _ in extra.values()]).reshape(-1, 3)
+    lw = np.array([params.arap_landmark_weight] * len(used) + [w for _, w in extra.values()])
     s, R, t = rest_similarity(proto, used, scan_lm, params)
     rest = proto.vertices @ R.T * s + t
     rp = RefineParams(schedule=tuple(params.arap_schedule), iterations=params.arap_iterations,
@@ -697,7 +761,7 @@ def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start
     beyond = params.border == "beyond"
     Y, _, C, tri = arap_refine(scan.query, scan.face_normals(), scan.border_face, rest, proto.faces, start, li, lp,
                                rp, solver=proto.arap_solver(rest, params.arap_weights),
-                               boundary_opposite=scan.boundary_opposite if beyond else None)
+                               boundary_opposite=scan.boundary_opposite if beyond else None, lm_weight=lw)
     d2, tri, bary = scan.query.query(Y)
     C = on_surface(scan.V, scan.F, tri, bary)
     miss = _missing_flags(scan, d2, tri, params)
