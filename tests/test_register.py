@@ -546,3 +546,32 @@ def test_per_landmark_weights_in_the_arap_solve(proto):
     d = S.solve(R, 1.0, w, proto.vertices, N, 0.1, li[:2], lp[:2], 20.0, **kw)
     np.testing.assert_allclose(c, d, atol=1e-9)
     assert np.abs(c - a).max() > 1.0
+
+
+def test_brows_in_the_colour_pull_the_brow_vertices(proto, deformed_scan):
+    """The whole path (search near the refinement's result, the gate, the second refinement):
+    the scan coloured with a dark brow band whose upper edge lies 6 mm above the brows' place
+    on the geometry (a raised brow) - registered with the colours, the prototype's brow
+    vertices 18-25 end within 2 mm (median, along up) of that edge, and a note says which
+    were used; without colours (or brow_weight 0) they stay where the geometry puts them
+    (measured shift ~0)."""
+    V, F, lm, truth = deformed_scan
+    names = [str(i) for i in range(17, 27)]
+    bp = truth[[proto.landmarks[n] for n in names]]
+    order = np.argsort(bp[:, 0])
+    edge = np.interp(V[:, 0], bp[order, 0], bp[order, 1]) + 6.0            # the fixture's y is up
+    u = (V[:, 1] - (edge - 2.0)) / 8.0
+    inside = (np.abs(u) < 0.5) & (V[:, 0] > bp[:, 0].min() - 3) & (V[:, 0] < bp[:, 0].max() + 3) & (V[:, 2] > -650)
+    lum = np.where(inside, 0.6 - 0.45 * np.cos(np.pi * u) ** 2, 0.6)
+    colors = np.repeat(lum[:, None], 3, 1)
+    idx = [proto.landmarks[str(i)] for i in range(18, 26)]
+    target = np.interp(truth[idx, 0], bp[order, 0], bp[order, 1]) + 6.0
+    with_c = register(V, F, lm, proto, Params(method="dense"), scan_colors=colors)
+    without = register(V, F, lm, proto, Params(method="dense"))
+    off = register(V, F, lm, proto, Params(method="dense", brow_weight=0.0), scan_colors=colors)
+    np.testing.assert_allclose(off.vertices, without.vertices, atol=1e-9)
+    got = np.median(with_c.vertices[idx, 1] - target)
+    before = np.median(without.vertices[idx, 1] - target)
+    assert abs(got) < 2.0, (got, before, with_c.notes)
+    assert before < -4.0, before
+    assert any("brows from the scan's colour" in n and "used 18" in n for n in with_c.notes), with_c.notes

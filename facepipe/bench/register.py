@@ -69,14 +69,14 @@ ABLATIONS = {"geodesic_embeddings": {"method": "geodesic"},       # started from
              "geodesic_border_face": {"border": "face"},           # before: near-border closest points snapped inwards
              "geodesic_no_refine": {"refine": "none"},            # TPS + closest point + TPS re-warp only
              # day-3 starting default: one-sided closest-point term, landmark weight 5
-             "geodesic_one_sided": {"arap_symmetric_weight": 0.0, "arap_landmark_weight": 5.0},
+             "geodesic_one_sided": {"arap_symmetric_weight": 0.0, "arap_landmark_weight": 5.0, "brow_weight": 0.0},
              "geodesic_prior02": {"arap_prior_weight": 0.2},      # the refinement's pull to its start, day 1
              # the day-2 starting default: rest shape aligned on all 13 landmarks, pull 0.05, uniform
              # edge weights, unweighted data terms
              "geodesic_rest13": {"rest_landmarks": ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51",
                                                     "57", "8"), "arap_prior_weight": 0.05,
                                  "arap_weights": "uniform", "arap_area_weights": False, "border": "face",
-                                 "arap_symmetric_weight": 0.0, "arap_landmark_weight": 5.0}}
+                                 "arap_symmetric_weight": 0.0, "arap_landmark_weight": 5.0, "brow_weight": 0.0}}
 # diagnostic rows: the stage's configuration with its dense refinement started AT the true
 # correspondence (register's ``start``): how far the refinement's energy has its minimum from the truth
 # ``geodesic_true_landmarks``: the stage's configuration given the noise-free landmarks (each used

@@ -10,8 +10,9 @@ points, with their contrast, for use as landmarks of lower weight than the annot
 
 Per predicted point b (mm, scan frame) with the face's up axis u and lateral axis x (the
 prototype's y and x axes carried by the landmark similarity): the scan's colour is sampled
-at the closest surface points of b + h u + l x for h in ``window_mm`` (0.5 mm steps) and
-l in (-``strip_mm``, 0, +``strip_mm``); the luminance (mean of R, G, B in [0, 1]) is averaged
+along three lines walked on the surface (:func:`_march`: 0.5 mm steps along u projected onto
+the surface, so a forehead sloping back is followed), from b and from b ± ``strip_mm`` x, over
+the heights h in ``window_mm``; the luminance (mean of R, G, B in [0, 1]) is averaged
 over l and smoothed over 2 mm. The darkest h is the band; ``skin`` is the brightest value
 within ``above_mm`` above it; the band counts when its contrast (skin − dark) / skin is at
 least ``min_contrast``, it does not sit on the window's ends, and the luminance above it
@@ -62,6 +63,45 @@ def luminance(colors: np.ndarray) -> np.ndarray:
     return c.mean(1)
 
 
+def _march(query: SurfaceQuery, start: np.ndarray, up: np.ndarray, lateral: np.ndarray, h: np.ndarray,
+           offs: np.ndarray, max_off_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lines on the scan surface: from each start (K,3) offset sideways by ``offs`` (L,) mm along
+    ``lateral`` and snapped, walk along the surface in steps of ``h``'s spacing towards ``up``
+    (projected onto the tangent plane of the triangle under the point), down to ``h[0]`` and up
+    to ``h[-1]`` mm. Returns (points (K,H,L,3) mm on the surface, ok (K,H,L) bool: False from
+    where a step leaves the scan: the snapped point is more than ``max_off_mm`` from the stepped
+    one, or did not advance by half a step, i.e. the walk hit the border)."""
+    F, V = query.F, query.V
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+    K, L, H = len(start), len(offs), len(h)
+    step = float(h[1] - h[0]) if H > 1 else 0.5
+    i0 = int(np.argmin(np.abs(h)))
+    pts = np.zeros((K, H, L, 3))
+    ok = np.zeros((K, H, L), bool)
+    p0 = (start[:, None, :] + offs[None, :, None] * lateral).reshape(-1, 3)
+    d2, tri, bary = query.query(p0)
+    cur = on_surface(V, F, tri, bary)
+    alive = np.sqrt(d2) <= max_off_mm + np.abs(np.repeat(offs[None], K, 0).reshape(-1))
+    pts[:, i0] = cur.reshape(K, L, 3)
+    ok[:, i0] = alive.reshape(K, L)
+    for direction, idx in ((1.0, range(i0 + 1, H)), (-1.0, range(i0 - 1, -1, -1))):
+        c, t, a = cur.copy(), tri.copy(), alive.copy()
+        for i in idx:
+            n = fn[t]
+            g = direction * (up[None] - (n @ up)[:, None] * n)
+            g /= np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+            q = c + step * g
+            d2, t2, b2 = query.query(q)
+            nxt = on_surface(V, F, t2, b2)
+            a = a & (np.sqrt(d2) <= max_off_mm) & (np.linalg.norm(nxt - c, axis=1) >= 0.5 * step)
+            c = np.where(a[:, None], nxt, c)
+            t = np.where(a, t2, t)
+            pts[:, i] = c.reshape(K, L, 3)
+            ok[:, i] = a.reshape(K, L)
+    return pts, ok
+
+
 def detect_brows(query: SurfaceQuery, lum: np.ndarray, predicted: np.ndarray, up: np.ndarray,
                  lateral: np.ndarray, params: BrowParams | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The eyebrows' upper edge near ``predicted`` (K,3) mm on the scan (``query`` on its
@@ -76,13 +116,12 @@ def detect_brows(query: SurfaceQuery, lum: np.ndarray, predicted: np.ndarray, up
     K = len(predicted)
     out = np.full((K, 3), np.nan)
     contrast = np.zeros(K)
-    for k, b in enumerate(np.asarray(predicted, np.float64)):
-        pts = b[None, None] + h[:, None, None] * up + offs[None, :, None] * lateral    # (H,3,3)
-        d2, tri, bary = query.query(pts.reshape(-1, 3))
-        ok = (np.sqrt(d2) <= bp.max_surface_mm).reshape(len(h), len(offs))
-        val = on_surface(lum[:, None], query.F, tri, bary)[:, 0].reshape(len(h), len(offs))
-        surf = on_surface(query.V, query.F, tri, bary).reshape(len(h), len(offs), 3)
-        n = ok.sum(1)
+    lines, ok = _march(query, np.asarray(predicted, np.float64), up, lateral, h, offs, bp.max_surface_mm)
+    _, tri, bary = query.query(lines.reshape(-1, 3))
+    vals = on_surface(lum[:, None], query.F, tri, bary)[:, 0].reshape(lines.shape[:3])        # (K,H,3)
+    for k in range(K):
+        val, surf = vals[k], lines[k]
+        n = ok[k].sum(1)
         # the stretch of the line on the scan around the predicted point (the scan may end
         # above the brows: a crop, a fringe of hair the scanner lost)
         i0 = int(np.argmin(np.abs(h)))
@@ -95,7 +134,7 @@ def detect_brows(query: SurfaceQuery, lum: np.ndarray, predicted: np.ndarray, up
             hi += 1
         if (hi - lo) * 0.5 < bp.min_run_mm:
             continue
-        prof = np.where(ok, val, 0.0).sum(1)[lo:hi + 1] / n[lo:hi + 1]
+        prof = np.where(ok[k], val, 0.0).sum(1)[lo:hi + 1] / n[lo:hi + 1]
         prof = np.convolve(np.pad(prof, 2, mode="edge"), np.ones(5) / 5, mode="valid")   # 2 mm box
         L = len(prof)
         m = int(np.argmin(prof))

@@ -152,8 +152,8 @@ class Params:
     arap_symmetric_weight: float = 1.0
     border_confidence_mm: float = 10.0
     arap_symmetric_samples: int = 2000
-    brow_weight: float = 0.0
-    brow_gate_mm: float = 0.0
+    brow_weight: float = 5.0
+    brow_gate_mm: float = 2.0
 
 
 @dataclass
