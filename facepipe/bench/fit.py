@@ -329,19 +329,24 @@ def benchmarks(quick: bool = False) -> list[dict]:
     # repeated in interleaved pairs (order alternating): on this shared machine one pair's ratio
     # moves by +-15 % with the other sessions' load; the records are the median pair's ratio
     one = replace(cfg, levels=1, max_sweeps=1)
-    pairs = []
+    pairs, loads = [], []
     for k in range(1 if quick else 3):
         modes = ("analytic", "numeric") if k % 2 == 0 else ("numeric", "analytic")
         got = {m: run_synth(fm, build, items[:1], replace(one, jacobian=m))[0] for m in modes}
         pairs.append((got["analytic"], got["numeric"]))
+        loads.append(round(os.getloadavg()[0], 2))
     per = [{c: (finest_iteration_ms(a["result"], c), finest_iteration_ms(n["result"], c))
             for c in ("seconds", "cpu_seconds")} for a, n in pairs]
     ratios = {c: [q[c][1] / q[c][0] for q in per] for c in ("seconds", "cpu_seconds")}
+    # each pair's two sides (ms per evaluation) and the 1-min load after it: which side moved
+    sides = {c: {"pair_analytic_ms": [round(q[c][0], 3) for q in per],
+                 "pair_numeric_ms": [round(q[c][1], 2) for q in per], "pair_load_1min": loads}
+             for c in ("seconds", "cpu_seconds")}
     mid = {c: int(np.argsort(ratios[c])[len(pairs) // 2]) for c in ratios}
     a, n = pairs[mid["seconds"]]
     ra, rn = per[mid["seconds"]]["seconds"]
     recs.append(rec("fit_speedup_analytic_vs_numeric", rn / ra, "x", "higher", analytic_ms=ra, numeric_ms=rn,
-                    pair_ratios=ratios["seconds"], pairs=len(pairs),
+                    pair_ratios=ratios["seconds"], pairs=len(pairs), **sides["seconds"],
                     analytic_evaluations=a["result"].evaluations, numeric_evaluations=n["result"].evaluations,
                     analytic_s=a["seconds"], numeric_s=n["seconds"],
                     analytic_rot_err=a["rot_deg"], numeric_rot_err=n["rot_deg"], item=items[0], levels=1,
@@ -350,7 +355,8 @@ def benchmarks(quick: bool = False) -> list[dict]:
                          "skips shape/texture columns a step does not use"))
     ca, cn = per[mid["cpu_seconds"]]["cpu_seconds"]
     recs.append(rec("fit_speedup_analytic_vs_numeric_cpu", cn / ca, "x", "higher", analytic_cpu_ms=ca,
-                    numeric_cpu_ms=cn, pair_ratios=ratios["cpu_seconds"], pairs=len(pairs), item=items[0],
+                    numeric_cpu_ms=cn, pair_ratios=ratios["cpu_seconds"], pairs=len(pairs), **sides["cpu_seconds"],
+                    item=items[0],
                     levels=1, load_1min=os.getloadavg()[0],
                     note="the same fits as fit_speedup_analytic_vs_numeric (median pair), per evaluation by "
                          "this process's CPU time (OpenCL CPU device threads included) instead of the wall clock"))
