@@ -555,3 +555,40 @@ def test_pose_and_identity_solved_together_fix_the_size_and_depth(fm):
         errs[sched[0]] = (abs(res.params.pose[5] - truth.pose[5]), abs(res.params.shape[0] - truth.shape[0]))
     assert errs["pose+identity"][0] < 6.0 and errs["pose+identity"][1] < 0.3
     assert errs["pose"][0] > 12.0 and errs["pose"][1] > 0.5
+
+
+def test_wide_outlier_patch_leaves_the_support_thin_misfit_stays(fm):
+    """blob_trim (the fit's schedule): a wide patch of residuals between blob_trim and trim
+    times the residual's scale (an occluder: a fringe of hair, a moustache, a beard; a hard
+    3-sigma trim keeps it) leaves the support; a 2-px band of the same residual (a misfit
+    edge, which the fit needs) and scattered noise stay."""
+    cam = original_camera(128, 128, CFG.focal_factor)
+    r = Renderer(fm.render, cam)
+    from facepipe.fit.crop import Crop, resample
+    from facepipe.fit.fit import build_levels
+
+    _, truth, pts = synth(fm, seed=3)
+    clean = r.render(truth).image
+    rng = np.random.default_rng(5)
+    target = clean + rng.normal(0, 0.02, clean.shape)
+    P = np.array([pts[str(k)] for k in range(68)])
+    yy, xx = np.mgrid[0:128, 0:128]
+    c = P[27:36].mean(axis=0)
+    patch = (np.abs(xx - c[0] + 12) <= 6) & (np.abs(yy - c[1]) <= 6)          # 13 x 13 px
+    band = (np.abs(xx - c[0] - 10) <= 1) & (np.abs(yy - c[1]) <= 8)           # 3 x 17 px
+    target[patch | band] -= 0.065                                             # ~2.5 x the scale (0.026)
+    target = np.clip(target, 0, 1).astype(np.float32)
+    levels = build_levels(r, *resample(target, Crop(0.0, 0.0, 128.0, 128)), cam, 1, ("R", "G", "B"))
+    kept = {}
+    for blob in (0.0, 2.0):
+        obj = Objective(r, levels, ("R", "G", "B"), cam, fm, trim=3.0)
+        obj.blob_trim, obj.blob_px, obj.blob_keep = blob, 4.0, 1.5
+        obj.set_level(0, truth)
+        S0, inside = obj.support, r.render(truth).mask
+        kept[blob] = {k: float(S0[m & inside].mean()) for k, m in (("patch", patch), ("band", band),
+                                                                   ("rest", inside & ~patch & ~band))}
+    assert kept[0.0]["patch"] > 0.8                       # the hard 3-sigma trim keeps the occluder
+    assert kept[2.0]["patch"] < 0.2
+    assert kept[2.0]["band"] > 0.8 * kept[0.0]["band"]
+    assert kept[2.0]["rest"] > 0.97 * kept[0.0]["rest"]
+

@@ -6,7 +6,10 @@ Records: fit_s_256, fit_iteration_ms_256, fit_speedup_analytic_vs_numeric (and _
 fit_synth_pose_err_deg, fit_synth_trans_err_mm, fit_synth_light_err_deg,
 fit_synth_shape_rms_mm, fit_synth_success_pct, fit_synth_trans_xy_err_mm, fit_synth_depth_err_mm,
 fit_synth_size_err_pct, fit_synth_depth_scaled_err_mm, fit_synth_shape_rms_scale_free_mm (the
-translation error is almost all depth, the scale-depth ambiguity: ``scale_depth``), fit_real_nme_pct,
+translation error is almost all depth, the scale-depth ambiguity: ``scale_depth``),
+fit_synth_occluded_{trans_err_mm,shape_rms_mm,light_err_deg,pose_err_deg} (the same fits with a dark
+fringe of hair pasted over the brows, ``fringe_occluder``; context: the same without the
+wide-outlier trim), fit_real_nme_pct,
 fit_real_nme_landmark_only_pct (with the fit stages' model, the trained one of build/model; the
 same two with the ICT-derived model: fit_real_nme_ict_pct, fit_real_nme_landmark_only_ict_pct),
 fit_nlopt_* and fit_study_* (per band set and pyramid). The synthetic records fit the ICT-derived
@@ -138,9 +141,25 @@ def synth_errors(fm, res, truth: dict, pts68: np.ndarray, jaw: str = "contour") 
             **scale_depth(fm, p.pose, p.shape, np.asarray(truth["pose"], float), np.asarray(truth["shape"], float))}
 
 
-def run_synth(fm, build: Path, items, cfg, subset=SUBSET5, start_offsets=None):
+def fringe_occluder(img: np.ndarray, pts68: np.ndarray) -> np.ndarray:
+    """``img`` (H,W,C) with a dark fringe of hair pasted over the brows and forehead (from just
+    below the brows up 0.6 outer-eye-corner distances, the brows' width + 10 % each side; grey
+    0.08 +- 0.04 in stripes): an occluder over a fifth to a quarter of the face; pts68 (68,2)
+    0-based px."""
+    iod = np.linalg.norm(pts68[36] - pts68[45])
+    out = np.array(img, np.float32, copy=True)
+    yy, xx = np.mgrid[0:out.shape[0], 0:out.shape[1]]
+    y1 = pts68[17:27, 1].mean() + 0.05 * iod
+    m = (xx >= pts68[17:27, 0].min() - 0.1 * iod) & (xx <= pts68[17:27, 0].max() + 0.1 * iod) & \
+        (yy <= y1) & (yy >= y1 - 0.6 * iod)
+    out[m] = (0.08 + 0.04 * np.sin(xx[m] * 1.3))[:, None]
+    return out
+
+
+def run_synth(fm, build: Path, items, cfg, subset=SUBSET5, start_offsets=None, occluder=None):
     """Fit each item; ``start_offsets`` (yaw rad, tx mm, ty mm) per item: start from the truth
-    moved by it with no landmarks. Returns a list of per-item error dicts."""
+    moved by it with no landmarks; ``occluder(img, pts68)``: the image is fitted with it pasted
+    (e.g. ``fringe_occluder``). Returns a list of per-item error dicts."""
     from facepipe.fit import fit_image
     from facepipe.io import read_image, read_landmarks
     from facepipe.render import Params
@@ -152,6 +171,8 @@ def run_synth(fm, build: Path, items, cfg, subset=SUBSET5, start_offsets=None):
         img = read_image(d / f"{item}.jpg")
         lm = read_landmarks(d / f"{item}.pts")
         pts68 = np.array([lm[str(i)] for i in range(68)])
+        if occluder is not None:
+            img = occluder(img, pts68)
         if start_offsets is None:
             res = fit_image(img, fm, cfg, lm, subset)
         else:
@@ -323,6 +344,17 @@ def benchmarks(quick: bool = False) -> list[dict]:
                     "lower", **ctx, note="|tz_fit / size ratio - tz_true|: the depth error of a correctly sized face"))
     recs.append(rec("fit_synth_shape_rms_scale_free_mm", np.mean([e["shape_rms_scale_free_mm"] for e in synth]),
                     "mm", "lower", **ctx, note="shape RMS after the fitted face is scaled to the true size"))
+    # an occluder: the same fits with a dark fringe of hair over the brows (fringe_occluder), with
+    # the fit's wide-outlier trim (cfg.blob_trim) and without it (blob_trim 0: the hard trim alone)
+    occ = {b: run_synth(fm, build, items, replace(cfg, blob_trim=b), occluder=fringe_occluder)
+           for b in sorted({cfg.blob_trim, 0.0}, reverse=True)}
+    for key, name, unit in (("trans_mm", "fit_synth_occluded_trans_err_mm", "mm"),
+                            ("shape_rms_mm", "fit_synth_occluded_shape_rms_mm", "mm"),
+                            ("light_deg", "fit_synth_occluded_light_err_deg", "deg"),
+                            ("rot_deg", "fit_synth_occluded_pose_err_deg", "deg")):
+        recs.append(rec(name, np.mean([e[key] for e in occ[cfg.blob_trim]]), unit, "lower", **ctx,
+                        occluder="dark fringe over the brows and forehead (bench.fit.fringe_occluder)",
+                        blob_trim=cfg.blob_trim, without_blob_trim=float(np.mean([e[key] for e in occ[0.0]]))))
     # numeric vs analytic: the same fit (one level, one sweep) side by side
     # per iteration = the schedule's seconds / its objective evaluations (normal equations or a
     # trial), the same staged fit (one level, one sweep) from the same 5 landmarks, for both

@@ -66,6 +66,9 @@ class FitConfig:
     support_px: int = 2
     support: str = "eroded"
     trim: float = 3.0
+    blob_trim: float = 2.0           # wide outliers leave the support (the schedule; stages/fit.toml)
+    blob_px: float = 8.0
+    blob_keep: float = 1.5
     photo_weight: float = 1000.0
     sigma_image: float = 0.05
     landmark_weight: float = 1.0
@@ -480,11 +483,16 @@ def fit_image(image: np.ndarray, fm: FitModel, cfg: FitConfig | None = None, lan
 
     # ---- schedule, coarse to fine -----------------------------------------------------------
     obj.adaptive_sigma = cfg.adaptive_sigma
+    obj.blob_px, obj.blob_keep = cfg.blob_px, cfg.blob_keep
     stages, costs = [], []
     n_iter = n_eval = 0
     amb, tex_solved = None, False
     best = (np.inf, p)
     for level in range(cfg.levels - 1, -1, -1):
+        # the wide-outlier trim (objective.py) once the lowest level has placed the face: the
+        # start searches and the lowest level's misfit (a wrong turn or shift) is a wide patch
+        # by construction, and the pose's signal
+        obj.blob_trim = cfg.blob_trim if level < cfg.levels - 1 or cfg.levels == 1 else 0.0
         obj.set_level(level, p)
         if level == cfg.levels - 1 and cfg.pose_rounds:
             # the basin: pose alone, the support re-chosen each round, until the pose settles

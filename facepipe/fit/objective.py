@@ -49,6 +49,22 @@ pixels outside ``S`` (the rim, where the sample's background shows through) do n
 ``S`` is re-chosen at each schedule step, so the face may grow or move by more than the
 erosion over a fit.
 
+**Outliers.** With ``trim`` a pixel whose residual (RMS over the channels) exceeds ``trim``
+times the robust scale (median / 0.6745 over ``S``) leaves ``S``. An occluder the model cannot
+make (a fringe of hair over the brows, a moustache, glasses, a hand) is a wide patch of
+residuals many of which stay under that test, and the median it inflates: the fit then
+shrinks or moves the face off it (8 synthetic images from 5 landmarks with a dark fringe
+pasted over the brows: translation error 2.6 -> 39 mm, light 0.7 -> 19 deg, shape 0.46 ->
+4.2 mm RMS). With ``blob_trim`` (set by the fit's schedule above its lowest pyramid level:
+there, and in the start searches, the misfit of a wrong turn or shift is a wide patch by
+construction and the pose's signal; from all levels on, the success from the bench's 16
+random starts without landmarks fell 93.75 -> 87.5 %) every
+(2 r + 1)^2 window (r = ``blob_px`` at the finest level, scaled per level) whose mean residual
+over ``S`` exceeds ``blob_trim`` x the scale marks its pixels above ``blob_keep`` x the scale as
+outliers too; a misfit edge's thin band (the signal the pose moves by) and scattered noise
+stay (fringe: 12.4 mm, 10.5 deg, 1.5 mm; without an occluder unchanged within the run-to-run
+spread).
+
 The photometric part runs on the device (``Renderer.jacobian``: J^T J and J^T r reduced
 there) when the bands are the model's own channels (RGB for a colour model, I for the grey
 model); other bands (H, S, V, mixes) read the per-pixel Jacobian back and apply the chain
@@ -60,7 +76,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import binary_dilation, binary_erosion
+from scipy.ndimage import binary_dilation, binary_erosion, uniform_filter
 
 from facepipe.fit import bands as bandlib
 from facepipe.fit.contour import landmark_basis
@@ -157,6 +173,8 @@ class Objective:
         self.support_px = support_px
         self.support_kind = support_kind
         self.trim, self.trimmed = trim, 0
+        self.blob_trim, self.blob_px = 0.0, 8.0   # wide-outlier trim (choose_support; the fit's schedule)
+        self.blob_keep = 1.0
         self.background = None
         self.level = len(levels) - 1
         self.support = None
@@ -219,6 +237,22 @@ class Objective:
             if scale > 0 and self.trim > 0:
                 keep = np.zeros_like(S)
                 keep[S] = e <= self.trim * scale
+                if self.blob_trim > 0:
+                    # an occluder (hair over the brows, a moustache, glasses, a hand) is a wide patch of
+                    # consistently large residuals, many of them under the hard test: where the mean
+                    # residual over a (2 blob_px + 1)^2 window (blob_px at the finest level) exceeds
+                    # blob_trim x scale, the window's pixels above the scale leave the support too; a
+                    # misfit edge's thin band (the signal the fit moves by) and scattered noise do not
+                    rad = max(1, int(round(self.blob_px * lev.scale)))
+                    emap = np.zeros(S.shape)
+                    emap[S] = e
+                    win = 2 * rad + 1
+                    cnt = uniform_filter(S.astype(np.float64), win)
+                    mean = uniform_filter(emap, win) / np.maximum(cnt, 1e-9)
+                    core = S & (cnt > 0.5) & (mean > self.blob_trim * scale)
+                    if core.any():
+                        wide = binary_dilation(core, np.ones((win, win), bool)) & (emap > self.blob_keep * scale)
+                        keep &= ~wide
                 self.trimmed = int(S.sum() - keep.sum())
                 S = keep
         self.support = S

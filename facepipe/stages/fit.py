@@ -30,7 +30,7 @@ def config(params: dict):
     from facepipe.fit import FitConfig
 
     keys = ("size", "levels", "bands", "schedule", "iterations", "max_sweeps", "fine_sweeps", "sweep_rtol", "optimizer",
-            "jacobian", "focal_factor", "crop_margin", "support", "support_px", "trim", "pose_rounds", "sigma_landmarks_px", "landmark_guard_sigmas",
+            "jacobian", "focal_factor", "crop_margin", "support", "support_px", "trim", "blob_trim", "blob_px", "blob_keep", "pose_rounds", "sigma_landmarks_px", "landmark_guard_sigmas",
             "texture_min_ambient_ratio", "adaptive_sigma", "jaw_landmarks", "face_detect", "max_unexplained",
             "max_unexplained_start")
     return FitConfig(**{k: params[k] for k in keys if k in params})
