@@ -543,3 +543,89 @@ def test_cli_cleans_one_file_and_refuses_overwriting_the_input(tmp_path, small_s
     assert out.with_suffix(".json").is_file() and np.ptp(clean.vertices[:, 0]) > 80      # mm
     bad = subprocess.run(cmd[:-1] + [str(raw)], cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode != 0 and "Traceback" not in bad.stderr
+
+
+# ----------------------------------------------------------------------------- jaw and forehead
+
+
+def _proto_landmarks(P, names=CANON):
+    return {n: P.vertices[P.landmarks68[int(n)]].copy() for n in names}
+
+
+def _turn_about(P, pts, deg):
+    """Points (K,3) of the prototype turned by ``deg`` about its jaw hinge's x axis (+: down)."""
+    H = region.jaw_hinge(P)
+    a = -np.radians(deg)
+    d = pts - H
+    out = pts.copy()
+    out[:, 1] = H[1] + np.cos(a) * d[:, 1] + np.sin(a) * d[:, 2]
+    out[:, 2] = H[2] - np.sin(a) * d[:, 1] + np.cos(a) * d[:, 2]
+    return out
+
+
+def test_size_ratio_does_not_grow_with_a_dropped_jaw():
+    """The chin trim's radius is scaled by the face's size: from the eye corners and the nose,
+    so that a dropped jaw (chin 8 and lower lip 57 lower) does not read as a larger face and
+    keep more throat. With all 13 landmarks the same scan reads 10 % larger or more."""
+    P = region.load_prototype()
+    lm = {n: 1.1 * v for n, v in _proto_landmarks(P).items()}
+    dropped = dict(lm)
+    dropped["8"] = lm["8"] + np.array([0.0, -30.0, -8.0])
+    dropped["57"] = lm["57"] + np.array([0.0, -20.0, -4.0])
+    fr, frd = region.face_frame(lm, P), region.face_frame(dropped, P)
+    assert region.size_ratio(fr, P) == pytest.approx(1.1, abs=0.01)
+    assert region.size_ratio(frd, P) == pytest.approx(1.1, abs=0.01)
+    assert region.size_ratio(frd, P, names=None) > 1.1 * 1.08          # the old scaling
+    few = {n: v for n, v in dropped.items() if n in ("36", "45", "8", "57")}   # < 3 jaw-free: all used
+    assert region.size_ratio(region.face_frame(few, P), P) > 1.1 * 1.05
+
+
+def test_jaw_turns_about_its_hinge_to_the_scans_chin():
+    """A scan whose chin, lower lip and mouth corners are the prototype's turned 20 degrees
+    about the jaw hinge, the whole face scaled 1.05 and moved: jaw_posed finds the 20 degrees, puts the
+    prototype's chin on the scan's (in the prototype's frame), turns the lower lip by the
+    full angle and leaves the eyes, the nose and the upper lip where they were; the region's
+    outline from it (face_frame with jaw_turn 1) follows the jaw's side back, where the
+    plain warp stretches it down."""
+    P = region.load_prototype()
+    L = P.landmarks68
+    lm = _proto_landmarks(P)
+    for n in ("8", "57", "48", "54"):
+        lm[n] = _turn_about(P, lm[n][None], 20.0)[0]
+    Rz = np.array([[np.cos(0.2), -np.sin(0.2), 0.0], [np.sin(0.2), np.cos(0.2), 0.0], [0.0, 0.0, 1.0]])
+    moved = {n: 1.05 * v @ Rz.T + np.array([3.0, -40.0, 500.0]) for n, v in lm.items()}
+    posed, deg = region.jaw_posed(P, moved)
+    assert deg == pytest.approx(20.0, abs=0.2)
+    assert np.linalg.norm(posed[L[8]] - lm["8"]) < 0.5
+    assert np.linalg.norm(posed[L[57]] - lm["57"]) < 0.5
+    for n in (36, 45, 30, 33, 51, 27):
+        assert np.linalg.norm(posed[L[n]] - P.vertices[L[n]]) < 1e-9
+    assert region.jaw_posed(P, {n: v for n, v in moved.items() if n != "8"})[1] == 0.0
+    assert region.jaw_posed(P, _proto_landmarks(P))[1] == pytest.approx(0.0, abs=1e-6)
+    # the jaw's side (iBUG 4, 12: above the jaw's angle) turns back, not straight down
+    plain = region.face_frame(lm, P)
+    turned = region.face_frame(lm, P, jaw_turn=1.0)
+    truth = _turn_about(P, P.vertices[L[[4, 12]]], 20.0)
+    err_plain = np.linalg.norm(plain.to_scan(plain.warped[L[[4, 12]]]) - truth, axis=1)
+    err_turned = np.linalg.norm(turned.to_scan(turned.warped[L[[4, 12]]]) - truth, axis=1)
+    assert (err_turned < 0.5 * err_plain).all() and (err_plain > 5.0).all()
+
+
+def test_forehead_outline_keeps_the_prototypes_proportion_above_the_brows():
+    """Above the brows the outline moves to the prototype placed by the similarity of the eye
+    and nose landmarks (here the prototype scaled 1.1): the forehead's top where the
+    landmarks say the face's size puts it, whatever the warp extrapolated; below the brows
+    the warp stays; weight 0 changes nothing."""
+    P = region.load_prototype()
+    V, L = P.vertices, P.landmarks68
+    lm = {n: 1.1 * v for n, v in _proto_landmarks(P).items()}
+    warped = 1.1 * V + np.where(V[:, 1:2] > 50.0, np.array([0.0, 9.0, 0.0]), 0.0)   # a warp 9 mm too high up top
+    out = region.forehead_outline(warped, lm, P, 1.0)
+    brow = 0.5 * (V[L[19], 1] + V[L[24], 1])
+    top = V[:, 1] > brow + 10.0
+    assert np.abs(out[top] - 1.1 * V[top]).max() < 1e-6
+    low = V[:, 1] < brow
+    assert np.array_equal(out[low], warped[low])
+    half = region.forehead_outline(warped, lm, P, 0.5)
+    assert np.allclose(half[top & (V[:, 1] > 50.0), 1], 1.1 * V[top & (V[:, 1] > 50.0), 1] + 4.5)
+    assert region.forehead_outline(warped, lm, P, 0.0) is warped

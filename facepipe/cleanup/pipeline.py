@@ -7,8 +7,9 @@ from the scan and its landmarks:
 1. sanity and repair (:mod:`facepipe.cleanup.repair`): units to mm, duplicates, zero-area
    faces, non-manifold edges and vertices, spikes, unreferenced vertices;
 2. face region (:mod:`facepipe.cleanup.region`): the prototype's face warped onto the
-   landmarks and refined onto the scan's own surface (:func:`~facepipe.cleanup.region.fit_to_surface`);
-   small pieces, outliers, surroundings dropped;
+   landmarks and refined onto the scan's own surface (:func:`~facepipe.cleanup.region.fit_to_surface`),
+   its outline from the prototype with its jaw turned to the scan's chin first
+   (:func:`~facepipe.cleanup.region.jaw_posed`); small pieces, outliers, surroundings dropped;
 3. holes and gaps filled by a faired radial fit (:mod:`facepipe.cleanup.surface`): one surface,
    trimmed under the chin where the prototype's face ends (:func:`~facepipe.cleanup.region.chin_floor_mm`);
 4. lips separated along the contact crease between the prototype's inner mouth corners
@@ -33,8 +34,8 @@ from scipy.spatial import cKDTree
 
 from facepipe.cleanup import lips as lipsmod
 from facepipe.cleanup.region import (Prototype, chin_floor_mm, drop_small_pieces, face_frame,
-                                     fit_to_surface, load_prototype, lower_border, mesh_geodesic_mm,
-                                     size_ratio)
+                                     fit_to_surface, forehead_outline, jaw_posed, jaw_weights, load_prototype,
+                                     lower_border, mesh_geodesic_mm, size_ratio)
 from facepipe.cleanup.remesh import remesh
 from facepipe.cleanup.repair import check_input, repair, unit_scale
 from facepipe.cleanup.surface import (cell_faces, fair_fit, fix_pinches, grid_geodesic_mm, make_grid,
@@ -56,8 +57,10 @@ class CleanupParams:
     min_piece_area_mm2: float = 40.0    # ... or less area
     landmark_max_mm: float = 10.0       # a landmark farther than this from the surface is an error
     tps_smoothing: float = 5.0          # on the |r| kernel diagonal of the prototype warp (mm; see region.fit_tps)
+    jaw_turn: float = 1.0               # the outline: the prototype's jaw turned by this share of the chin's turn (0: off)
     region_margin_mm: float = 0.0       # grow (+) or shrink (-) the prototype's outline
     forehead_margin_mm: float = 3.0     # extra growth above the brows
+    forehead_similarity: float = 0.0    # ... over the forehead this share from a similarity of eyes/nose (0: off)
     chin_margin_mm: float = 0.0         # the fitted face ends this far (mm) below the prototype's own depth under the chin (8), scaled; < -100: off
     chin_reach_mm: float = 25.0         # under the chin the region may reach this far (mm) beyond the warped prototype's border ...
     chin_tolerance_mm: float = 25.0     # ... with this radial band (mm) there ...
@@ -204,7 +207,11 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     scale = unit_scale(mesh, landmarks, p.units, path, item)
     lm = {k: np.asarray(v, np.float64) * scale for k, v in landmarks.items()}
     proto = prototype if prototype is not None else load_prototype()
-    frame = face_frame(lm, proto, p.tps_smoothing, path, item)
+    frame = face_frame(lm, proto, p.tps_smoothing, path, item, 0.0)
+    # the face region's outline comes from the prototype with its jaw turned to the scan's
+    # chin (region.jaw_posed), warped and fitted like the plain warp; the rays, their prior
+    # and the region's band stay with the plain warp
+    jaw_frame = face_frame(lm, proto, p.tps_smoothing, path, item, p.jaw_turn) if p.jaw_turn > 0 else None
     # crop to the face's neighbourhood first (the region test below needs no more), so that
     # repair and fitting work on the face only, not on the torso and background
     V0 = np.asarray(mesh.vertices, np.float64) * scale
@@ -250,11 +257,14 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         used_v = np.unique(Fk)
         rm = np.full(len(V), -1, np.int64)
         rm[used_v] = np.arange(len(used_v))
+        reaches = tuple(np.linspace(p.surface_fit_reach_mm, 0.4 * p.surface_fit_reach_mm, p.surface_fit_rounds))
         Qs = frame.to_face(V[used_v])
-        frame, fit_info = fit_to_surface(
-            frame, proto, Qs, vertex_normals(Qs, rm[Fk]),
-            tuple(np.linspace(p.surface_fit_reach_mm, 0.4 * p.surface_fit_reach_mm, p.surface_fit_rounds)),
-            p.surface_fit_normal_dot, p.surface_fit_smoothing)
+        frame, fit_info = fit_to_surface(frame, proto, Qs, vertex_normals(Qs, rm[Fk]), reaches,
+                                         p.surface_fit_normal_dot, p.surface_fit_smoothing)
+        if jaw_frame is not None:
+            Qj = jaw_frame.to_face(V[used_v])
+            jaw_frame, _ = fit_to_surface(jaw_frame, proto, Qj, vertex_normals(Qj, rm[Fk]), reaches,
+                                          p.surface_fit_normal_dot, p.surface_fit_smoothing)
     W = frame.warped
     L = proto.landmarks68
     eye_mid = 0.5 * (W[L[36]] + W[L[45]])
@@ -262,7 +272,15 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     mouth_mid = 0.5 * (W[L[48]] + W[L[54]])
     grid = make_grid(W, eye_mid + p.centre_drop * (mouth_mid - eye_mid), eye_width, p.grid_mm)
     brow_row = grid.angles(0.5 * (W[L[19]] + W[L[24]])[None])[0][0]
-    region = region_mask(grid, W, proto.border, p.region_margin_mm, p.forehead_margin_mm, brow_row)
+    # the outline (and the sideways border test below): the jaw-turned warp, and over the
+    # forehead, where no landmark is, partly the prototype placed by a similarity
+    # (the jaw-turned warp only where the prototype turns with the jaw, region.jaw_weights:
+    # above the mouth the two warps differ only by how the thin-plate spline extrapolates)
+    outline = W
+    if jaw_frame is not None:
+        outline = W + jaw_weights(proto)[:, None] * (frame.to_face(jaw_frame.to_scan(jaw_frame.warped)) - W)
+    outline = forehead_outline(outline, frame.landmarks, proto, p.forehead_similarity)
+    region = region_mask(grid, outline, proto.border, p.region_margin_mm, p.forehead_margin_mm, brow_row)
     cell_mm = grid.rho * grid.step
     # under the chin the face ends on the neck, where neither the landmarks nor the scan say
     # where (the warp's extrapolation below the chin depends on the head's pitch and the
@@ -301,7 +319,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     # a dropped jaw lies on the rays through the prototype's chin, within the radial band);
     # not under the chin's extension, which the distance along the surface trims instead
     side = vin & ~chin_ext[vi, vj]
-    vin[side] = beyond_border_mm(Q[side], W, proto.faces) <= max(p.region_margin_mm, 0.0) + p.border_slack_mm
+    vin[side] = beyond_border_mm(Q[side], outline, proto.faces) <= max(p.region_margin_mm, 0.0) + p.border_slack_mm
     # outward-facing only: the rays leave the face through its outside
     Fr = Fk[vin[Fk].all(1)]
     if len(Fr) < 100:
@@ -495,6 +513,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         "vertices_out": int(len(out_V)), "faces_out": int(len(RF)),
         "repaired": repaired, **piece_counts,
         "faces_in_region": int(len(Fr)), **fit_info,
+        "jaw_turn_deg": round(jaw_posed(proto, frame.landmarks, p.jaw_turn)[1], 2) if p.jaw_turn > 0 else 0.0,
         "holes_filled_mm2": [round(h * cell_mm ** 2, 1) for h in holes],
         "filled_area_mm2": round(float(filled_nodes.sum()) * cell_mm ** 2, 1),
         "chin_trimmed_mm2": round(chin_trimmed * cell_mm ** 2, 1),

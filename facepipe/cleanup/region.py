@@ -30,6 +30,10 @@ DEFAULT_PROTOTYPE = DATA_DIR / "prototype" / "prototype.npz"
 LEFT_RIGHT_PAIRS = (("36", "45"), ("39", "42"), ("31", "35"), ("48", "54"), ("0", "16"), ("17", "26"))
 """Landmark pairs (subject's right, subject's left) used for the handedness check."""
 
+JAW_FREE = ("36", "39", "42", "45", "30", "31", "33", "35")
+"""Landmarks that do not move with the jaw (eye corners, nose): the face's size without its
+expression's jaw drop or mouth opening."""
+
 
 @dataclass(frozen=True)
 class Prototype:
@@ -128,12 +132,14 @@ class FaceFrame:
 
 
 def face_frame(landmarks: dict[str, np.ndarray], proto: Prototype, tps_smoothing: float = 5.0,
-               path: str | Path | None = None, item: str | None = None) -> FaceFrame:
+               path: str | Path | None = None, item: str | None = None, jaw_turn: float = 0.0) -> FaceFrame:
     """Align the prototype to the scan's landmarks (names = iBUG-68 indices, points in mm).
 
     Needs at least 4 landmarks that are not all on a line, one of them off the eye/mouth
     line (e.g. the nose tip 30). Raises InputError for too few landmarks and for left/right
-    swapped landmarks (a reflection fits them better than any rotation).
+    swapped landmarks (a reflection fits them better than any rotation). ``jaw_turn`` > 0: the
+    prototype's jaw is first turned about its hinge, by this fraction of the turn that takes
+    its chin to the scan's (:func:`jaw_posed`), then warped.
     """
     names = tuple(sorted((n for n in landmarks if n.isdigit() and 0 <= int(n) < 68), key=int))
     if len(names) < 4:
@@ -143,11 +149,104 @@ def face_frame(landmarks: dict[str, np.ndarray], proto: Prototype, tps_smoothing
     if np.linalg.svd(dst - dst.mean(0), compute_uv=False)[1] < 5.0:
         raise InputError(path, f"landmarks {list(names)} lie on a line: no face frame", item)
     _check_handedness(src, dst, names, path, item)
+    base = jaw_posed(proto, dict(zip(names, dst)), jaw_turn)[0] if jaw_turn > 0 else proto.vertices
+    src = base[proto.landmarks68[[int(n) for n in names]]]
     R, t = rigid(src, dst)
     local = (dst - t) @ R
     tps = fit_tps(src, local, tps_smoothing)
-    warped = tps(proto.vertices)
+    warped = tps(base)
     return FaceFrame(R, t, warped, {n: local[i] for i, n in enumerate(names)}, names)
+
+
+JAW_OPEN_MAX_DEG = 40.0
+"""The jaw's turn (:func:`jaw_posed`) is held within +-this (degrees): beyond it the chin
+landmark is taken for an error, not for a jaw."""
+
+
+def jaw_hinge(proto: Prototype) -> np.ndarray:
+    """The prototype's jaw hinge (3,) mm, on its midplane (x = 0): as far back as the jaw
+    contour's upper ends (iBUG 0, 16, beside the ears) and as high as the nose tip (30),
+    about where the jaw joints lie in front of the ears. The hinge axis is the prototype's x."""
+    V, L = proto.vertices, proto.landmarks68
+    return np.array([0.0, V[L[30], 1], 0.5 * (V[L[0], 2] + V[L[16], 2])])
+
+
+def jaw_weights(proto: Prototype, vertices: np.ndarray | None = None) -> np.ndarray:
+    """How much (P,) in [0, 1] each prototype vertex turns with the jaw: by its angle about the
+    hinge (:func:`jaw_hinge`) in the midplane's y-z view, 0 at and above the upper lip (51),
+    1 at and below the lower lip (57), a smooth step in between. The mouth corners lie
+    farther back, at about the lower lip's angle, so they turn fully; the warp then puts
+    them on their landmarks. vertices (P,3): others in the prototype's frame (default its own)."""
+    V = proto.vertices if vertices is None else vertices
+    H, L = jaw_hinge(proto), proto.landmarks68
+
+    def ang(q: np.ndarray) -> np.ndarray:
+        return np.arctan2(q[..., 1] - H[1], q[..., 2] - H[2])
+
+    a_up, a_lo = ang(proto.vertices[L[51]]), ang(proto.vertices[L[57]])
+    u = np.clip((a_up - ang(V)) / (a_up - a_lo), 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def jaw_posed(proto: Prototype, landmarks: dict[str, np.ndarray], fraction: float = 1.0
+              ) -> tuple[np.ndarray, float]:
+    """The prototype's vertices (P,3) mm with its jaw turned about the hinge to the scan's chin,
+    and the angle turned (degrees, + = opened further than the prototype's).
+
+    landmarks: the scan's (names = iBUG-68 indices, mm, any frame). The scan's chin 8 is
+    brought into the prototype's frame by the similarity of the jaw-independent landmarks
+    (:data:`JAW_FREE`: eye corners, nose), and the angle is the turn about the hinge's x
+    axis that takes the prototype's chin there (held within +-:data:`JAW_OPEN_MAX_DEG`,
+    times ``fraction``); each vertex turns by that angle times its :func:`jaw_weights`. A
+    thin-plate warp on the landmarks alone stretches the prototype down to a dropped chin
+    and drags the jaw's sides down the neck with it; the skin of the lower face turns with
+    the jaw instead. Unchanged (angle 0) without the chin or with fewer than 3
+    jaw-independent landmarks."""
+    names = [n for n in JAW_FREE if n in landmarks]
+    if "8" not in landmarks or len(names) < 3:
+        return proto.vertices, 0.0
+    L = proto.landmarks68
+    s, R, t = similarity(proto.vertices[L[[int(n) for n in names]]], np.array([landmarks[n] for n in names]))
+    chin = (np.asarray(landmarks["8"], np.float64) - t) @ R / s      # the scan's chin, prototype frame
+    H = jaw_hinge(proto)
+    c0 = proto.vertices[L[8]] - H
+    c1 = chin - H
+    angle = float(np.arctan2(c0[1], c0[2]) - np.arctan2(c1[1], c1[2]))   # + : the chin turned down
+    angle = float(np.clip(angle, -np.radians(JAW_OPEN_MAX_DEG), np.radians(JAW_OPEN_MAX_DEG)))
+    angle *= fraction
+    a = -angle * jaw_weights(proto)
+    d = proto.vertices - H
+    cy, sy = np.cos(a), np.sin(a)
+    out = proto.vertices.copy()
+    out[:, 1] = H[1] + cy * d[:, 1] + sy * d[:, 2]
+    out[:, 2] = H[2] - sy * d[:, 1] + cy * d[:, 2]
+    return out, float(np.degrees(angle))
+
+
+def forehead_outline(warped: np.ndarray, landmarks: dict[str, np.ndarray], proto: Prototype, weight: float,
+                     ramp_mm: float = 10.0) -> np.ndarray:
+    """The warped prototype ``warped`` (P,3) (face frame, mm; ``landmarks`` the scan's in
+    the same frame) with its forehead moved toward the prototype placed by a similarity
+    alone (scale, rotation, shift of the jaw-independent landmarks :data:`JAW_FREE`): for
+    the face region's outline over the forehead (stage param forehead_similarity, off by
+    default: measured no better than moving the margin).
+
+    No landmark lies above the eyes, so above the brows the thin-plate warp and the fit to
+    the scan's surface (which moves along the normal only, not along a smooth forehead)
+    extrapolate; a similarity keeps the prototype's own proportion of forehead height to
+    eye and nose size. Vertices more than ``ramp_mm`` above the prototype's brows (iBUG 19,
+    24) take ``weight`` of the similarity's position (0: the warp, 1: the similarity), those
+    below the brows none, a linear ramp between. Fewer than 3 jaw-independent landmarks:
+    the warp unchanged."""
+    names = [n for n in JAW_FREE if n in landmarks]
+    if weight <= 0.0 or len(names) < 3:
+        return warped
+    V, L = proto.vertices, proto.landmarks68
+    s, R, t = similarity(V[L[[int(n) for n in names]]], np.array([landmarks[n] for n in names]))
+    placed = s * V @ R.T + t
+    brow = 0.5 * (V[L[19], 1] + V[L[24], 1])
+    w = weight * np.clip((V[:, 1] - brow) / max(ramp_mm, 1e-9), 0.0, 1.0)
+    return warped + w[:, None] * (placed - warped)
 
 
 def fit_to_surface(frame: FaceFrame, proto: Prototype, points: np.ndarray, normals: np.ndarray,
@@ -257,12 +356,18 @@ def chin_floor_mm(frame: FaceFrame, proto: Prototype, margin_mm: float = 0.0, ja
     return float(frame.landmarks["8"][1] - depth - margin_mm)
 
 
-def size_ratio(frame: FaceFrame, proto: Prototype) -> float:
-    """The scan's face size over the prototype's: the rms spread of the landmarks used, in
-    the face frame, over the spread of the same landmarks on the prototype (dimensionless)."""
-    names = [n for n in frame.used if n in frame.landmarks]
-    q = np.array([frame.landmarks[n] for n in names])
-    P0 = proto.vertices[proto.landmarks68[[int(n) for n in names]]]
+def size_ratio(frame: FaceFrame, proto: Prototype, names: tuple[str, ...] | None = JAW_FREE) -> float:
+    """The scan's face size over the prototype's (dimensionless): the rms spread of the
+    landmarks ``names`` (default :data:`JAW_FREE`: eye corners and nose, which do not move
+    with the jaw), in the face frame, over the spread of the same landmarks on the prototype.
+    With fewer than 3 of them on the scan, or ``names`` None, all the landmarks used: a
+    dropped jaw (chin 8, lower lip 57 lower) then reads as a larger face, by 10-20 % on
+    the simulated dropped-jaw scans."""
+    avail = [n for n in (names or ()) if n in frame.landmarks]
+    if len(avail) < 3:
+        avail = [n for n in frame.used if n in frame.landmarks]
+    q = np.array([frame.landmarks[n] for n in avail])
+    P0 = proto.vertices[proto.landmarks68[[int(n) for n in avail]]]
     return float(np.sqrt(((q - q.mean(0)) ** 2).sum() / max(((P0 - P0.mean(0)) ** 2).sum(), 1e-12)))
 
 
