@@ -188,6 +188,18 @@ def jaw_weights(proto: Prototype, vertices: np.ndarray | None = None) -> np.ndar
     return u * u * (3.0 - 2.0 * u)
 
 
+def jaw_free_similarity(proto: Prototype, landmarks: dict[str, np.ndarray]
+                        ) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """The similarity (s, R (3,3), t (3,)) that takes the prototype's jaw-independent landmarks
+    (:data:`JAW_FREE`: eye corners, nose) onto those of ``landmarks`` (names = iBUG-68
+    indices, mm, any frame); None with fewer than 3 of them."""
+    names = [n for n in JAW_FREE if n in landmarks]
+    if len(names) < 3:
+        return None
+    src = proto.vertices[proto.landmarks68[[int(n) for n in names]]]
+    return similarity(src, np.array([landmarks[n] for n in names]))
+
+
 def jaw_posed(proto: Prototype, landmarks: dict[str, np.ndarray], fraction: float = 1.0
               ) -> tuple[np.ndarray, float]:
     """The prototype's vertices (P,3) mm with its jaw turned about the hinge to the scan's chin,
@@ -202,11 +214,11 @@ def jaw_posed(proto: Prototype, landmarks: dict[str, np.ndarray], fraction: floa
     and drags the jaw's sides down the neck with it; the skin of the lower face turns with
     the jaw instead. Unchanged (angle 0) without the chin or with fewer than 3
     jaw-independent landmarks."""
-    names = [n for n in JAW_FREE if n in landmarks]
-    if "8" not in landmarks or len(names) < 3:
+    T = jaw_free_similarity(proto, landmarks)
+    if "8" not in landmarks or T is None:
         return proto.vertices, 0.0
     L = proto.landmarks68
-    s, R, t = similarity(proto.vertices[L[[int(n) for n in names]]], np.array([landmarks[n] for n in names]))
+    s, R, t = T
     chin = (np.asarray(landmarks["8"], np.float64) - t) @ R / s      # the scan's chin, prototype frame
     H = jaw_hinge(proto)
     c0 = proto.vertices[L[8]] - H
@@ -238,11 +250,11 @@ def forehead_outline(warped: np.ndarray, landmarks: dict[str, np.ndarray], proto
     24) take ``weight`` of the similarity's position (0: the warp, 1: the similarity), those
     below the brows none, a linear ramp between. Fewer than 3 jaw-independent landmarks:
     the warp unchanged."""
-    names = [n for n in JAW_FREE if n in landmarks]
-    if weight <= 0.0 or len(names) < 3:
+    T = jaw_free_similarity(proto, landmarks) if weight > 0.0 else None
+    if T is None:
         return warped
     V, L = proto.vertices, proto.landmarks68
-    s, R, t = similarity(V[L[[int(n) for n in names]]], np.array([landmarks[n] for n in names]))
+    s, R, t = T
     placed = s * V @ R.T + t
     brow = 0.5 * (V[L[19], 1] + V[L[24], 1])
     w = weight * np.clip((V[:, 1] - brow) / max(ramp_mm, 1e-9), 0.0, 1.0)
