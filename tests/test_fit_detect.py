@@ -212,7 +212,7 @@ def test_the_larger_tilted_face_beside_an_upright_one_is_chosen(fm):
     canvas = np.full((200, 360, 3), 0.45, np.float32)
     canvas[20:180, 10:170] = small
     canvas[20:180, 190:350] = ndimage.rotate(big, 25, reshape=False, order=1, mode="nearest")
-    upright = detect.group(detect.raw_detections(canvas, detect.DetectConfig(), [0.0]))
+    upright = detect.group(detect.raw_detections(canvas, detect.DetectConfig(rolls_deg=(0.0,))))
     assert all(np.hypot(b.cx - 270, b.cy - 100) > 60 for b in upright if b.votes >= 2)   # only the small one
     assert any(b.votes >= 2 and np.hypot(b.cx - 90, b.cy - 100) < 30 for b in upright)
     faces = detect.detect_faces(canvas)

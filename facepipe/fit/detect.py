@@ -114,10 +114,10 @@ def grey_uint8(image: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(g * 255.0), 0, 255).astype(np.uint8)
 
 
-def raw_detections(image: np.ndarray, cfg: DetectConfig | None = None, rolls_deg=None) -> list[tuple]:
-    """Every cascade hit of the runs at the in-plane turns ``rolls_deg`` (default
-    ``cfg.rolls_deg``): a list of (run name, cx, cy, side, roll_deg), centres and sides in
-    original pixels (renderer convention), ``image`` (H,W[,C]) float in [0, 1]."""
+def raw_detections(image: np.ndarray, cfg: DetectConfig | None = None) -> list[tuple]:
+    """Every cascade hit of the runs at the in-plane turns ``cfg.rolls_deg``: a list of (run
+    name, cx, cy, side, roll_deg), centres and sides in original pixels (renderer convention),
+    ``image`` (H,W[,C]) float in [0, 1]."""
     import cv2
 
     cfg = cfg or DetectConfig()
@@ -130,7 +130,7 @@ def raw_detections(image: np.ndarray, cfg: DetectConfig | None = None, rolls_deg
     h, w = g.shape
     mf = max(int(cfg.min_face), int(round(cfg.min_face_fraction * max(h, w))))
     hits = []
-    for roll in (cfg.rolls_deg if rolls_deg is None else rolls_deg):
+    for roll in cfg.rolls_deg:
         M = cv2.getRotationMatrix2D((w / 2, h / 2), float(roll), 1.0)
         R = g if roll == 0 else cv2.warpAffine(g, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         Mi = cv2.invertAffineTransform(M)
