@@ -5,7 +5,9 @@ when the chain has it, ``cleanup`` (which also takes the real scans through
 ``import_scans``) — through the CLI into a fresh copy of one build directory in which
 ``synth_albedo`` (a reduce every configuration shares) is already done. The wall time
 is what a user waits: process start, planning, a Dask local cluster's start and
-shutdown included. ``scans`` counts the items of the last stage, quarantined ones too (the
+shutdown included. Each configuration runs :data:`THROUGHPUT_REPEATS` times, in rounds
+over all four (so a slow spell of a shared machine hits each alike), and its record is the
+fastest run (``wall_s``; ``wall_s_runs`` lists all). ``scans`` counts the items of the last stage, quarantined ones too (the
 stage's work was done for them; a reduced-sample scan may fail a cleanup check).
 
 ``dask_task_overhead_ms``: the extra wall time per task of Dask (a local cluster started
@@ -28,7 +30,8 @@ from facepipe.config import load_pipeline
 from facepipe.runner import EXIT_FAILED_ITEMS, Runner
 
 SMALL, LARGE = 20, 120  # items of the no-work stage for the per-task overhead
-REPEATS = 3  # the fastest of this many runs of each
+REPEATS = 3  # the fastest of this many runs of each no-work stage
+THROUGHPUT_REPEATS = 3  # rounds of the four configurations; each record takes its fastest round
 CONFIGS = [  # (record name, CLI flags)
     ("scans_per_min_processes_1", ["-j", "1"]),
     ("scans_per_min_processes_2", ["-j", "2"]),
@@ -53,23 +56,31 @@ def _throughput(tmp: Path, quick: bool) -> tuple[list[dict], dict]:
     proc = run_cli(base, "run", "synth_albedo", flags=flags)
     if proc.returncode != 0:
         raise RuntimeError(f"facepipe run synth_albedo failed:\n{proc.stderr}")
+    walls: dict[str, list[float]] = {name: [] for name, _ in CONFIGS}
+    done: dict[str, tuple[int, int]] = {}
+    for _ in range(THROUGHPUT_REPEATS):  # rounds over all configurations: a slow spell hits each alike
+        for name, extra in CONFIGS:
+            build = tmp / name
+            shutil.copytree(base, build)
+            start = time.perf_counter()
+            proc = run_cli(build, "run", *stages, *extra, flags=flags)
+            walls[name].append(time.perf_counter() - start)
+            if proc.returncode not in (0, EXIT_FAILED_ITEMS):  # a quarantined scan is work done all the same
+                raise RuntimeError(f"facepipe run {' '.join(stages + extra)} failed:\n{proc.stderr}")
+            done[name] = (len(list((build / ".facepipe/manifest" / stages[-1]).glob("*.json"))),
+                          len(list((build / ".facepipe/failed" / stages[-1]).glob("*.json"))))
+            shutil.rmtree(build)
     records, seconds = [], {}
     for name, extra in CONFIGS:
-        build = tmp / name
-        shutil.copytree(base, build)
-        start = time.perf_counter()
-        proc = run_cli(build, "run", *stages, *extra, flags=flags)
-        seconds[name] = time.perf_counter() - start
-        if proc.returncode not in (0, EXIT_FAILED_ITEMS):  # a quarantined scan is work done all the same
-            raise RuntimeError(f"facepipe run {' '.join(stages + extra)} failed:\n{proc.stderr}")
-        scans = len(list((build / ".facepipe/manifest" / stages[-1]).glob("*.json")))
-        failed = len(list((build / ".facepipe/failed" / stages[-1]).glob("*.json")))
+        scans, failed = done[name]
+        seconds[name] = min(walls[name])
         records.append({"name": name, "value": 60.0 * (scans + failed) / seconds[name], "unit": "scans/min",
                         "better": "higher", "context": {"stages": "+".join(stages), "scans": scans + failed,
                                                         "quarantined": failed,
-                                                        "wall_s": round(seconds[name], 2), "flags": " ".join(extra),
+                                                        "wall_s": round(seconds[name], 2),
+                                                        "wall_s_runs": [round(w, 2) for w in walls[name]],
+                                                        "flags": " ".join(extra),
                                                         "sample": "reduced" if quick else "reduced, 10 simulated scans"}})
-        shutil.rmtree(build)
     return records, seconds
 
 
