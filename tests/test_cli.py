@@ -154,6 +154,25 @@ def test_a_failing_benchmark_module_costs_only_its_own_records(tmp_path, monkeyp
     assert "Traceback" in capsys.readouterr().err
 
 
+def test_a_generator_benchmark_module_keeps_the_records_it_yielded_before_failing(tmp_path, monkeypatch):
+    import json
+    import sys
+    import types
+
+    import facepipe.bench
+    from facepipe.errors import FacepipeError
+
+    def half_done(quick):
+        yield {"name": "first_mm", "value": 2.0, "unit": "mm", "better": "lower", "context": {}}
+        raise RuntimeError("out of memory in the second row")
+
+    monkeypatch.setitem(sys.modules, "facepipe.bench.fake_half", types.SimpleNamespace(benchmarks=half_done))
+    with pytest.raises(FacepipeError, match=r"fake_half.*second row \(1 of its records kept\)"):
+        facepipe.bench.run_all(tmp_path, only=["fake_half"])
+    kept = json.loads((tmp_path / "results.json").read_text())
+    assert [(r["name"], r["context"]["module"]) for r in kept] == [("first_mm", "fake_half")]
+
+
 def test_fit_before_the_model_is_built_says_what_to_run(tmp_path, capsys):
     from facepipe import PROJECT_ROOT
 

@@ -1,4 +1,5 @@
-"""Benchmarks: each module here defines ``benchmarks(quick: bool) -> list[record]``.
+"""Benchmarks: each module here defines ``benchmarks(quick: bool)``, returning a list of records
+or a generator yielding each record as soon as it is measured (kept if the module fails later).
 
 A record is ``{"name", "value", "unit", "better": "lower"|"higher", "context": {...}}``.
 :func:`run_all` collects them into ``results.json`` (a list of records) and a readable
@@ -83,9 +84,10 @@ def table(records: list[dict]) -> str:
 def run_all(out_dir: Path, quick: bool = False, only: list[str] | None = None) -> list[dict]:
     """Run the benchmark modules, write ``results.json`` and ``results.md``; return the records.
 
-    The files are rewritten after every module, so a module that fails (its traceback is
-    printed) loses only its own records: the others still run, and the run then ends with
-    a :class:`~facepipe.errors.FacepipeError` naming the failed modules.
+    The files are rewritten after every record, so a module that fails (its traceback is
+    printed) loses only its records not yet measured — all of them if it returns a list,
+    none of those it has yielded if it is a generator: the other modules still run, and
+    the run then ends with a :class:`~facepipe.errors.FacepipeError` naming the failed modules.
     """
     shared = machine()
     records: list[dict] = []
@@ -94,17 +96,19 @@ def run_all(out_dir: Path, quick: bool = False, only: list[str] | None = None) -
     for name in only or modules():
         start = time.time()
         print(f"bench: {name} ...", flush=True)
+        kept = len(records)
         try:
             module = importlib.import_module(f"facepipe.bench.{name}")
-            new = [check_record(rec, name) for rec in module.benchmarks(quick=quick)]
+            for rec in module.benchmarks(quick=quick):  # a list, or a generator yielding each as it is measured
+                rec = check_record(rec, name)
+                rec["context"] = {**shared, **rec["context"], "module": name, "quick": quick}
+                records.append(rec)
+                _write_results(out_dir, shared, records, failed)
         except Exception as exc:  # one module's failure must not cost the others' results
             traceback.print_exc()
-            failed[name] = f"{type(exc).__name__}: {exc}"
+            failed[name] = f"{type(exc).__name__}: {exc} ({len(records) - kept} of its records kept)"
             print(f"bench: {name} FAILED after {time.time() - start:.1f} s", flush=True)
         else:
-            for rec in new:
-                rec["context"] = {**shared, **rec["context"], "module": name, "quick": quick}
-            records += new
             print(f"bench: {name} done in {time.time() - start:.1f} s", flush=True)
         _write_results(out_dir, shared, records, failed)
     print(table(records))

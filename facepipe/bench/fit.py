@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -308,7 +309,8 @@ def rec(name, value, unit, better, **context):
     return {"name": name, "value": float(value), "unit": unit, "better": better, "context": context}
 
 
-def benchmarks(quick: bool = False) -> list[dict]:
+def benchmarks(quick: bool = False) -> Iterator[dict]:
+    """The fit records, each yielded as soon as it is measured."""
     from facepipe.fit import FitConfig
 
     build = build_dir()
@@ -317,33 +319,32 @@ def benchmarks(quick: bool = False) -> list[dict]:
     fm = load_model(build)
     cfg = FitConfig()
     items = synth_items(build, 3 if quick else None)
-    recs = []
     run_synth(fm, build, items[:1], cfg)                              # warm-up: kernels, caches
     synth = run_synth(fm, build, items, cfg)
     ctx = {"images": len(items), "size": 256, "landmarks": "5 (36,45,30,48,54)", "bands": cfg.bands,
            "levels": cfg.levels}
-    recs.append(rec("fit_s_256", np.mean([e["seconds"] for e in synth]), "s", "lower", **ctx))
+    yield rec("fit_s_256", np.mean([e["seconds"] for e in synth]), "s", "lower", **ctx)
     it_ms = np.mean([finest_iteration_ms(e["result"]) for e in synth])
-    recs.append(rec("fit_iteration_ms_256", it_ms, "ms", "lower", **ctx))
+    yield rec("fit_iteration_ms_256", it_ms, "ms", "lower", **ctx)
     for key, name, unit in (("rot_deg", "fit_synth_pose_err_deg", "deg"), ("trans_mm", "fit_synth_trans_err_mm", "mm"),
                             ("light_deg", "fit_synth_light_err_deg", "deg"),
                             ("shape_rms_mm", "fit_synth_shape_rms_mm", "mm"),
                             ("texture_rms", "fit_synth_texture_rms", "coefficient"),
                             ("landmark_px", "fit_synth_landmark_err_px", "px")):
-        recs.append(rec(name, np.mean([e[key] for e in synth]), unit, "lower", **ctx,
-                        median=float(np.median([e[key] for e in synth]))))
+        yield rec(name, np.mean([e[key] for e in synth]), unit, "lower", **ctx,
+                  median=float(np.median([e[key] for e in synth])))
     # the translation error is almost all depth: the scale-depth ambiguity (``scale_depth``)
     size_err = [100 * abs(e["size_ratio"] - 1) for e in synth]
-    recs.append(rec("fit_synth_trans_xy_err_mm", np.mean([e["trans_xy_mm"] for e in synth]), "mm", "lower", **ctx))
-    recs.append(rec("fit_synth_depth_err_mm", np.mean([abs(e["depth_err_mm"]) for e in synth]), "mm", "lower", **ctx,
-                    signed=[round(e["depth_err_mm"], 1) for e in synth]))
-    recs.append(rec("fit_synth_size_err_pct", np.mean(size_err), "%", "lower", **ctx,
-                    note="|fitted / true face size - 1| (RMS radius of the vertices): the monocular scale-depth "
-                         "ambiguity, a face s times larger s times farther gives nearly the same image"))
-    recs.append(rec("fit_synth_depth_scaled_err_mm", np.mean([e["depth_scaled_err_mm"] for e in synth]), "mm",
-                    "lower", **ctx, note="|tz_fit / size ratio - tz_true|: the depth error of a correctly sized face"))
-    recs.append(rec("fit_synth_shape_rms_scale_free_mm", np.mean([e["shape_rms_scale_free_mm"] for e in synth]),
-                    "mm", "lower", **ctx, note="shape RMS after the fitted face is scaled to the true size"))
+    yield rec("fit_synth_trans_xy_err_mm", np.mean([e["trans_xy_mm"] for e in synth]), "mm", "lower", **ctx)
+    yield rec("fit_synth_depth_err_mm", np.mean([abs(e["depth_err_mm"]) for e in synth]), "mm", "lower", **ctx,
+              signed=[round(e["depth_err_mm"], 1) for e in synth])
+    yield rec("fit_synth_size_err_pct", np.mean(size_err), "%", "lower", **ctx,
+              note="|fitted / true face size - 1| (RMS radius of the vertices): the monocular scale-depth "
+                   "ambiguity, a face s times larger s times farther gives nearly the same image")
+    yield rec("fit_synth_depth_scaled_err_mm", np.mean([e["depth_scaled_err_mm"] for e in synth]), "mm",
+              "lower", **ctx, note="|tz_fit / size ratio - tz_true|: the depth error of a correctly sized face")
+    yield rec("fit_synth_shape_rms_scale_free_mm", np.mean([e["shape_rms_scale_free_mm"] for e in synth]),
+              "mm", "lower", **ctx, note="shape RMS after the fitted face is scaled to the true size")
     # an occluder: the same fits with a dark fringe of hair over the brows (fringe_occluder), with
     # the fit's wide-outlier trim (cfg.blob_trim) and without it (blob_trim 0: the hard trim alone)
     occ = {b: run_synth(fm, build, items, replace(cfg, blob_trim=b), occluder=fringe_occluder)
@@ -352,9 +353,9 @@ def benchmarks(quick: bool = False) -> list[dict]:
                             ("shape_rms_mm", "fit_synth_occluded_shape_rms_mm", "mm"),
                             ("light_deg", "fit_synth_occluded_light_err_deg", "deg"),
                             ("rot_deg", "fit_synth_occluded_pose_err_deg", "deg")):
-        recs.append(rec(name, np.mean([e[key] for e in occ[cfg.blob_trim]]), unit, "lower", **ctx,
-                        occluder="dark fringe over the brows and forehead (bench.fit.fringe_occluder)",
-                        blob_trim=cfg.blob_trim, without_blob_trim=float(np.mean([e[key] for e in occ[0.0]]))))
+        yield rec(name, np.mean([e[key] for e in occ[cfg.blob_trim]]), unit, "lower", **ctx,
+                  occluder="dark fringe over the brows and forehead (bench.fit.fringe_occluder)",
+                  blob_trim=cfg.blob_trim, without_blob_trim=float(np.mean([e[key] for e in occ[0.0]])))
     # numeric vs analytic: the same fit (one level, one sweep) side by side
     # per iteration = the schedule's seconds / its objective evaluations (normal equations or a
     # trial), the same staged fit (one level, one sweep) from the same 5 landmarks, for both
@@ -377,22 +378,22 @@ def benchmarks(quick: bool = False) -> list[dict]:
     mid = {c: int(np.argsort(ratios[c])[len(pairs) // 2]) for c in ratios}
     a, n = pairs[mid["seconds"]]
     ra, rn = per[mid["seconds"]]["seconds"]
-    recs.append(rec("fit_speedup_analytic_vs_numeric", rn / ra, "x", "higher", analytic_ms=ra, numeric_ms=rn,
-                    pair_ratios=ratios["seconds"], pairs=len(pairs), **sides["seconds"],
-                    analytic_evaluations=a["result"].evaluations, numeric_evaluations=n["result"].evaluations,
-                    analytic_s=a["seconds"], numeric_s=n["seconds"],
-                    analytic_rot_err=a["rot_deg"], numeric_rot_err=n["rot_deg"], item=items[0], levels=1,
-                    note="median of interleaved analytic/numeric pairs; numeric differentiates only each "
-                         "step's active columns (6-8 in the pose and light steps); the analytic Jacobian "
-                         "skips shape/texture columns a step does not use"))
+    yield rec("fit_speedup_analytic_vs_numeric", rn / ra, "x", "higher", analytic_ms=ra, numeric_ms=rn,
+              pair_ratios=ratios["seconds"], pairs=len(pairs), **sides["seconds"],
+              analytic_evaluations=a["result"].evaluations, numeric_evaluations=n["result"].evaluations,
+              analytic_s=a["seconds"], numeric_s=n["seconds"],
+              analytic_rot_err=a["rot_deg"], numeric_rot_err=n["rot_deg"], item=items[0], levels=1,
+              note="median of interleaved analytic/numeric pairs; numeric differentiates only each "
+                   "step's active columns (6-8 in the pose and light steps); the analytic Jacobian "
+                   "skips shape/texture columns a step does not use")
     ca, cn = per[mid["cpu_seconds"]]["cpu_seconds"]
-    recs.append(rec("fit_speedup_analytic_vs_numeric_cpu", cn / ca, "x", "higher", analytic_cpu_ms=ca,
-                    numeric_cpu_ms=cn, pair_ratios=ratios["cpu_seconds"], pairs=len(pairs), **sides["cpu_seconds"],
-                    item=items[0],
-                    levels=1, load_1min=os.getloadavg()[0],
-                    note="the same fits as fit_speedup_analytic_vs_numeric (median pair), per evaluation by "
-                         "this process's CPU time (OpenCL CPU device threads included) instead of the wall clock"))
-    recs.append(full_jacobian_speedup(fm, build, items[0]))
+    yield rec("fit_speedup_analytic_vs_numeric_cpu", cn / ca, "x", "higher", analytic_cpu_ms=ca,
+              numeric_cpu_ms=cn, pair_ratios=ratios["cpu_seconds"], pairs=len(pairs), **sides["cpu_seconds"],
+              item=items[0],
+              levels=1, load_1min=os.getloadavg()[0],
+              note="the same fits as fit_speedup_analytic_vs_numeric (median pair), per evaluation by "
+                   "this process's CPU time (OpenCL CPU device threads included) instead of the wall clock")
+    yield full_jacobian_speedup(fm, build, items[0])
     # success from perturbed starts, no landmarks
     # two random starts per image (the first draw is the one of earlier benches)
     rng = np.random.default_rng(11)
@@ -403,28 +404,28 @@ def benchmarks(quick: bool = False) -> list[dict]:
     pert = run_synth(fm, build, pitems, cfg, start_offsets=starts)
     ok = [e["rot_deg"] < 3 and e["landmark_px"] < 3 for e in pert]
     loc = run_synth(fm, build, pitems, replace(cfg, start_search="cost"), start_offsets=starts)
-    recs.append(rec("fit_synth_success_pct_local_search", 100 * np.mean(
+    yield rec("fit_synth_success_pct_local_search", 100 * np.mean(
         [e["rot_deg"] < 3 and e["landmark_px"] < 3 for e in loc]), "%", "higher", starts=len(pitems),
         search="cost: 125-point yaw x tx x ty grid scored on the start's dilated silhouette, default light",
         seconds=float(np.mean([e["seconds"] for e in loc])),
-        mean_rot_err=float(np.mean([e["rot_deg"] for e in loc]))))
-    recs.append(rec("fit_synth_success_pct", 100 * np.mean(ok), "%", "higher", images=len(items), starts_n=len(pitems),
-                    search=cfg.start_search, seconds=float(np.mean([e["seconds"] for e in pert])),
-                    starts="truth + yaw U(-20,20) deg, tx, ty U(-30,30) mm, default light, no landmarks",
-                    success="rotation error < 3 deg and mean landmark error < 3 px",
-                    mean_rot_err=float(np.mean([e["rot_deg"] for e in pert]))))
+        mean_rot_err=float(np.mean([e["rot_deg"] for e in loc])))
+    yield rec("fit_synth_success_pct", 100 * np.mean(ok), "%", "higher", images=len(items), starts_n=len(pitems),
+              search=cfg.start_search, seconds=float(np.mean([e["seconds"] for e in pert])),
+              starts="truth + yaw U(-20,20) deg, tx, ty U(-30,30) mm, default light, no landmarks",
+              success="rotation error < 3 deg and mean landmark error < 3 px",
+              mean_rot_err=float(np.mean([e["rot_deg"] for e in pert])))
     band = run_synth(fm, build, pitems, replace(cfg, support="band", support_px=3), start_offsets=starts)
-    recs.append(rec("fit_synth_success_pct_band_support", 100 * np.mean(
+    yield rec("fit_synth_success_pct_band_support", 100 * np.mean(
         [e["rot_deg"] < 3 and e["landmark_px"] < 3 for e in band]), "%", "higher", images=len(items),
         support="silhouette dilated by 3 px, background colour off the face",
-        mean_rot_err=float(np.mean([e["rot_deg"] for e in band]))))
+        mean_rot_err=float(np.mean([e["rot_deg"] for e in band])))
     # nlopt alternative
     nl = run_synth(fm, build, items[:3], replace(cfg, optimizer="nlopt"))
-    recs.append(rec("fit_nlopt_s_256", np.mean([e["seconds"] for e in nl]), "s", "lower", images=len(nl)))
-    recs.append(rec("fit_nlopt_pose_err_deg", np.mean([e["rot_deg"] for e in nl]), "deg", "lower", images=len(nl),
-                    lm_pose_err_deg=float(np.mean([e["rot_deg"] for e in synth[:3]]))))
-    recs.append(rec("fit_nlopt_landmark_err_px", np.mean([e["landmark_px"] for e in nl]), "px", "lower",
-                    images=len(nl), lm_landmark_err_px=float(np.mean([e["landmark_px"] for e in synth[:3]]))))
+    yield rec("fit_nlopt_s_256", np.mean([e["seconds"] for e in nl]), "s", "lower", images=len(nl))
+    yield rec("fit_nlopt_pose_err_deg", np.mean([e["rot_deg"] for e in nl]), "deg", "lower", images=len(nl),
+              lm_pose_err_deg=float(np.mean([e["rot_deg"] for e in synth[:3]])))
+    yield rec("fit_nlopt_landmark_err_px", np.mean([e["landmark_px"] for e in nl]), "px", "lower",
+              images=len(nl), lm_landmark_err_px=float(np.mean([e["landmark_px"] for e in synth[:3]])))
     # real photos: with the model the fit stages use (the trained one: fit_real_nme_pct, what
     # `make fit` does) and with the ICT-derived model the synthetic images were made with (_ict)
     if (build / "photos").is_dir():
@@ -438,13 +439,13 @@ def benchmarks(quick: bool = False) -> list[dict]:
             dfull, dlmo = {}, {}
             full = real_nme(model, build, cfg, False, dfull)
             lmo = real_nme(model, build, cfg, True, dlmo)
-            recs.append(rec(f"fit_real_nme{suffix}_pct", np.mean(list(full.values())), "%", "lower", per_photo=full,
-                            given="5 landmarks", jaw_landmarks=cfg.jaw_landmarks, model=what, **regions(dfull)))
-            recs.append(rec(f"fit_real_nme_landmark_only{suffix}_pct", np.mean(list(lmo.values())), "%", "lower",
-                            per_photo=lmo, given="5 landmarks, pose from landmarks only",
-                            jaw_landmarks=cfg.jaw_landmarks, model=what, **regions(dlmo)))
+            yield rec(f"fit_real_nme{suffix}_pct", np.mean(list(full.values())), "%", "lower", per_photo=full,
+                      given="5 landmarks", jaw_landmarks=cfg.jaw_landmarks, model=what, **regions(dfull))
+            yield rec(f"fit_real_nme_landmark_only{suffix}_pct", np.mean(list(lmo.values())), "%", "lower",
+                      per_photo=lmo, given="5 landmarks, pose from landmarks only",
+                      jaw_landmarks=cfg.jaw_landmarks, model=what, **regions(dlmo))
         if trained is not None:
-            recs.append(real_nme_no_landmarks(trained, build, cfg))
+            yield real_nme_no_landmarks(trained, build, cfg)
     # band and pyramid study
     study_items = items[:2] if quick else items[:4]
     for bands in ("I", "RGB", "HSV", "ISV", "RGBS"):
@@ -454,9 +455,8 @@ def benchmarks(quick: bool = False) -> list[dict]:
             es = run_synth(fm, build, study_items, c)
             dt = (time.perf_counter() - t0) / len(study_items)
             tag = f"{bands}_L{levels}"
-            recs.append(rec(f"fit_study_{tag}_landmark_err_px", np.mean([e["landmark_px"] for e in es]), "px",
-                            "lower", bands=bands, levels=levels, images=len(es), seconds=dt,
-                            rot_err_deg=float(np.mean([e["rot_deg"] for e in es])),
-                            shape_rms_mm=float(np.mean([e["shape_rms_mm"] for e in es])),
-                            light_err_deg=float(np.mean([e["light_deg"] for e in es]))))
-    return recs
+            yield rec(f"fit_study_{tag}_landmark_err_px", np.mean([e["landmark_px"] for e in es]), "px",
+                      "lower", bands=bands, levels=levels, images=len(es), seconds=dt,
+                      rot_err_deg=float(np.mean([e["rot_deg"] for e in es])),
+                      shape_rms_mm=float(np.mean([e["shape_rms_mm"] for e in es])),
+                      light_err_deg=float(np.mean([e["light_deg"] for e in es])))
