@@ -575,3 +575,68 @@ def test_brows_in_the_colour_pull_the_brow_vertices(proto, deformed_scan):
     assert abs(got) < 2.0, (got, before, with_c.notes)
     assert before < -4.0, before
     assert any("brows from the scan's colour" in n and "used 18" in n for n in with_c.notes), with_c.notes
+
+
+def _lip_colours(V: np.ndarray, border_y: np.ndarray, ramp_mm: float = 2.0, lip=(0.6, 0.35, 0.35),
+                 skin=(0.6, 0.45, 0.4)) -> np.ndarray:
+    """Per-vertex RGB (N,3): ``lip`` below ``border_y`` (N,) mm (the vertex's own border height),
+    ``skin`` above, a linear ramp ``ramp_mm`` wide centred on the border (its mid crossing)."""
+    u = np.clip((V[:, 1] - border_y) / ramp_mm + 0.5, 0.0, 1.0)[:, None]
+    return (1 - u) * np.asarray(lip) + u * np.asarray(skin)
+
+
+def test_lip_detector_finds_the_red_border_and_refuses_faint_or_lone_ones():
+    """detect_lips on a sheet whose lower part is redder (border at y = 5 mm): from predictions
+    3 mm too low and 3.5 mm too high, walking up, it returns points on the border (within
+    0.3 mm), moved along the walk only; a redness step of 3 % (below min_contrast) gives
+    nothing; a point whose shift disagrees with the rest of its lip is dropped."""
+    from facepipe.register.lips import detect_lips, redness
+    from facepipe.register.surface import SurfaceQuery
+
+    V, F, _ = _band_sheet(10.0)
+    q = SurfaceQuery(V, F)
+    up, lat = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    pred = np.array([[-10.0, 2.0, 0.0], [0.0, 2.0, 0.0], [10.0, 2.0, 0.0], [14.0, 2.0, 0.0]])
+    red = redness(_lip_colours(V, np.full(len(V), 5.0)))
+    for dy in (0.0, 6.5):                          # 3 mm too low, 3.5 mm too high
+        pts, c = detect_lips(q, red, pred + [0.0, dy, 0.0], up, lat)
+        assert np.isfinite(pts).all(), (dy, pts)
+        np.testing.assert_allclose(pts[:, 1], 5.0, atol=0.3)
+        np.testing.assert_allclose(pts[:, 0], pred[:, 0], atol=1e-6)
+        assert (c > 0.06).all()
+    faint = redness(_lip_colours(V, np.full(len(V), 5.0), lip=(0.6, 0.43, 0.39)))
+    pts, c = detect_lips(q, faint, pred, up, lat)
+    assert np.isnan(pts).all() and (c == 0).all()
+    # the border 3.5 mm higher under the last point only: it disagrees with the other three
+    red2 = redness(_lip_colours(V, np.where(V[:, 0] > 12.0, 5.5, 2.0)))
+    pts, _ = detect_lips(q, red2, pred, up, lat)
+    assert np.isfinite(pts[:3]).all() and np.isnan(pts[3]).all()
+
+
+def test_lips_in_the_colour_pull_the_lip_border_vertices(proto, deformed_scan):
+    """The whole path: the scan coloured with a red upper lip whose border lies 3 mm above the
+    upper-lip points 49-53's true places - registered with the colours and lip_weight 5, the
+    prototype's vertices 49, 50, 52, 53 end within 1 mm (median, along up) of that border, and a
+    note says which were used, while the inner contour 61-63 stays within 0.25 mm of where the
+    geometry puts it; with lip_weight 0 the outer points stay there too (~3 mm below the border)."""
+    V, F, lm, truth = deformed_scan
+    names = ["48", "49", "50", "51", "52", "53", "54"]
+    bp = truth[[proto.landmarks[n] for n in names]]
+    order = np.argsort(bp[:, 0])
+    border = np.interp(V[:, 0], bp[order, 0], bp[order, 1]) + 3.0               # the fixture's y is up
+    near = (np.abs(V[:, 0] - bp[:, 0].mean()) < 40) & (V[:, 1] > bp[:, 1].min() - 12) & (V[:, 2] > -650)
+    colors = np.where(near[:, None], _lip_colours(V, border), np.array([0.6, 0.45, 0.4]))
+    idx = [proto.landmarks[n] for n in ("49", "50", "52", "53")]
+    target = np.interp(truth[idx, 0], bp[order, 0], bp[order, 1]) + 3.0
+    with_c = register(V, F, lm, proto, Params(method="dense", lip_weight=5.0), scan_colors=colors)
+    off = register(V, F, lm, proto, Params(method="dense", lip_weight=0.0), scan_colors=colors)
+    got = np.median(with_c.vertices[idx, 1] - target)
+    before = np.median(off.vertices[idx, 1] - target)
+    assert abs(got) < 1.0, (got, before, with_c.notes)
+    assert before < -2.0, before
+    assert any("lips from the scan's colour" in n and "used 49" in n for n in with_c.notes), with_c.notes
+    # the inner contour of the upper lip is held where the first refinement put it (~ the
+    # geometry's place): the colour moves the outer edge only
+    inner = [proto.landmarks[n] for n in ("61", "62", "63")]
+    moved = np.median(np.abs(with_c.vertices[inner, 1] - off.vertices[inner, 1]))
+    assert moved < 0.25, moved                 # measured 0.11 (0.44 without the hold)

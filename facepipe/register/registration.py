@@ -117,6 +117,12 @@ class Params:
     second refinement from the same start, only where its median shift along the face's up
     axis exceeds this (the search errs ~1.6 mm per point: a brow the geometry already placed
     is left alone); 0: the brows searched near the start and always used.
+    lip_weight: weight of each outer-lip border point found in the scan's colour
+    (:func:`~facepipe.register.lips.detect_lips`, prototype landmarks 49-53, 55-59: lips redder
+    than skin) as an extra soft landmark of the second refinement, and of the inner-contour
+    points that then hold the lip's inner edge (:func:`_lips`); 0 or no colour: none.
+    lip_gate_mm: a lip is used only where its found points' median shift along their lines
+    (the face's up axis) from the first refinement's exceeds this (mm).
     """
 
     method: str = "dense"
@@ -154,6 +160,8 @@ class Params:
     arap_symmetric_samples: int = 2000
     brow_weight: float = 5.0
     brow_gate_mm: float = 2.0
+    lip_weight: float = 0.0
+    lip_gate_mm: float = 1.0
 
 
 @dataclass
@@ -619,9 +627,11 @@ def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: 
                 X1, flags1 = _arap(scan, proto, used, scan_landmarks, params, X, flags)
                 extra = _brows(scan, proto, used, scan_landmarks, params, X1, scan_colors, notes,
                                gate_mm=params.brow_gate_mm)
+                extra.update(_lips(scan, proto, used, scan_landmarks, params, X1, scan_colors, notes))
                 X, flags = _arap(scan, proto, used, scan_landmarks, params, X, flags, extra) if extra else (X1, flags1)
             else:
                 extra = _brows(scan, proto, used, scan_landmarks, params, X, scan_colors, notes)
+                extra.update(_lips(scan, proto, used, scan_landmarks, params, X, scan_colors, notes))
                 X, flags = _arap(scan, proto, used, scan_landmarks, params, X, flags, extra)
         d2 = np.zeros(P)
     elif method == "rigid_icp":
@@ -733,6 +743,48 @@ def _brows(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: n
     found = {n: (p, params.brow_weight) for n, p in zip(names, pts) if np.isfinite(p).all()}
     notes.append(f"brows from the scan's colour: {n_found} of {len(names)} points found, used "
                  f"{', '.join(found) or 'none'}{gated}")
+    return found
+
+
+def _lips(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: np.ndarray,
+          colors: np.ndarray | None, notes: list[str]) -> dict[str, tuple[np.ndarray, float]]:
+    """The lips' outer border points (prototype landmarks 49-53, 55-59 that are not among the
+    used ones) found in the scan's colour near their places in ``X`` (P,3) (the refinement's
+    result; :func:`facepipe.register.lips.detect_lips`), as extra landmarks {name: (position
+    (3,) mm, ``lip_weight``)}. A lip (upper or lower) is used only where the median shift of
+    its found points along their lines exceeds ``lip_gate_mm`` (the search errs ~1.7 mm per
+    point: a lip the geometry already placed is left alone); the used lip's inner contour
+    (61-63 above, 65-67 below) is then held at its place in ``X`` with the same weight. Empty
+    without colour, with ``lip_weight`` 0, or where the prototype has no such landmarks."""
+    from facepipe.register.lips import LOWER_LIP, UPPER_LIP, detect_lips, redness
+
+    if params.lip_weight <= 0 or colors is None:
+        return {}
+    colors = np.asarray(colors)
+    if colors.ndim != 2 or len(colors) != len(scan.V) or colors.shape[1] < 3:
+        notes.append(f"lips: scan colours of shape {colors.shape} do not match its {len(scan.V)} vertices, not used")
+        return {}
+    _, R, _ = rest_similarity(proto, used, scan_lm, params)        # the prototype's axes: x left, y up
+    red = redness(colors)
+    found, n_found, n_all = {}, 0, 0
+    inner_of = {UPPER_LIP: ("61", "62", "63"), LOWER_LIP: ("65", "66", "67")}
+    for lip, sign in ((UPPER_LIP, 1.0), (LOWER_LIP, -1.0)):
+        names = [n for n in lip if n in proto.landmarks and n not in used]
+        if not names:
+            continue
+        pred = X[[proto.landmarks[n] for n in names]]
+        pts, _ = detect_lips(scan.query, red, pred, sign * R[:, 1], R[:, 0])
+        ok = np.isfinite(pts).all(1)
+        n_found += int(ok.sum())
+        n_all += len(names)
+        if ok.any() and abs(float(np.median(((pts[ok] - pred[ok]) * (sign * R[:, 1])).sum(1)))) > params.lip_gate_mm:
+            found.update({n: (p, params.lip_weight) for n, p, o in zip(names, pts, ok) if o})
+            # the lip's inner contour held where the refinement put it: the colour border moves
+            # the outer edge, not the whole lip (on james the inner points followed it, 2-4 mm off)
+            inner = [n for n in inner_of[lip] if n in proto.landmarks and n not in used]
+            found.update({n: (X[proto.landmarks[n]], params.lip_weight) for n in inner})
+    notes.append(f"lips from the scan's colour: {n_found} of {n_all} points found, used {', '.join(found) or 'none'}"
+                 f" (a lip within {params.lip_gate_mm:g} mm of the refinement's along its lines is not used)")
     return found
 
 
