@@ -22,7 +22,8 @@ context), and the ablations (:data:`ABLATIONS`): ``geodesic_embeddings`` (code m
 ``geodesic``: the stage's configuration started from the conditioning-gated
 geodesic-embedding candidates), ``geodesic_no_refine`` (no ARAP refinement) and
 ``geodesic_prior02`` (the refinement's first pull towards its start, 0.2), ``geodesic_no_brows``
-(no eyebrows from the scan's colour: the default before day 5),
+(no eyebrows from the scan's colour: the default before day 5), ``geodesic_lips`` (the outer-lip
+border from the scan's colour as extra soft landmarks, stage param lip_weight 5: measured, off by default),
 ``geodesic_one_sided`` (the day-3 starting default: no scan-to-prototype term, landmark weight 5) and
 ``geodesic_border_face`` (the earlier border rule: closest points on a border triangle within
 1 mm / 2.5 mm still used, i.e. vertices beyond the scan's border snapped inwards onto it) and
@@ -66,6 +67,7 @@ METHODS = ("paper", "geodesic", "euclidean", "single_embedding", "rigid_icp", "n
 # ablation rows: the stage's configuration with these parameters changed
 ABLATIONS = {"geodesic_embeddings": {"method": "geodesic"},       # started from the gated embeddings
              "geodesic_no_brows": {"brow_weight": 0.0},            # before day 5: no brows from the colour
+             "geodesic_lips": {"lip_weight": 5.0},                 # the lips' border from the colour (off by default)
              "geodesic_border_face": {"border": "face"},           # before: near-border closest points snapped inwards
              "geodesic_no_refine": {"refine": "none"},            # TPS + closest point + TPS re-warp only
              # day-3 starting default: one-sided closest-point term, landmark weight 5
