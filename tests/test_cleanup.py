@@ -629,3 +629,84 @@ def test_forehead_outline_keeps_the_prototypes_proportion_above_the_brows():
     half = region.forehead_outline(warped, lm, P, 0.5)
     assert np.allclose(half[top & (V[:, 1] > 50.0), 1], 1.1 * V[top & (V[:, 1] > 50.0), 1] + 4.5)
     assert region.forehead_outline(warped, lm, P, 0.0) is warped
+
+
+def _browed_prototype(P, edge_mm):
+    """The prototype upsampled once (a finer mesh than the prototype the warp moves), turned
+    10 degrees about y and moved, coloured skin with a dark band (cos² dip, 8 mm high) over the
+    brows whose upper edge lies ``edge_mm`` above the prototype's brow points (iBUG 17-26,
+    interpolated across x); returns (vertices, faces, colours (N,3), the 13 landmarks)."""
+    import igl
+
+    V, F = igl.upsample(P.vertices, P.faces.astype(np.int64), 1)
+    V, F = np.asarray(V), np.asarray(F, np.int64)
+    bp = P.vertices[P.landmarks68[17:27]]
+    order = np.argsort(bp[:, 0])
+    edge = np.interp(V[:, 0], bp[order, 0], bp[order, 1]) + edge_mm
+    u = (V[:, 1] - (edge - 2.0)) / 8.0
+    inside = (np.abs(u) < 0.5) & (V[:, 0] > bp[:, 0].min() - 3) & (V[:, 0] < bp[:, 0].max() + 3) & (V[:, 2] > 0)
+    lum = np.where(inside, 0.6 - 0.45 * np.cos(np.pi * u) ** 2, 0.6)
+    a = np.radians(10.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([4.0, -20.0, 300.0])
+    lm = {n: P.vertices[P.landmarks68[int(n)]] @ R.T + t for n in CANON}
+    return V @ R.T + t, F, np.repeat(lum[:, None], 3, 1), lm
+
+
+def test_brow_lift_reads_how_far_the_brows_lie_above_the_warps():
+    """brow_lift_mm on the prototype's own surface (landmarks exact, so the warp puts the
+    brows where the prototype has them) with the brow band's upper edge 5 mm above them, or
+    3 mm below: the lift read is +5 / -3 mm (within 1 mm), from several of the 8 points;
+    without colours, or with the brows among the scan's landmarks (not searched), 0 and none."""
+    P = region.load_prototype()
+    for edge in (5.0, -3.0):
+        V, F, C, lm = _browed_prototype(P, edge)
+        fr = region.face_frame(lm, P)
+        lift, n = region.brow_lift_mm(fr, P, V, F, C)
+        assert lift == pytest.approx(edge, abs=1.0) and n >= 4, (edge, lift, n)
+    assert region.brow_lift_mm(fr, P, V, F, None) == (0.0, 0)
+    browed = {str(i): fr.warped[P.landmarks68[i]] for i in range(17, 27)}
+    annotated = region.FaceFrame(fr.R, fr.t, fr.warped, {**fr.landmarks, **browed}, fr.used)
+    assert region.brow_lift_mm(annotated, P, V, F, C) == (0.0, 0)
+    w = region.forehead_weights(P)
+    brow = 0.5 * (P.vertices[P.landmarks68[19], 1] + P.vertices[P.landmarks68[24], 1])
+    assert (w[P.vertices[:, 1] <= brow] == 0).all() and (w[P.vertices[:, 1] >= brow + 10.0] == 1).all()
+
+
+def test_region_margin_counts_between_grid_steps():
+    """The region's margin is measured to the outline's polygon, not node to node: on the
+    1.5 mm grid margins of 0, 0.5, 1 and 1.5 mm give ever larger regions (node to node, the
+    first three were the same), a shrinking margin a smaller one; polygon_distance is the
+    distance to the nearest edge."""
+    P = region.load_prototype()
+    W, L = P.vertices, P.landmarks68
+    g = surface.make_grid(W, 0.5 * (W[L[36]] + W[L[45]]), float(np.linalg.norm(W[L[36]] - W[L[45]])), 1.5)
+    sizes = [int(surface.region_mask(g, W, P.border, m, 0.0, 1e9).sum()) for m in (-1.0, 0.0, 0.5, 1.0, 1.5)]
+    assert all(a < b for a, b in zip(sizes, sizes[1:])), sizes
+    top = surface.region_mask(g, W, P.border, 0.0, 2.0, g.shape[0] / 2)     # the extra margin above a row only
+    base = surface.region_mask(g, W, P.border, 0.0, 0.0, 1e9)
+    assert (top[: g.shape[0] // 2] == base[: g.shape[0] // 2]).all() and top.sum() > base.sum()
+    square = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
+    np.testing.assert_allclose(surface.polygon_distance(np.array([[1.0, 1.0], [3.0, 1.0], [1.0, -0.5], [3.0, 3.0]]),
+                                                        square), [1.0, 1.0, 0.5, np.sqrt(2.0)])
+
+
+def test_refit_with_less_fairing_follows_a_crease_and_still_drops_a_flap():
+    """final_smoothness: the robust weights come from the first fit, the refit is faired less.
+    A V-groove 3 mm deep and 6 nodes wide (an eyelid's crease): the stiff fit (0.3) bridges
+    its bottom by 0.4 mm, the refit at 0.05 by less than half that; a 10 mm flap elsewhere is
+    left out of the refit all the same; None refits with the first fit's weight."""
+    g = surface.Grid(np.zeros(3), -0.3, -0.3, 0.01, (61, 61), 100.0)
+    I, J = np.mgrid[0:61, 0:61]
+    rows, cols = I.ravel().astype(float), J.ravel().astype(float)
+    groove = 100.0 - 3.0 * np.clip(1 - np.abs(cols - 40) / 3.0, 0, None)
+    flap = (np.abs(rows - 30) < 3) & (np.abs(cols - 15) < 3)
+    R, C = np.r_[rows, rows[flap]], np.r_[cols, cols[flap]]
+    r = np.r_[groove, np.full(flap.sum(), 110.0)]
+    w, mask = np.ones(len(r)), np.ones((61, 61), bool)
+    stiff, _ = surface.fair_fit(g, mask, R, C, r, w, 0.3, 0.8, reject_mm=4.0)
+    same, _ = surface.fair_fit(g, mask, R, C, r, w, 0.3, 0.8, reject_mm=4.0, final_smoothness=0.3)
+    soft, _ = surface.fair_fit(g, mask, R, C, r, w, 0.3, 0.8, reject_mm=4.0, final_smoothness=0.05)
+    np.testing.assert_allclose(same, stiff, atol=1e-6)
+    assert stiff[30, 40] - 97.0 > 0.3 and soft[30, 40] - 97.0 < 0.5 * (stiff[30, 40] - 97.0)
+    assert abs(soft[30, 15] - 100.0) < 0.1

@@ -9,7 +9,9 @@ from the scan and its landmarks:
 2. face region (:mod:`facepipe.cleanup.region`): the prototype's face warped onto the
    landmarks and refined onto the scan's own surface (:func:`~facepipe.cleanup.region.fit_to_surface`),
    its outline from the prototype with its jaw turned to the scan's chin first
-   (:func:`~facepipe.cleanup.region.jaw_posed`); small pieces, outliers, surroundings dropped;
+   (:func:`~facepipe.cleanup.region.jaw_posed`) and, over the forehead, moved with the
+   eyebrows seen in the scan's colour (:func:`~facepipe.cleanup.region.brow_lift_mm`);
+   small pieces, outliers, surroundings dropped;
 3. holes and gaps filled by a faired radial fit (:mod:`facepipe.cleanup.surface`): one surface,
    trimmed under the chin where the prototype's face ends (:func:`~facepipe.cleanup.region.chin_floor_mm`);
 4. lips separated along the contact crease between the prototype's inner mouth corners
@@ -33,9 +35,9 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from facepipe.cleanup import lips as lipsmod
-from facepipe.cleanup.region import (Prototype, chin_floor_mm, drop_small_pieces, face_frame,
-                                     fit_to_surface, forehead_outline, jaw_posed, jaw_weights, load_prototype,
-                                     lower_border, mesh_geodesic_mm, size_ratio)
+from facepipe.cleanup.region import (Prototype, brow_lift_mm, chin_floor_mm, drop_small_pieces, face_frame,
+                                     fit_to_surface, forehead_outline, forehead_weights, jaw_posed, jaw_weights,
+                                     load_prototype, lower_border, mesh_geodesic_mm, size_ratio)
 from facepipe.cleanup.remesh import remesh
 from facepipe.cleanup.repair import check_input, repair, unit_scale
 from facepipe.cleanup.surface import (cell_faces, fair_fit, fix_pinches, grid_geodesic_mm, make_grid,
@@ -59,8 +61,9 @@ class CleanupParams:
     tps_smoothing: float = 5.0          # on the |r| kernel diagonal of the prototype warp (mm; see region.fit_tps)
     jaw_turn: float = 1.0               # the outline: the prototype's jaw turned by this share of the chin's turn (0: off)
     region_margin_mm: float = 0.0       # grow (+) or shrink (-) the prototype's outline
-    forehead_margin_mm: float = 3.0     # extra growth above the brows
+    forehead_margin_mm: float = 0.1     # extra growth above the brows (mm, to the outline polygon)
     forehead_similarity: float = 0.0    # ... over the forehead this share from a similarity of eyes/nose (0: off)
+    brow_follow: float = 1.0            # the outline above the brows moves up this share of the brows' lift seen in the colour (0: off)
     chin_margin_mm: float = 0.0         # the fitted face ends this far (mm) below the prototype's own depth under the chin (8), scaled; < -100: off
     chin_reach_mm: float = 25.0         # under the chin the region may reach this far (mm) beyond the warped prototype's border ...
     chin_tolerance_mm: float = 25.0     # ... with this radial band (mm) there ...
@@ -75,7 +78,8 @@ class CleanupParams:
     border_slack_mm: float = 3.0        # data sideways beyond the warped prototype's border by more is dropped
     grid_mm: float = 1.5                # spacing of the radial fit's grid
     centre_drop: float = 0.5            # the rays' centre: from eye level (0) toward the mouth (1)
-    smoothness: float = 0.3             # fairing weight (relative to the data weight per node)
+    smoothness: float = 0.3             # fairing weight of the first fit (relative to the data weight per node)
+    final_smoothness: float = 0.05      # ... of the refit, with the robust weights from the first fit
     huber_mm: float = 0.8               # robust fit: residuals beyond this are down-weighted
     reject_mm: float = 4.0              # ... and beyond this left out of the refit (flaps, spikes); 0: never
     gap_mm: float = 12.0                # shadow gaps up to this width are bridged
@@ -280,6 +284,11 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
     if jaw_frame is not None:
         outline = W + jaw_weights(proto)[:, None] * (frame.to_face(jaw_frame.to_scan(jaw_frame.warped)) - W)
     outline = forehead_outline(outline, frame.landmarks, proto, p.forehead_similarity)
+    # ... and moved up or down with the eyebrows seen in the scan's colour (where the warp,
+    # extrapolating above the eyes, puts the brows off, it puts the forehead's top off too)
+    brow_lift, brows_found = brow_lift_mm(frame, proto, V, Fk, C) if p.brow_follow > 0 else (0.0, 0)
+    if brow_lift:
+        outline = outline + np.outer(p.brow_follow * brow_lift * forehead_weights(proto), [0.0, 1.0, 0.0])
     region = region_mask(grid, outline, proto.border, p.region_margin_mm, p.forehead_margin_mm, brow_row)
     cell_mm = grid.rho * grid.step
     # under the chin the face ends on the neck, where neither the landmarks nor the scan say
@@ -387,7 +396,8 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
 
     cells, nodes = face_cells(mask)
     rfit, _ = fair_fit(grid, nodes, sr, sc, srad, sw, p.smoothness, p.huber_mm, iterations=2, prior=rproto,
-                       reject_mm=p.reject_mm if p.reject_mm > 0 else None)
+                       reject_mm=p.reject_mm if p.reject_mm > 0 else None, final_smoothness=p.final_smoothness,
+                       keep_stiff=mouth_nodes)
     # the face ends under the chin where the prototype's face would (:func:`chin_floor_mm`),
     # measured on the fitted surface itself (the mouth and its margin always stay)
     floor = chin_floor_mm(frame, proto, p.chin_margin_mm, p.jaw_drop_factor)
@@ -514,6 +524,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         "repaired": repaired, **piece_counts,
         "faces_in_region": int(len(Fr)), **fit_info,
         "jaw_turn_deg": round(jaw_posed(proto, frame.landmarks, p.jaw_turn)[1], 2) if p.jaw_turn > 0 else 0.0,
+        "brow_lift_mm": round(brow_lift, 2), "brow_points_found": brows_found,
         "holes_filled_mm2": [round(h * cell_mm ** 2, 1) for h in holes],
         "filled_area_mm2": round(float(filled_nodes.sum()) * cell_mm ** 2, 1),
         "chin_trimmed_mm2": round(chin_trimmed * cell_mm ** 2, 1),

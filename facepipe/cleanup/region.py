@@ -253,12 +253,52 @@ def forehead_outline(warped: np.ndarray, landmarks: dict[str, np.ndarray], proto
     T = jaw_free_similarity(proto, landmarks) if weight > 0.0 else None
     if T is None:
         return warped
-    V, L = proto.vertices, proto.landmarks68
     s, R, t = T
-    placed = s * V @ R.T + t
-    brow = 0.5 * (V[L[19], 1] + V[L[24], 1])
-    w = weight * np.clip((V[:, 1] - brow) / max(ramp_mm, 1e-9), 0.0, 1.0)
+    placed = s * proto.vertices @ R.T + t
+    w = weight * forehead_weights(proto, ramp_mm)
     return warped + w[:, None] * (placed - warped)
+
+
+def forehead_weights(proto: Prototype, ramp_mm: float = 10.0) -> np.ndarray:
+    """How much (P,) in [0, 1] each prototype vertex belongs to the forehead above the brows:
+    0 at and below the prototype's brows (the mean height y of iBUG 19 and 24), 1 from
+    ``ramp_mm`` (mm, prototype frame) above them on, linear between."""
+    V, L = proto.vertices, proto.landmarks68
+    brow = 0.5 * (V[L[19], 1] + V[L[24], 1])
+    return np.clip((V[:, 1] - brow) / max(ramp_mm, 1e-9), 0.0, 1.0)
+
+
+def brow_lift_mm(frame: FaceFrame, proto: Prototype, vertices: np.ndarray, faces: np.ndarray,
+                 colors: np.ndarray | None, min_found: int = 2) -> tuple[float, int]:
+    """How far (mm) the eyebrows seen in the scan's colour lie above where the warp puts them.
+
+    The eyebrows' upper edge (iBUG 18-25, those not among the scan's own landmarks) is looked
+    for near the prototype's brow points in ``frame.warped`` (:func:`facepipe.register.brows.detect_brows`,
+    the darkness of the brow on the skin, along lines walked up the surface); each found
+    point's offset from its prototype point is taken along the face frame's up axis (y).
+    vertices (N,3) mm and faces (M,3): the scan in its own frame (``frame.to_face`` maps it);
+    colors (N,3) in [0, 1] or [0, 255], or None. Returns (the median offset, mm, + = the
+    brows higher; 0.0 with fewer than ``min_found`` points found or without colour, the
+    number of points found). The 13 landmarks have none above the eyes: the warp's
+    forehead is extrapolated, and where it puts the brows too low or too high it puts the
+    forehead's top edge so too (measured on the 59 simulated scans: the fitted warp's top
+    edge minus the true one, -0.96 +- 2.65 mm over the forehead's width; with the brows'
+    offset added, 0.12 +- 2.41 mm)."""
+    from facepipe.register.brows import BROW_NAMES, detect_brows, luminance
+    from facepipe.register.surface import SurfaceQuery
+
+    names = [n for n in BROW_NAMES if n not in frame.landmarks]
+    if colors is None or not names or len(faces) == 0:
+        return 0.0, 0
+    L = proto.landmarks68
+    predicted = frame.warped[L[[int(n) for n in names]]]
+    pts, _ = detect_brows(SurfaceQuery(vertices, faces), luminance(colors), frame.to_scan(predicted),
+                          frame.R[:, 1], frame.R[:, 0])
+    found = np.isfinite(pts).all(1)
+    if found.sum() < max(min_found, 1):
+        return 0.0, int(found.sum())
+    up = frame.to_face(pts[found])[:, 1] - predicted[found, 1]
+    return float(np.median(up)), int(found.sum())
 
 
 def fit_to_surface(frame: FaceFrame, proto: Prototype, points: np.ndarray, normals: np.ndarray,

@@ -84,17 +84,41 @@ def region_mask(grid: Grid, warped: np.ndarray, border: np.ndarray, margin_mm: f
                 forehead_margin_mm: float, forehead_row: float) -> np.ndarray:
     """Nodes (rows, cols) bool inside the warped prototype's outer border (``border``: its
     vertex loop), grown by ``margin_mm`` (negative shrinks) and, above ``forehead_row``, by
-    ``forehead_margin_mm`` more."""
+    ``forehead_margin_mm`` more: the nodes whose distance from the border's polygon in the
+    grid's angles (:func:`polygon_distance`, one grid step = ``grid.rho * grid.step`` mm) is
+    less than the margin outside it (or more than minus the margin inside). The distance is
+    the polygon's own, not the node-to-node distance transform, so that margins between
+    multiples of the grid's spacing count (with the node-to-node distance, 0.5 and 1 mm
+    grew the 1.5 mm grid's region by nothing, 2 and 3 mm by the same one or two nodes).
+    Only the nodes within two steps more than the margin of the border (by the node-to-node
+    distance, which is never less than the polygon's) are measured exactly."""
     rr, cc, _ = grid.angles(warped[border])
-    poly = PolyPath(np.c_[cc, rr])
+    poly = np.c_[cc, rr]
     I, J = np.mgrid[0:grid.shape[0], 0:grid.shape[1]]
-    inside = poly.contains_points(np.c_[J.ravel(), I.ravel()]).reshape(grid.shape)
+    nodes = np.c_[J.ravel(), I.ravel()].astype(np.float64)
+    inside = PolyPath(poly).contains_points(nodes).reshape(grid.shape)
     mm = grid.rho * grid.step
-    out_d = ndimage.distance_transform_edt(~inside) * mm
-    in_d = ndimage.distance_transform_edt(inside) * mm
-    signed = np.where(inside, in_d, -out_d)           # > 0 inside, mm
+    dist = np.where(inside, ndimage.distance_transform_edt(inside), ndimage.distance_transform_edt(~inside))
+    band = dist <= max(abs(margin_mm), abs(margin_mm + forehead_margin_mm)) / mm + 2.0
+    dist[band] = polygon_distance(nodes[band.ravel()], poly)
+    signed = np.where(inside, dist, -dist) * mm      # > 0 inside, mm
     margin = np.where(I > forehead_row, margin_mm + forehead_margin_mm, margin_mm)
     return signed > -margin
+
+
+def polygon_distance(points: np.ndarray, polygon: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """Distance (N,) from each of ``points`` (N,2) to the closed polygon ``polygon`` (K,2)
+    (its K edges, the last back to the first), in the points' units."""
+    a = np.asarray(polygon, np.float64)
+    e = np.roll(a, -1, axis=0) - a                                   # (K,2) edges
+    ee = np.maximum((e * e).sum(1), 1e-300)
+    out = np.empty(len(points))
+    for s in range(0, len(points), chunk):
+        q = np.asarray(points[s:s + chunk], np.float64)[:, None, :] - a[None]     # (n,K,2)
+        t = np.clip((q * e[None]).sum(2) / ee[None], 0.0, 1.0)
+        d = q - t[..., None] * e[None]
+        out[s:s + chunk] = np.sqrt((d * d).sum(2).min(1))
+    return out
 
 
 def prototype_radius(grid: Grid, warped: np.ndarray) -> np.ndarray:
@@ -215,7 +239,9 @@ def surface_mask(support: np.ndarray, region: np.ndarray, gap_nodes: int, max_ho
 
 def fair_fit(grid: Grid, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r: np.ndarray,
              w: np.ndarray, smoothness: float, huber_mm: float, iterations: int = 2,
-             prior: np.ndarray | None = None, reject_mm: float | None = 4.0) -> tuple[np.ndarray, np.ndarray]:
+             prior: np.ndarray | None = None, reject_mm: float | None = 4.0,
+             final_smoothness: float | None = None, keep_stiff: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
     """Robust faired fit of r over the ``mask`` nodes (see the module doc).
 
     rows, cols (S,) fractional grid coordinates of the samples, r (S,) mm, w (S,) weights
@@ -224,6 +250,13 @@ def fair_fit(grid: Grid, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r
     ``reject_mm`` (None: never): residuals beyond it get no weight in the refit (a flap or
     spike of large triangles still pulls a Huber fit by its area). ``prior``
     (rows, cols) a radius used with a tiny weight so that every node is determined.
+    ``final_smoothness`` (None: ``smoothness``): λ of the refits after the first fit. The
+    robust weights are judged against the first, stiffer fit (what lies off a smooth face:
+    the neck behind a dropped jaw on the same rays, flaps, spikes), and the data kept are
+    then followed more closely (the eyelids' and the nose's creases, which a stiff fairing
+    bridges by more than a millimetre). ``keep_stiff`` (rows, cols) bool: nodes whose
+    squared Laplacian keeps ``smoothness`` in the refits too (the lips: the slit is cut
+    along the fitted crease and pushed below it, which a sharper crease made zigzag).
     Returns (r on the grid (rows, cols), NaN outside the mask; per-sample final weights).
     """
     H, W = grid.shape
@@ -256,8 +289,7 @@ def fair_fit(grid: Grid, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r
     Adj = Adj + Adj.T
     L = sparse.diags(np.asarray(Adj.sum(1)).ravel()) - Adj
     per_node = max(float(w.sum()) / max(n, 1), 1e-12)
-    lam = smoothness * per_node
-    LtL = (L.T @ L).tocsr()
+    stiff = np.zeros(n, bool) if keep_stiff is None else np.asarray(keep_stiff, bool).ravel()[nodes]
     if prior is None:
         prior_vec = np.full(n, float(np.median(r)) if S else grid.rho)
     else:
@@ -265,17 +297,21 @@ def fair_fit(grid: Grid, mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, r
     eps = 1e-6 * per_node
     weights = w.copy()
     sol = prior_vec.copy()
-    lu = None
+    lu, lu_lam = None, None
     for it in range(max(iterations, 1)):
         Wd = sparse.diags(weights)
-        A = (B.T @ Wd @ B + lam * LtL + eps * sparse.eye(n)).tocsc()
+        lam = smoothness if it == 0 or final_smoothness is None else final_smoothness
+        lam_nodes = np.where(stiff, smoothness, lam) * per_node
+        A = (B.T @ Wd @ B + L.T @ sparse.diags(lam_nodes) @ L + eps * sparse.eye(n)).tocsc()
         rhs = B.T @ (weights * r) + eps * prior_vec
-        if lu is None:
-            # the first system factorised once (symmetric positive definite: a symmetric
-            # ordering, no pivoting); the reweighted refits are solved by conjugate gradients
-            # preconditioned with it, from the previous solution (a few iterations, not a
-            # new factorisation)
-            lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        if lu is None or lam != lu_lam:
+            # the system factorised once per fairing weight (symmetric positive definite: a
+            # symmetric ordering, no pivoting); the reweighted refits with the same weight are
+            # solved by conjugate gradients preconditioned with it, from the previous solution
+            # (a few iterations, not a new factorisation; with another fairing weight the old
+            # factor preconditions badly: twice the time)
+            lu, lu_lam = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                              options={"SymmetricMode": True}), lam
             sol = lu.solve(rhs)
         else:
             M = LinearOperator((n, n), matvec=lu.solve, dtype=np.float64)
