@@ -61,7 +61,7 @@ class CleanupParams:
     tps_smoothing: float = 5.0          # on the |r| kernel diagonal of the prototype warp (mm; see region.fit_tps)
     jaw_turn: float = 1.0               # the outline: the prototype's jaw turned by this share of the chin's turn (0: off)
     region_margin_mm: float = 0.0       # grow (+) or shrink (-) the prototype's outline
-    forehead_margin_mm: float = 0.1     # extra growth above the brows (mm, to the outline polygon)
+    forehead_margin_mm: float = 0.15    # extra growth above the brows (mm, to the outline polygon)
     forehead_similarity: float = 0.0    # ... over the forehead this share from a similarity of eyes/nose (0: off)
     brow_follow: float = 1.0            # the outline above the brows moves up this share of the brows' lift seen in the colour (0: off)
     chin_margin_mm: float = 0.0         # the fitted face ends this far (mm) below the prototype's own depth under the chin (8), scaled; < -100: off
