@@ -711,6 +711,18 @@ def rest_similarity(proto: Prototype, used, scan_lm, params: Params) -> tuple[fl
     return similarity(proto.vertices[[proto.landmarks[n] for n in names]], np.array([scan_lm[n] for n in names]))
 
 
+def _vertex_colours(scan: ScanSide, colors: np.ndarray | None, notes: list[str], cue: str) -> np.ndarray | None:
+    """The scan's per-vertex colours (V,>=3) for a colour cue, or None (no colour, or colours
+    that do not match the scan's vertices: noted in ``notes`` under the cue's name)."""
+    if colors is None:
+        return None
+    colors = np.asarray(colors)
+    if colors.ndim != 2 or len(colors) != len(scan.V) or colors.shape[1] < 3:
+        notes.append(f"{cue}: scan colours of shape {colors.shape} do not match its {len(scan.V)} vertices, not used")
+        return None
+    return colors
+
+
 def _brows(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: np.ndarray,
            colors: np.ndarray | None, notes: list[str], gate_mm: float = 0.0) -> dict[str, tuple[np.ndarray, float]]:
     """The eyebrow points found in the scan's colour near their places in ``X`` (P,3) (the
@@ -720,11 +732,10 @@ def _brows(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: n
     from facepipe.register.brows import BROW_NAMES, detect_brows, luminance
 
     names = [n for n in BROW_NAMES if n in proto.landmarks and n not in used]
-    if params.brow_weight <= 0 or colors is None or not names:
+    if params.brow_weight <= 0 or not names:
         return {}
-    colors = np.asarray(colors)
-    if colors.ndim != 2 or len(colors) != len(scan.V) or colors.shape[1] < 3:
-        notes.append(f"brows: scan colours of shape {colors.shape} do not match its {len(scan.V)} vertices, not used")
+    colors = _vertex_colours(scan, colors, notes, "brows")
+    if colors is None:
         return {}
     _, R, _ = rest_similarity(proto, used, scan_lm, params)        # the prototype's axes: x left, y up
     pts, contrast = detect_brows(scan.query, luminance(colors), X[[proto.landmarks[n] for n in names]],
@@ -758,11 +769,10 @@ def _lips(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: np
     without colour, with ``lip_weight`` 0, or where the prototype has no such landmarks."""
     from facepipe.register.lips import LOWER_LIP, UPPER_LIP, detect_lips, redness
 
-    if params.lip_weight <= 0 or colors is None:
+    if params.lip_weight <= 0:
         return {}
-    colors = np.asarray(colors)
-    if colors.ndim != 2 or len(colors) != len(scan.V) or colors.shape[1] < 3:
-        notes.append(f"lips: scan colours of shape {colors.shape} do not match its {len(scan.V)} vertices, not used")
+    colors = _vertex_colours(scan, colors, notes, "lips")
+    if colors is None:
         return {}
     _, R, _ = rest_similarity(proto, used, scan_lm, params)        # the prototype's axes: x left, y up
     red = redness(colors)
