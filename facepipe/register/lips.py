@@ -11,7 +11,7 @@ lower weight than the annotated ones.
 
 Per predicted point b (mm, scan frame) and outward direction o (the face's up axis, or its
 negative): the redness r = R / (R + G + B) is sampled on the surface along o through b
-(:func:`facepipe.register.brows._march`: 0.5 mm steps, so the lip's curvature is followed),
+(:func:`facepipe.register.surface_lines.march`: 0.5 mm steps, so the lip's curvature is followed),
 over the heights h in ``window_mm``, averaged over three lines ``strip_mm`` apart sideways
 and smoothed over 1.5 mm. The border is the steepest fall of r within ``search_mm`` of the
 predicted point; ``lip`` is the highest r within ``side_mm`` inside it, ``skin`` the lowest
@@ -26,8 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from facepipe.register.brows import _march
-from facepipe.register.surface import SurfaceQuery, on_surface
+from facepipe.register.surface import SurfaceQuery
+from facepipe.register.surface_lines import (inconsistent, line_profiles, march, on_scan_stretch,
+                                            onto_surface)
 
 UPPER_LIP = ("49", "50", "52", "53")   # outer border of the upper lip (51 is canonical)
 LOWER_LIP = ("55", "56", "58", "59")   # outer border of the lower lip (57 is canonical)
@@ -64,14 +65,10 @@ def redness(colors: np.ndarray) -> np.ndarray:
 def _border(prof: np.ndarray, ok: np.ndarray, h: np.ndarray, lp: LipParams) -> tuple[float, float] | None:
     """The lip border on one profile: (height h (mm) of the mid crossing, contrast), or None.
     prof (H,) redness, ok (H,) on the scan, h (H,) heights (mm, 0.5 mm steps, outward)."""
-    i0 = int(np.argmin(np.abs(h)))
-    if not ok[i0]:
+    stretch = on_scan_stretch(ok, int(np.argmin(np.abs(h))))
+    if stretch is None:
         return None
-    lo, hi = i0, i0
-    while lo > 0 and ok[lo - 1]:
-        lo -= 1
-    while hi < len(h) - 1 and ok[hi + 1]:
-        hi += 1
+    lo, hi = stretch
     p = np.convolve(np.pad(prof[lo:hi + 1], 1, mode="edge"), np.ones(3) / 3, mode="valid")   # 1.5 mm box
     hh = h[lo:hi + 1]
     side = int(round(lp.side_mm / 0.5))
@@ -117,13 +114,10 @@ def detect_lips(query: SurfaceQuery, red: np.ndarray, predicted: np.ndarray, out
     out = np.full((K, 3), np.nan)
     contrast = np.zeros(K)
     shift = np.full(K, np.nan)
-    lines, ok = _march(query, np.asarray(predicted, np.float64), outward, lateral, h, offs, lp.max_surface_mm)
-    _, tri, bary = query.query(lines.reshape(-1, 3))
-    vals = on_surface(np.asarray(red, np.float64)[:, None], query.F, tri, bary)[:, 0].reshape(lines.shape[:3])
+    lines, ok = march(query, np.asarray(predicted, np.float64), outward, lateral, h, offs, lp.max_surface_mm)
+    profiles, n = line_profiles(query, red, lines, ok)
     for k in range(K):
-        n = ok[k].sum(1)
-        prof = np.where(ok[k], vals[k], 0.0).sum(1) / np.maximum(n, 1)
-        found = _border(prof, n > 0, h, lp)
+        found = _border(profiles[k], n[k] > 0, h, lp)
         if found is None:
             continue
         hb, contrast[k] = found
@@ -132,12 +126,7 @@ def detect_lips(query: SurfaceQuery, red: np.ndarray, predicted: np.ndarray, out
         shift[k] = hb
     # a lip moves as one piece: a point whose shift along its line differs by more than
     # consistency_mm from the median of the others found on the lip is dropped
-    idx = np.flatnonzero(np.isfinite(shift))
-    drop = [i for i in idx if len(idx) < 2 or abs(shift[i] - np.median(shift[idx[idx != i]])) > lp.consistency_mm]
+    drop = inconsistent(shift, lp.consistency_mm)
     out[drop] = np.nan
     contrast[drop] = 0.0
-    f = np.isfinite(out).all(1)
-    if f.any():                                        # onto the surface
-        _, tri, bary = query.query(out[f])
-        out[f] = on_surface(query.V, query.F, tri, bary)
-    return out, contrast
+    return onto_surface(query, out), contrast
