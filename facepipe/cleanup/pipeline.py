@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 
 from facepipe.cleanup import lips as lipsmod
 from facepipe.cleanup.region import (Prototype, brow_lift_mm, chin_floor_mm, drop_small_pieces, face_frame,
-                                     fit_to_surface, forehead_outline, forehead_weights, jaw_posed, jaw_weights,
+                                     fit_to_surface, forehead_outline, forehead_weights, jaw_weights,
                                      load_prototype, lower_border, mesh_geodesic_mm, size_ratio)
 from facepipe.cleanup.remesh import remesh
 from facepipe.cleanup.repair import check_input, repair, unit_scale
@@ -523,7 +523,7 @@ def clean_scan(mesh: Mesh, landmarks: dict[str, np.ndarray], params: CleanupPara
         "vertices_out": int(len(out_V)), "faces_out": int(len(RF)),
         "repaired": repaired, **piece_counts,
         "faces_in_region": int(len(Fr)), **fit_info,
-        "jaw_turn_deg": round(jaw_posed(proto, frame.landmarks, p.jaw_turn)[1], 2) if p.jaw_turn > 0 else 0.0,
+        "jaw_turn_deg": round(jaw_frame.jaw_turn_deg, 2) if jaw_frame is not None else 0.0,
         "brow_lift_mm": round(brow_lift, 2), "brow_points_found": brows_found,
         "holes_filled_mm2": [round(h * cell_mm ** 2, 1) for h in holes],
         "filled_area_mm2": round(float(filled_nodes.sum()) * cell_mm ** 2, 1),

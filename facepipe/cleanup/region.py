@@ -115,7 +115,8 @@ class FaceFrame:
     """The face frame of one scan: ``face = (scan - t) @ R`` (scan = face @ R.T + t), mm.
 
     warped (P,3): the prototype warped onto the scan's landmarks, in the face frame;
-    landmarks: the scan's landmarks in the face frame; used: the names used for the warp.
+    landmarks: the scan's landmarks in the face frame; used: the names used for the warp;
+    jaw_turn_deg: the turn of the prototype's jaw before the warp (:func:`jaw_posed`; 0: none).
     """
 
     R: np.ndarray
@@ -123,6 +124,7 @@ class FaceFrame:
     warped: np.ndarray
     landmarks: dict[str, np.ndarray]
     used: tuple[str, ...]
+    jaw_turn_deg: float = 0.0
 
     def to_face(self, p: np.ndarray) -> np.ndarray:
         return (np.asarray(p, np.float64) - self.t) @ self.R
@@ -149,13 +151,13 @@ def face_frame(landmarks: dict[str, np.ndarray], proto: Prototype, tps_smoothing
     if np.linalg.svd(dst - dst.mean(0), compute_uv=False)[1] < 5.0:
         raise InputError(path, f"landmarks {list(names)} lie on a line: no face frame", item)
     _check_handedness(src, dst, names, path, item)
-    base = jaw_posed(proto, dict(zip(names, dst)), jaw_turn)[0] if jaw_turn > 0 else proto.vertices
+    base, turn_deg = jaw_posed(proto, dict(zip(names, dst)), jaw_turn) if jaw_turn > 0 else (proto.vertices, 0.0)
     src = base[proto.landmarks68[[int(n) for n in names]]]
     R, t = rigid(src, dst)
     local = (dst - t) @ R
     tps = fit_tps(src, local, tps_smoothing)
     warped = tps(base)
-    return FaceFrame(R, t, warped, {n: local[i] for i, n in enumerate(names)}, names)
+    return FaceFrame(R, t, warped, {n: local[i] for i, n in enumerate(names)}, names, turn_deg)
 
 
 JAW_OPEN_MAX_DEG = 40.0
