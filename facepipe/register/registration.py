@@ -625,13 +625,11 @@ def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: 
                 # (a second refinement from the same start) only where a brow as a whole sits
                 # more than brow_gate_mm off along the face's up axis
                 X1, flags1 = _arap(scan, proto, used, scan_landmarks, params, X, flags)
-                extra = _brows(scan, proto, used, scan_landmarks, params, X1, scan_colors, notes,
-                               gate_mm=params.brow_gate_mm)
-                extra.update(_lips(scan, proto, used, scan_landmarks, params, X1, scan_colors, notes))
+                extra = _colour_cues(scan, proto, used, scan_landmarks, params, X1, scan_colors, notes,
+                                     params.brow_gate_mm)
                 X, flags = _arap(scan, proto, used, scan_landmarks, params, X, flags, extra) if extra else (X1, flags1)
             else:
-                extra = _brows(scan, proto, used, scan_landmarks, params, X, scan_colors, notes)
-                extra.update(_lips(scan, proto, used, scan_landmarks, params, X, scan_colors, notes))
+                extra = _colour_cues(scan, proto, used, scan_landmarks, params, X, scan_colors, notes, 0.0)
                 X, flags = _arap(scan, proto, used, scan_landmarks, params, X, flags, extra)
         d2 = np.zeros(P)
     elif method == "rigid_icp":
@@ -721,6 +719,16 @@ def _vertex_colours(scan: ScanSide, colors: np.ndarray | None, notes: list[str],
         notes.append(f"{cue}: scan colours of shape {colors.shape} do not match its {len(scan.V)} vertices, not used")
         return None
     return colors
+
+
+def _colour_cues(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: np.ndarray,
+                 colors: np.ndarray | None, notes: list[str], gate_mm: float) -> dict[str, tuple[np.ndarray, float]]:
+    """The extra soft landmarks found in the scan's colour near their places in ``X`` (P,3):
+    the eyebrows (:func:`_brows`, with its ``gate_mm``) and the lips' outer border
+    (:func:`_lips`), {name: (position (3,) mm, weight)}."""
+    extra = _brows(scan, proto, used, scan_lm, params, X, colors, notes, gate_mm=gate_mm)
+    extra.update(_lips(scan, proto, used, scan_lm, params, X, colors, notes))
+    return extra
 
 
 def _brows(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: np.ndarray,
