@@ -53,7 +53,10 @@ class RefineParams:
     the closest-point distance. max_angle_deg: normal compatibility. point_weight: ε.
     area_weights: weight each vertex's closest-point term by its Voronoi area (a_i).
     symmetric_weight: weight of the scan-to-prototype term relative to the prototype-to-scan
-    one (0: off); symmetric_samples: scan vertices used as its samples."""
+    one (0: off); symmetric_samples: scan vertices used as its samples. stretch_limit: in the
+    last ``stretch_levels`` stiffnesses of the schedule, the local step allows each vertex a
+    principal stretch up to e^±stretch_limit (:meth:`ArapSolver.local_maps`; where
+    :func:`arap_refine`'s ``stretch_mask`` says; 0: rotations only, plain ARAP)."""
 
     schedule: tuple[float, ...] = (30.0, 10.0, 4.0, 2.0, 1.0)
     iterations: int = 3
@@ -65,6 +68,8 @@ class RefineParams:
     area_weights: bool = False
     symmetric_weight: float = 0.0
     symmetric_samples: int = 2000
+    stretch_limit: float = 0.0
+    stretch_levels: int = 2
 
 
 def edges_of(faces: np.ndarray) -> np.ndarray:
@@ -85,6 +90,17 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     for k in range(3):
         np.add.at(n, F[:, k], fn)
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def _polar(S: np.ndarray) -> np.ndarray:
+    """The rotations (P,3,3) of the polar decompositions of S (P,3,3) (SVD, reflections flipped)."""
+    U, _, Vt = np.linalg.svd(S)
+    R = U @ Vt
+    neg = np.linalg.det(R) < 0
+    if neg.any():
+        U[neg, :, -1] *= -1
+        R[neg] = U[neg] @ Vt[neg]
+    return R
 
 
 class ArapSolver:
@@ -135,21 +151,52 @@ class ArapSolver:
         other.e = other.X[self.E[:, 0]] - other.X[self.E[:, 1]]
         return other
 
-    def rotations(self, Y: np.ndarray) -> np.ndarray:
-        """Local step: per-vertex best rotations (P,3,3) mapping rest one-ring edges onto Y's."""
+    def _covariance(self, Y: np.ndarray) -> np.ndarray:
+        """Per-vertex one-ring covariances (P,3,3) Σ_e w_e d_e e_eᵀ of the deformed edges d (of Y
+        (P,3)) against the rest edges e (every edge counted at both its ends)."""
         i, j = self.E[:, 0], self.E[:, 1]
         d = Y[i] - Y[j]
         C = np.einsum("ea,eb->eab", d * self.w[:, None], self.e)             # (E,3,3): w d e^T
         S = np.zeros((self.P, 3, 3))
         np.add.at(S, i, C)
         np.add.at(S, j, C)
-        U, _, Vt = np.linalg.svd(S)
-        R = U @ Vt
-        neg = np.linalg.det(R) < 0
-        if neg.any():
-            U[neg, :, -1] *= -1
-            R[neg] = U[neg] @ Vt[neg]
-        return R
+        return S
+
+    def rotations(self, Y: np.ndarray) -> np.ndarray:
+        """Local step: per-vertex best rotations (P,3,3) mapping rest one-ring edges onto Y's."""
+        return _polar(self._covariance(Y))
+
+    def local_maps(self, Y: np.ndarray, stretch_limit: float = 0.0, mask: np.ndarray | None = None,
+                   kappa: float = 0.1) -> np.ndarray:
+        """Local step with stretch (P,3,3): where ``mask`` (P,) bool (None: everywhere) and
+        ``stretch_limit`` > 0, each vertex's map is R·S, the polar decomposition of its one-ring's
+        best linear map A = (Σ w d eᵀ + κ t R)(Σ w e eᵀ + κ t I)⁻¹ (t = trace(Σ w e eᵀ)/3: the
+        one-ring is nearly flat, so its normal direction is held to the rotation R), with the
+        principal stretches of S clamped to [e^-limit, e^limit] (``stretch_limit``: natural log);
+        elsewhere ARAP's rotation R. A smooth stretch (an expression stretching the skin) then
+        costs nothing locally: the energy penalises only its variation between neighbours."""
+        Sc = self._covariance(Y)
+        R = _polar(Sc)
+        if stretch_limit <= 0:
+            return R
+        sel = np.ones(self.P, bool) if mask is None else np.asarray(mask, bool)
+        if not sel.any():
+            return R
+        i, j = self.E[:, 0], self.E[:, 1]
+        Ce = np.einsum("ea,eb->eab", self.e * self.w[:, None], self.e)
+        M = np.zeros((self.P, 3, 3))
+        np.add.at(M, i, Ce)
+        np.add.at(M, j, Ce)
+        M, Sc, Rs = M[sel], Sc[sel], R[sel]
+        t = kappa * np.trace(M, axis1=1, axis2=2)[:, None, None] / 3.0
+        A = (Sc + t * Rs) @ np.linalg.inv(M + t * np.eye(3)[None])
+        Rp = _polar(A)
+        St = np.einsum("pba,pbc->pac", Rp, A)                                   # Rpᵀ A, symmetric stretch
+        lam, Q = np.linalg.eigh(0.5 * (St + np.swapaxes(St, 1, 2)))
+        lam = np.exp(np.clip(np.log(np.clip(lam, 1e-6, None)), -stretch_limit, stretch_limit))
+        out = R.copy()
+        out[sel] = Rp @ (Q * lam[:, None, :]) @ np.swapaxes(Q, 1, 2)
+        return out
 
     def solve(self, R: np.ndarray, stiffness: float, data_w: np.ndarray, targets: np.ndarray,
               normals: np.ndarray, point_weight: float, lm_idx: np.ndarray, lm_pos: np.ndarray,
@@ -260,7 +307,8 @@ def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_bo
                 rest: np.ndarray, faces: np.ndarray, Y0: np.ndarray, lm_idx: np.ndarray, lm_pos: np.ndarray,
                 params: RefineParams, exclude: np.ndarray | None = None, solver: ArapSolver | None = None,
                 boundary_opposite: np.ndarray | None = None,
-                lm_weight: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                lm_weight: np.ndarray | None = None,
+                stretch_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Deform the prototype (rest (P,3) mm, faces (T,3)) from ``Y0`` (P,3) onto the scan.
 
     scan_query: the scan's surface queries; scan_face_normals (M,3) unit; scan_border_face
@@ -271,7 +319,9 @@ def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_bo
     has no data term where its closest point is clamped onto the scan's boundary with the
     vertex beyond it (:func:`~facepipe.register.surface.beyond_boundary`: the surface ends
     there, and the clamped point would pull the vertex inwards, towards the scan's middle);
-    when None, where the closest point is on a border triangle more than 1 mm away. Returns (Y (P,3) the deformed
+    when None, where the closest point is on a border triangle more than 1 mm away.
+    stretch_mask (P,) bool: the vertices whose local step may stretch (``params.stretch_limit``;
+    None: all). Returns (Y (P,3) the deformed
     prototype (not snapped), final data weights (P,), closest points (P,3), their
     triangles (P,)).
     """
@@ -284,7 +334,9 @@ def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_bo
     if params.symmetric_weight > 0:
         pa = sp.csr_matrix(igl.massmatrix(S.X, S.F, igl.MASSMATRIX_TYPE_VORONOI)).diagonal().mean()
         sym = ScanToPrototype(scan_query.V, scan_query.F, S.F, pa, params.symmetric_samples, params.symmetric_weight)
-    for lam in params.schedule:
+    first_stretch = len(params.schedule) - params.stretch_levels
+    for level, lam in enumerate(params.schedule):
+        stretch = params.stretch_limit if level >= first_stretch else 0.0
         for _ in range(params.iterations):
             d2, tri, bary = scan_query.query(Y)
             C = on_surface(scan_query.V, scan_query.F, tri, bary)
@@ -300,7 +352,7 @@ def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_bo
             w[excl] = 0.0
             if params.area_weights:
                 w = w * S.area
-            R = S.rotations(Y)
+            R = S.local_maps(Y, stretch, stretch_mask) if stretch > 0 else S.rotations(Y)
             extra = sym.system(Y, params.robust_mm, cos_max, params.point_weight) if sym is not None else None
             Y = S.solve(R, lam, w, C, n_s, params.point_weight, lm_idx, lm_pos,
                         params.landmark_weight if lm_weight is None else lm_weight,

@@ -107,6 +107,11 @@ class Params:
     arap_area_weights: each vertex's closest-point term weighted by its Voronoi area.
     border_confidence_mm: the confidence of a vertex whose scan point lies nearer than this to
     the scan's outer border falls linearly to 0.25 at the border (:func:`_confidence`; 0: off).
+    arap_stretch_limit / arap_stretch_levels / arap_stretch_below: in the refinement's last
+    ``arap_stretch_levels`` stiffnesses, the prototype vertices below landmark
+    ``arap_stretch_below`` (:func:`_stretch_mask`) may stretch locally by up to
+    e^±arap_stretch_limit in the ARAP local step
+    (:meth:`~facepipe.register.refine.ArapSolver.local_maps`; 0: plain ARAP).
     arap_symmetric_weight / arap_symmetric_samples: the refinement's scan-to-prototype data
     term (:class:`~facepipe.register.refine.ScanToPrototype`; weight 0: off) and its number of scan samples.
     brow_weight: weight of each eyebrow point found in the scan's colour
@@ -158,10 +163,14 @@ class Params:
     arap_symmetric_weight: float = 1.0
     border_confidence_mm: float = 10.0
     arap_symmetric_samples: int = 2000
+    arap_stretch_limit: float = 0.0
+    arap_stretch_levels: int = 2
+    arap_stretch_below: str = "33"
     brow_weight: float = 5.0
     brow_gate_mm: float = 2.0
     lip_weight: float = 0.0
     lip_gate_mm: float = 1.0
+    rim_unsnap_mm: float = 0.0
 
 
 @dataclass
@@ -806,6 +815,20 @@ def _lips(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: np
     return found
 
 
+def _stretch_mask(proto: Prototype, params: Params) -> np.ndarray | None:
+    """(P,) bool: the prototype vertices whose ARAP local step may stretch
+    (``arap_stretch_limit``): those below the prototype landmark ``arap_stretch_below`` along
+    the prototype's up axis (y; "33", the nose's base: the mouth, cheeks and jaw, which
+    expressions stretch); "" : every vertex. A name the prototype lacks: ValueError."""
+    name = params.arap_stretch_below
+    if not name:
+        return None
+    v = proto.output_landmarks.get(name, proto.landmarks.get(name))
+    if v is None:
+        raise ValueError(f"arap_stretch_below: the prototype has no landmark {name!r}")
+    return proto.vertices[:, 1] < proto.vertices[v, 1]
+
+
 def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start: np.ndarray, flags: np.ndarray,
           extra: dict[str, tuple[np.ndarray, float]] | None = None):
     """Dense ARAP refinement (:func:`facepipe.register.refine.arap_refine`) from ``start``
@@ -827,16 +850,21 @@ def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start
                       landmark_weight=params.arap_landmark_weight, prior_weight=params.arap_prior_weight,
                       robust_mm=params.arap_robust_mm, area_weights=params.arap_area_weights,
                       symmetric_weight=params.arap_symmetric_weight,
-                      symmetric_samples=params.arap_symmetric_samples)
+                      symmetric_samples=params.arap_symmetric_samples,
+                      stretch_limit=params.arap_stretch_limit, stretch_levels=params.arap_stretch_levels)
     beyond = params.border == "beyond"
     Y, _, C, tri = arap_refine(scan.query, scan.face_normals(), scan.border_face, rest, proto.faces, start, li, lp,
                                rp, solver=proto.arap_solver(rest, params.arap_weights),
-                               boundary_opposite=scan.boundary_opposite if beyond else None, lm_weight=lw)
+                               boundary_opposite=scan.boundary_opposite if beyond else None, lm_weight=lw,
+                               stretch_mask=_stretch_mask(proto, params))
     d2, tri, bary = scan.query.query(Y)
     C = on_surface(scan.V, scan.F, tri, bary)
     miss = _missing_flags(scan, d2, tri, params)
     flags = (flags & FLAG_DISAGREE) | miss
-    X = np.where(((flags > 0) | _beyond(scan, Y, tri, bary, params))[:, None], Y, C)
+    keep = (flags > 0) | _beyond(scan, Y, tri, bary, params)
+    if params.rim_unsnap_mm > 0:
+        keep |= scan.outer_border_distance(C) < params.rim_unsnap_mm
+    X = np.where(keep[:, None], Y, C)
     return X, flags
 
 
