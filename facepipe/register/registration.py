@@ -170,7 +170,6 @@ class Params:
     brow_gate_mm: float = 2.0
     lip_weight: float = 0.0
     lip_gate_mm: float = 1.0
-    rim_unsnap_mm: float = 0.0
 
 
 @dataclass
@@ -861,10 +860,7 @@ def _arap(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, start
     C = on_surface(scan.V, scan.F, tri, bary)
     miss = _missing_flags(scan, d2, tri, params)
     flags = (flags & FLAG_DISAGREE) | miss
-    keep = (flags > 0) | _beyond(scan, Y, tri, bary, params)
-    if params.rim_unsnap_mm > 0:
-        keep |= scan.outer_border_distance(C) < params.rim_unsnap_mm
-    X = np.where(keep[:, None], Y, C)
+    X = np.where(((flags > 0) | _beyond(scan, Y, tri, bary, params))[:, None], Y, C)
     return X, flags
 
 
