@@ -21,7 +21,8 @@ the landmark-similarity-aligned prototype, with the same landmarks; settings in 
 context), and the ablations (:data:`ABLATIONS`): ``geodesic_embeddings`` (code method
 ``geodesic``: the stage's configuration started from the conditioning-gated
 geodesic-embedding candidates), ``geodesic_no_refine`` (no ARAP refinement) and
-``geodesic_prior02`` (the refinement's first pull towards its start, 0.2), ``geodesic_no_brows``
+``geodesic_prior02`` (the refinement's first pull towards its start, 0.2), ``geodesic_no_stretch`` (the
+refinement's ARAP local step rotations only, no stretch below the nose: the default before day 7), ``geodesic_no_brows``
 (no eyebrows from the scan's colour: the default before day 5), ``geodesic_lips`` (the outer-lip
 border from the scan's colour as extra soft landmarks, stage param lip_weight 5: measured, off by default),
 ``geodesic_one_sided`` (the day-3 starting default: no scan-to-prototype term, landmark weight 5) and
@@ -73,6 +74,7 @@ ABLATIONS = {"geodesic_embeddings": {"method": "geodesic"},       # started from
              # day-3 starting default: one-sided closest-point term, landmark weight 5
              "geodesic_one_sided": {"arap_symmetric_weight": 0.0, "arap_landmark_weight": 5.0, "brow_weight": 0.0},
              "geodesic_prior02": {"arap_prior_weight": 0.2},      # the refinement's pull to its start, day 1
+             "geodesic_no_stretch": {"arap_stretch_limit": 0.0},  # before day 7: ARAP's local step rotations only
              # the day-2 starting default: rest shape aligned on all 13 landmarks, pull 0.05, uniform
              # edge weights, unweighted data terms
              "geodesic_rest13": {"rest_landmarks": ("36", "39", "42", "45", "30", "31", "35", "33", "48", "54", "51",

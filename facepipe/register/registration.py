@@ -163,7 +163,7 @@ class Params:
     arap_symmetric_weight: float = 1.0
     border_confidence_mm: float = 10.0
     arap_symmetric_samples: int = 2000
-    arap_stretch_limit: float = 0.0
+    arap_stretch_limit: float = 0.5
     arap_stretch_levels: int = 2
     arap_stretch_below: str = "33"
     brow_weight: float = 5.0
