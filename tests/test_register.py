@@ -640,3 +640,34 @@ def test_lips_in_the_colour_pull_the_lip_border_vertices(proto, deformed_scan):
     inner = [proto.landmarks[n] for n in ("61", "62", "63")]
     moved = np.median(np.abs(with_c.vertices[inner, 1] - off.vertices[inner, 1]))
     assert moved < 0.25, moved                 # measured 0.11 (0.44 without the hold)
+
+
+def test_symmetric_term_pulls_a_shrunk_border_back_over_the_scan(proto):
+    """The prototype's own surface (upsampled once) under a similarity, exact landmarks, the
+    refinement started with the prototype's outer 20 mm shrunk towards the landmarks' centre
+    (by 10 % at its border: the scan's rim left uncovered, as where the chin or the face's side
+    starts too high or too far in). The prototype-to-scan term alone lets the border stay on
+    the scan where it is; the scan-to-prototype term pulls it back out over the uncovered
+    samples, and the stage's weight (2) more than weight 1. Measured border vertices (within
+    8 mm of the prototype's outer boundary), mean mm: weight 0 1.46, 1 1.13, 2 0.95, 4 0.77."""
+    from scipy.spatial import cKDTree
+
+    V, F = igl.upsample(proto.vertices, proto.faces.astype(np.int64), 1)
+    V, F = np.asarray(V), np.asarray(F, np.int64)
+    ang = np.radians(15.0)
+    R = np.array([[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]])
+    s, t = 1.05, np.array([3.0, -5.0, 400.0])
+    truth = proto.vertices @ R.T * s + t
+    lm = {n: truth[proto.landmarks[n]] for n in CANON}
+    outer = np.asarray(max(igl.boundary_loop_all(np.asarray(proto.faces, np.int64)), key=len))
+    db = cKDTree(proto.vertices[outer]).query(proto.vertices)[0]
+    c = proto.vertices[[proto.landmarks[n] for n in CANON]].mean(0)
+    f = np.where(db < 20.0, 0.9 + 0.1 * db / 20.0, 1.0)[:, None]
+    start = (c + (proto.vertices - c) * f) @ R.T * s + t
+    assert Params().arap_symmetric_weight == 2.0
+    border = {}
+    for w in (0.0, 1.0, 2.0):
+        reg = register(V @ R.T * s + t, F, lm, proto, Params(method="dense", arap_symmetric_weight=w), start=start)
+        border[w] = float(np.linalg.norm(reg.vertices - truth, axis=1)[db < 8.0].mean())
+    assert border[1.0] < 0.85 * border[0.0], border
+    assert border[2.0] < 0.9 * border[1.0] and border[2.0] < 1.05, border

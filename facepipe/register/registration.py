@@ -160,7 +160,7 @@ class Params:
     arap_weights: str = "cotan"
     arap_area_weights: bool = True
     border: str = "beyond"
-    arap_symmetric_weight: float = 1.0
+    arap_symmetric_weight: float = 2.0
     border_confidence_mm: float = 10.0
     arap_symmetric_samples: int = 2000
     arap_stretch_limit: float = 0.5
