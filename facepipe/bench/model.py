@@ -319,9 +319,13 @@ def benchmarks(quick: bool = False) -> list[dict]:
     write_text(out_dir / "model_pdm_iterations.json", json.dumps(rows, indent=1))
     iterations_figure(rows, out_dir / "model_pdm_iterations.png")
     classes = {c: [it for it in truth if truth[it][2] == c] for c in CLASSES}
+    summary_path = build / "pdm" / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     ctx = {"build": str(build), "scans": len(items), "simulated": len(truth),
            "class_sizes": {c: len(v) for c, v in classes.items()},
-           "poorly_registered": [it for it, a in zip(items, d["accepted"]) if not a]}
+           "poorly_registered": [it for it, a in zip(items, d["accepted"]) if not a],
+           # > 0: the iterations are those of the second iterated PDM, after the model-based re-registration
+           "model_rest_mix": summary.get("model_rest_mix", 0.0)}
     recs = [{"name": "pdm_iterations", "value": int(len(d["changes"])), "unit": "iterations", "better": "lower",
              "context": {**ctx, "changes_mm": [round(float(c), 3) for c in d["changes"]]}}]
     final, reg = rows[-1], rows[0]

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from facepipe.io import read_mesh, write_json
+from facepipe.errors import InputError
+from facepipe.io import read_landmarks, read_mesh, write_json
 from facepipe.pdm import figures
 from facepipe.pdm.iterate import PDMParams, Scan, iterate_pdm
 from facepipe.pdm.photometric import ColourScan
-from facepipe.pdm.registered import read_registered
+from facepipe.pdm.registered import QUALITY_FLAG_WEIGHT_MM, read_registered
+from facepipe.pdm.reregister import model_rest_registrations
 
 
 def params_of(p: dict) -> PDMParams:
@@ -36,12 +38,17 @@ def run(ctx):
     proto = np.load(ctx.inputs["prototype"])
     faces = proto["faces"]
     reg = read_registered(items, ctx.inputs["registered"], ctx.inputs["record"], len(proto["vertices"]))
-    scans, colour_scans = [], []
+    mix = float(ctx.params["model_rest_mix"])
+    if not 0.0 <= mix <= 1.0:
+        raise InputError(None, f"model_rest_mix must be in [0, 1], got {mix}", "params.model_rest_mix")
+    scans, colour_scans, meshes = [], [], []
     for it in ctx.progress(items, desc="pdm: scans"):
         m = read_mesh(ctx.inputs["scan"][it])
         scans.append(Scan(m.vertices, m.faces))
         if ctx.params["photometric"]:
             colour_scans.append(ColourScan(m.vertices, m.faces, m.colors))
+        if mix > 0:
+            meshes.append(m)
     no_colour = [it for it, c in zip(items, colour_scans) if not c.has_colour]
     if no_colour:
         ctx.log.info("no per-vertex colour (kept where the registration put them, no appearance step): %s",
@@ -52,9 +59,30 @@ def run(ctx):
         history.append(shapes.astype(np.float32))
         history_observed.append(observed)
 
-    result = iterate_pdm(reg.shapes, reg.observed, reg.quality, scans, faces, params_of(ctx.params), items,
+    pdm_params = params_of(ctx.params)
+    result = iterate_pdm(reg.shapes, reg.observed, reg.quality, scans, faces, pdm_params, items,
                          on_iteration=keep, log=ctx.log, reference=proto["vertices"],
                          confidence=reg.confidence, colour_scans=colour_scans or None)
+    first_pass = None
+    if mix > 0:
+        # model-based re-registration (facepipe.pdm.reregister): the PDM's surface fit of every scan as its
+        # ARAP rest shape and start; then the iterated PDM again on the mixed data term
+        failed: list = []
+        x_model, placed, conf, _ = model_rest_registrations(
+            result.shapes, result.observed, scans, meshes, [read_landmarks(ctx.inputs["landmarks"][it]) for it in items],
+            _registration_prototype(ctx), _registration_params(ctx), pdm_params,
+            progress=lambda r: ctx.progress(r, desc="pdm: model-based re-registration"), failed=failed)
+        for s, msg in failed:
+            ctx.log.warning("model-based re-registration of %s refused (its PDM placement kept): %s", items[s], msg)
+        first_pass = {"changes_mm": result.changes, "n_modes": result.n_modes}
+        x0 = (1.0 - mix) * reg.shapes + mix * x_model
+        obs = reg.observed & placed
+        quality = reg.quality + QUALITY_FLAG_WEIGHT_MM * ((~obs).mean(1) - (~reg.observed).mean(1))
+        history.clear()
+        history_observed.clear()
+        result = iterate_pdm(x0, obs, quality, scans, faces, pdm_params, items, on_iteration=keep, log=ctx.log,
+                             reference=proto["vertices"], confidence=np.minimum(reg.confidence, conf),
+                             colour_scans=colour_scans or None)
     np.savez_compressed(ctx.outputs["history"], items=np.array(items), shapes=np.array(history),
                         observed=np.array(history_observed), registered=reg.shapes.astype(np.float32),
                         registered_observed=reg.observed, changes=np.array(result.changes))
@@ -75,10 +103,33 @@ def run(ctx):
                "subset": [items[i] for i in result.subset], "poorly_registered": poor,
                "fit_rms_mm": dict(zip(items, result.fit_rms_mm.round(4).tolist())),
                "filled_fraction": dict(zip(items, (~result.observed).mean(1).round(4).tolist())),
-               "left_out_upstream": list(ctx.left_out), "no_colour": no_colour}
+               "left_out_upstream": list(ctx.left_out), "no_colour": no_colour,
+               "model_rest_mix": mix, "first_pass": first_pass}
     write_json(ctx.outputs["summary"], summary)
     return {"scans": len(items), "iterations": len(result.changes), "final_change_mm": result.changes[-1],
             "poorly_registered": len(poor), "converged": result.converged}
+
+
+def _registration_prototype(ctx):
+    """The register stage's prototype (its mesh, landmarks and 68 landmark vertices)."""
+    from facepipe.register import load_prototype
+
+    return load_prototype(ctx.inputs["prototype_mesh"], ctx.inputs["prototype_landmarks"], ctx.inputs["prototype"])
+
+
+def _registration_params(ctx):
+    """The registration's parameters as the register stage's file sets them (its defaults;
+    pipeline.toml overrides of the register stage are not seen here)."""
+    import tomllib
+
+    from facepipe.register import params_from_dict
+
+    path = ctx.inputs["register_stage"]
+    try:
+        spec = tomllib.loads(open(path).read())["params"]
+    except (OSError, KeyError, tomllib.TOMLDecodeError) as e:
+        raise InputError(path, f"cannot read the register stage's params: {e}") from None
+    return params_from_dict({k: v["default"] for k, v in spec.items()})
 
 
 def _frontal(shape: np.ndarray, prototype: np.ndarray) -> np.ndarray:
