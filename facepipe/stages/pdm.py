@@ -63,8 +63,11 @@ def run(ctx):
     result = iterate_pdm(reg.shapes, reg.observed, reg.quality, scans, faces, pdm_params, items,
                          on_iteration=keep, log=ctx.log, reference=proto["vertices"],
                          confidence=reg.confidence, colour_scans=colour_scans or None)
-    first_pass = None
-    if mix > 0:
+    rounds = int(ctx.params["model_rest_rounds"]) if mix > 0 else 0
+    if mix > 0 and rounds < 1:
+        raise InputError(None, f"model_rest_rounds must be >= 1, got {rounds}", "params.model_rest_rounds")
+    earlier = []
+    for _ in range(rounds):
         # model-based re-registration (facepipe.pdm.reregister): the PDM's surface fit of every scan as its
         # ARAP rest shape and start; then the iterated PDM again on the mixed data term
         failed: list = []
@@ -74,7 +77,7 @@ def run(ctx):
             progress=lambda r: ctx.progress(r, desc="pdm: model-based re-registration"), failed=failed)
         for s, msg in failed:
             ctx.log.warning("model-based re-registration of %s refused (its PDM placement kept): %s", items[s], msg)
-        first_pass = {"changes_mm": result.changes, "n_modes": result.n_modes}
+        earlier.append({"changes_mm": result.changes, "n_modes": result.n_modes})     # the pass this round starts from
         x0 = (1.0 - mix) * reg.shapes + mix * x_model
         obs = reg.observed & placed
         quality = reg.quality + QUALITY_FLAG_WEIGHT_MM * ((~obs).mean(1) - (~reg.observed).mean(1))
@@ -104,7 +107,7 @@ def run(ctx):
                "fit_rms_mm": dict(zip(items, result.fit_rms_mm.round(4).tolist())),
                "filled_fraction": dict(zip(items, (~result.observed).mean(1).round(4).tolist())),
                "left_out_upstream": list(ctx.left_out), "no_colour": no_colour,
-               "model_rest_mix": mix, "first_pass": first_pass}
+               "model_rest_mix": mix, "model_rest_rounds": rounds, "earlier_passes": earlier}
     write_json(ctx.outputs["summary"], summary)
     return {"scans": len(items), "iterations": len(result.changes), "final_change_mm": result.changes[-1],
             "poorly_registered": len(poor), "converged": result.converged}
