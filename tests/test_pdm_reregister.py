@@ -68,7 +68,7 @@ def test_surface_fit_is_not_misled_by_a_slid_registration(ict):
     # slide: a smooth tangential field (3 mm along the face's vertical), snapped back onto the surface
     up = target - target.mean(0)
     u = np.linalg.svd(up, full_matrices=False)[2][1]
-    from facepipe.register.surface import on_surface
+    from facepipe.geom.surface import on_surface
     moved = target + 3.0 * u
     _, tri, bary = side.query.query(moved)
     slid = on_surface(side.V, side.F, tri, bary)

@@ -362,7 +362,7 @@ def test_prototype_on_its_own_cut_surface_is_not_pulled_onto_the_cut(proto):
 
 def test_beyond_boundary_on_a_flat_square():
     """Closest points clamped onto the boundary count only for points off it sideways."""
-    from facepipe.register.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
+    from facepipe.geom.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
     V = np.array([[0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0]], float)
     F = np.array([[0, 1, 2], [0, 2, 3]])
     opp = boundary_opposite(F)
@@ -390,7 +390,7 @@ def test_scan_to_prototype_term_assembles_its_energy():
     current correspondences: xᵀAx − 2 rhs·x + c equals Σ_k b_k [(m·(ŷ − q))² + ε|ŷ − q|²]
     for any shape x (samples beyond the prototype's border left out)."""
     from facepipe.register.refine import ScanToPrototype
-    from facepipe.register.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
+    from facepipe.geom.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
 
     PV, PF = _grid(6, 5.0)
     SV, SF = _grid(13, 2.5)                  # reaches 5 mm beyond the prototype on two sides
@@ -421,7 +421,7 @@ def test_symmetric_term_covers_a_ridge_the_prototype_vertices_straddle():
     the ridge's flanks and its edges cut under the crest; the scan-to-prototype term pulls the
     surface up over the crest (the crest's distance to the deformed prototype falls)."""
     from facepipe.register.refine import ArapSolver, RefineParams, arap_refine
-    from facepipe.register.surface import SurfaceQuery, boundary_opposite
+    from facepipe.geom.surface import SurfaceQuery, boundary_opposite
 
     PV, PF = _grid(13, 5.0)
     SV, SF = _grid(61, 1.0)
@@ -504,8 +504,8 @@ def test_brow_detector_finds_the_bands_upper_edge_and_refuses_faint_or_lone_ones
     6 mm too low and 5 mm too high it returns points on the edge (within 0.5 mm: the 2 mm
     smoothing is symmetric about it); a band of 10 % contrast (below min_contrast) gives
     nothing; a point whose shift disagrees with the rest of its brow is dropped."""
-    from facepipe.register.brows import detect_brows
-    from facepipe.register.surface import SurfaceQuery
+    from facepipe.cues.brows import detect_brows
+    from facepipe.geom.surface import SurfaceQuery
 
     V, F, lum = _band_sheet(10.0)
     q = SurfaceQuery(V, F)
@@ -590,8 +590,8 @@ def test_lip_detector_finds_the_red_border_and_refuses_faint_or_lone_ones():
     3 mm too low and 3.5 mm too high, walking up, it returns points on the border (within
     0.3 mm), moved along the walk only; a redness step of 3 % (below min_contrast) gives
     nothing; a point whose shift disagrees with the rest of its lip is dropped."""
-    from facepipe.register.lips import detect_lips, redness
-    from facepipe.register.surface import SurfaceQuery
+    from facepipe.cues.lips import detect_lips, redness
+    from facepipe.geom.surface import SurfaceQuery
 
     V, F, _ = _band_sheet(10.0)
     q = SurfaceQuery(V, F)

@@ -485,6 +485,19 @@ def test_project_stage_code_covers_its_transitive_imports_and_kernels():
         assert "facepipe/runner.py" not in files and "facepipe/cli.py" not in files
 
 
+def test_cleanup_code_does_not_cover_the_registration():
+    """The cleanup stage shares the colour cues and surface queries with the registration
+    (facepipe.cues, facepipe.geom), not the register package: a change to the registration
+    must not rerun every scan's cleanup."""
+    from facepipe import PROJECT_ROOT
+    from facepipe.runner import code_files
+
+    pipeline = load_pipeline(PROJECT_ROOT / "pipeline.toml")
+    files = {str(f.relative_to(PROJECT_ROOT)) for f in code_files(pipeline.stages["cleanup"], PROJECT_ROOT)}
+    assert {"facepipe/cues/brows.py", "facepipe/geom/surface.py", "facepipe/cleanup/region.py"} <= files, files
+    assert not [f for f in files if f.startswith(("facepipe/register/", "facepipe/pdm/", "facepipe/fit/"))], files
+
+
 def test_code_globs_are_for_non_python_files_only(tmp_path):
     make_project(tmp_path)
     upper = tmp_path / "stages/upper.toml"

@@ -187,7 +187,7 @@ def truth_check(build: Path, item: str) -> dict:
     :func:`true_points`, lie within the scan's noise of the raw vertices (the conventions
     agree); (3) how far the true points lie from the cleaned surface (a floor of any
     registration that snaps onto it). Returns the three numbers (mm)."""
-    from facepipe.register.surface import SurfaceQuery
+    from facepipe.geom.surface import SurfaceQuery
 
     truth = np.load(build / "scans" / f"{item}.truth.npz")
     raw = read_mesh(build / "scans" / f"{item}.ply")

@@ -275,7 +275,7 @@ def brow_lift_mm(frame: FaceFrame, proto: Prototype, vertices: np.ndarray, faces
     """How far (mm) the eyebrows seen in the scan's colour lie above where the warp puts them.
 
     The eyebrows' upper edge (iBUG 18-25, those not among the scan's own landmarks) is looked
-    for near the prototype's brow points in ``frame.warped`` (:func:`facepipe.register.brows.detect_brows`,
+    for near the prototype's brow points in ``frame.warped`` (:func:`facepipe.cues.brows.detect_brows`,
     the darkness of the brow on the skin, along lines walked up the surface); each found
     point's offset from its prototype point is taken along the face frame's up axis (y).
     vertices (N,3) mm and faces (M,3): the scan in its own frame (``frame.to_face`` maps it);
@@ -286,8 +286,8 @@ def brow_lift_mm(frame: FaceFrame, proto: Prototype, vertices: np.ndarray, faces
     forehead's top edge so too (measured on the 59 simulated scans: the fitted warp's top
     edge minus the true one, -0.96 +- 2.65 mm over the forehead's width; with the brows'
     offset added, 0.12 +- 2.41 mm)."""
-    from facepipe.register.brows import BROW_NAMES, detect_brows, luminance
-    from facepipe.register.surface import SurfaceQuery
+    from facepipe.cues.brows import BROW_NAMES, detect_brows, luminance
+    from facepipe.geom.surface import SurfaceQuery
 
     names = [n for n in BROW_NAMES if n not in frame.landmarks]
     if colors is None or not names or len(faces) == 0:

@@ -101,7 +101,7 @@ def fit_to_surface(model: PCAModel, scan: FitScan, faces: np.ndarray, lm_idx: np
     incompatible or a closest point is clamped onto a boundary with the point beyond it.
     """
     from facepipe.register.refine import vertex_normals
-    from facepipe.register.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
+    from facepipe.geom.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
 
     side = scan.side
     F = np.asarray(faces, np.int64)

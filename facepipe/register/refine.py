@@ -43,7 +43,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from facepipe.geom.triangles import face_cross, face_normals
-from facepipe.register.surface import SurfaceQuery, beyond_boundary, on_surface
+from facepipe.geom.surface import SurfaceQuery, beyond_boundary, on_surface
 
 
 @dataclass
@@ -255,7 +255,7 @@ class ScanToPrototype:
 
     def __init__(self, scan_V: np.ndarray, scan_F: np.ndarray, proto_F: np.ndarray, proto_mean_area: float,
                  samples: int, weight: float):
-        from facepipe.register.surface import boundary_opposite
+        from facepipe.geom.surface import boundary_opposite
         V = np.asarray(scan_V, np.float64)
         F = np.asarray(scan_F, np.int64)
         area = sp.csr_matrix(igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI)).diagonal()
@@ -315,9 +315,9 @@ def arap_refine(scan_query: SurfaceQuery, scan_face_normals: np.ndarray, scan_bo
     (M,) bool. lm_idx (K,) prototype vertices with scan positions lm_pos (K,3) (soft), each of
     weight ``lm_weight`` (K,) when given, else ``params.landmark_weight``.
     exclude (P,) bool: vertices never given a data term. boundary_opposite (M,3) bool
-    (:func:`~facepipe.register.surface.boundary_opposite` of the scan): when given, a vertex
+    (:func:`~facepipe.geom.surface.boundary_opposite` of the scan): when given, a vertex
     has no data term where its closest point is clamped onto the scan's boundary with the
-    vertex beyond it (:func:`~facepipe.register.surface.beyond_boundary`: the surface ends
+    vertex beyond it (:func:`~facepipe.geom.surface.beyond_boundary`: the surface ends
     there, and the clamped point would pull the vertex inwards, towards the scan's middle);
     when None, where the closest point is on a border triangle more than 1 mm away.
     stretch_mask (P,) bool: the vertices whose local step may stretch (``params.stretch_limit``;

@@ -64,7 +64,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facepipe.register.geodesic import HeatGeodesics, exact_geodesics, geodesic_domain
-from facepipe.register.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
+from facepipe.geom.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
 from facepipe.geom.tps import DegenerateLandmarks, check_landmarks, tps_warp
 
 FLAG_MISSING = 1        # no scan under the vertex: placed by the warp alone
@@ -115,7 +115,7 @@ class Params:
     arap_symmetric_weight / arap_symmetric_samples: the refinement's scan-to-prototype data
     term (:class:`~facepipe.register.refine.ScanToPrototype`; weight 0: off) and its number of scan samples.
     brow_weight: weight of each eyebrow point found in the scan's colour
-    (:func:`~facepipe.register.brows.detect_brows`, prototype landmarks 18-25) as an extra soft
+    (:func:`~facepipe.cues.brows.detect_brows`, prototype landmarks 18-25) as an extra soft
     landmark of the dense refinement (the annotated landmarks have ``arap_landmark_weight``);
     0, or a scan without colour: none. brow_gate_mm > 0: the refinement runs first without
     them, the brows are searched near its result, and a brow (one half's points) is used, in a
@@ -123,7 +123,7 @@ class Params:
     axis exceeds this (the search errs ~1.6 mm per point: a brow the geometry already placed
     is left alone); 0: the brows searched near the start and always used.
     lip_weight: weight of each outer-lip border point found in the scan's colour
-    (:func:`~facepipe.register.lips.detect_lips`, prototype landmarks 49-53, 55-59: lips redder
+    (:func:`~facepipe.cues.lips.detect_lips`, prototype landmarks 49-53, 55-59: lips redder
     than skin) as an extra soft landmark of the second refinement, and of the inner-contour
     points that then hold the lip's inner edge (:func:`_lips`); 0 or no colour: none.
     lip_gate_mm: a lip is used only where its found points' median shift along their lines
@@ -560,7 +560,7 @@ def register(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_landmarks: 
 
     ``scan_colors`` (N,3) per-vertex RGB in [0, 1] (or [0, 255]), optional: with
     ``params.brow_weight`` > 0 the dense refinement also holds the eyebrows found in it
-    (:mod:`facepipe.register.brows`).
+    (:mod:`facepipe.cues.brows`).
 
     ``params.method`` picks the method (module doc). ``start`` (P,3) mm, methods ``dense``
     and ``geodesic`` with ``refine = "arap"``: the dense refinement starts from this placement
@@ -678,7 +678,7 @@ def _missing_flags(scan: ScanSide, d2: np.ndarray, tri: np.ndarray, params: Para
 def _beyond(scan: ScanSide, points: np.ndarray, tri: np.ndarray, bary: np.ndarray, params: Params) -> np.ndarray:
     """(P,) bool, ``params.border == "beyond"``: the vertices ``points`` (P,3) whose closest
     scan point (``tri``, ``bary``) is clamped onto the scan's boundary with the vertex off it
-    sideways (:func:`~facepipe.register.surface.beyond_boundary`). Their closest point is
+    sideways (:func:`~facepipe.geom.surface.beyond_boundary`). Their closest point is
     no correspondence (the true point lies where the scan does not reach, or the vertex is
     a little off along the surface): snapping them pulls them inwards, towards the scan's
     middle, so they are not snapped, and carry no data term in the refinement. All False
@@ -745,7 +745,7 @@ def _brows(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: n
     refinement's start), as extra landmarks {name: (position (3,) mm, weight)}; empty without
     colour, with ``brow_weight`` 0, or where the prototype has no brow landmarks. The names
     already among the used (annotated) landmarks are not searched."""
-    from facepipe.register.brows import BROW_NAMES, detect_brows, luminance
+    from facepipe.cues.brows import BROW_NAMES, detect_brows, luminance
 
     names = [n for n in BROW_NAMES if n in proto.landmarks and n not in used]
     if params.brow_weight <= 0 or not names:
@@ -777,13 +777,13 @@ def _lips(scan: ScanSide, proto: Prototype, used, scan_lm, params: Params, X: np
           colors: np.ndarray | None, notes: list[str]) -> dict[str, tuple[np.ndarray, float]]:
     """The lips' outer border points (prototype landmarks 49-53, 55-59 that are not among the
     used ones) found in the scan's colour near their places in ``X`` (P,3) (the refinement's
-    result; :func:`facepipe.register.lips.detect_lips`), as extra landmarks {name: (position
+    result; :func:`facepipe.cues.lips.detect_lips`), as extra landmarks {name: (position
     (3,) mm, ``lip_weight``)}. A lip (upper or lower) is used only where the median shift of
     its found points along their lines exceeds ``lip_gate_mm`` (the search errs ~1.7 mm per
     point: a lip the geometry already placed is left alone); the used lip's inner contour
     (61-63 above, 65-67 below) is then held at its place in ``X`` with the same weight. Empty
     without colour, with ``lip_weight`` 0, or where the prototype has no such landmarks."""
-    from facepipe.register.lips import LOWER_LIP, UPPER_LIP, detect_lips, redness
+    from facepipe.cues.lips import LOWER_LIP, UPPER_LIP, detect_lips, redness
 
     if params.lip_weight <= 0:
         return {}

@@ -1,5 +1,5 @@
 """Lines walked on the scan surface and per-vertex values sampled along them: the search the
-colour cues share (:mod:`facepipe.register.brows`, :mod:`facepipe.register.lips`).
+colour cues share (:mod:`facepipe.cues.brows`, :mod:`facepipe.cues.lips`).
 
 A cue walks a few parallel lines on the surface through each predicted point (:func:`march`),
 averages a per-vertex value (luminance, redness) over them (:func:`line_profiles`), looks for
@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from facepipe.geom.triangles import face_normals
-from facepipe.register.surface import SurfaceQuery, on_surface
+from facepipe.geom.surface import SurfaceQuery, on_surface
 
 
 def march(query: SurfaceQuery, start: np.ndarray, up: np.ndarray, lateral: np.ndarray, h: np.ndarray,

@@ -10,7 +10,7 @@ points, with their contrast, for use as landmarks of lower weight than the annot
 
 Per predicted point b (mm, scan frame) with the face's up axis u and lateral axis x (the
 prototype's y and x axes carried by the landmark similarity): the scan's colour is sampled
-along three lines walked on the surface (:func:`facepipe.register.surface_lines.march`: 0.5 mm steps along u projected onto
+along three lines walked on the surface (:func:`facepipe.geom.surface_lines.march`: 0.5 mm steps along u projected onto
 the surface, so a forehead sloping back is followed), from b and from b ± ``strip_mm`` x, over
 the heights h in ``window_mm``; the luminance (mean of R, G, B in [0, 1]) is averaged
 over l and smoothed over 2 mm. The darkest h is the band; ``skin`` is the brightest value
@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from facepipe.register.surface import SurfaceQuery
-from facepipe.register.surface_lines import (inconsistent, line_profiles, march, on_scan_stretch,
+from facepipe.geom.surface import SurfaceQuery
+from facepipe.geom.surface_lines import (inconsistent, line_profiles, march, on_scan_stretch,
                                             onto_surface)
 
 BROW_NAMES = tuple(str(i) for i in range(18, 26))   # the brows' ends (17, 26) fade out: not searched

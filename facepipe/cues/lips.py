@@ -11,7 +11,7 @@ lower weight than the annotated ones.
 
 Per predicted point b (mm, scan frame) and outward direction o (the face's up axis, or its
 negative): the redness r = R / (R + G + B) is sampled on the surface along o through b
-(:func:`facepipe.register.surface_lines.march`: 0.5 mm steps, so the lip's curvature is followed),
+(:func:`facepipe.geom.surface_lines.march`: 0.5 mm steps, so the lip's curvature is followed),
 over the heights h in ``window_mm``, averaged over three lines ``strip_mm`` apart sideways
 and smoothed over 1.5 mm. The border is the steepest fall of r within ``search_mm`` of the
 predicted point; ``lip`` is the highest r within ``side_mm`` inside it, ``skin`` the lowest
@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from facepipe.register.surface import SurfaceQuery
-from facepipe.register.surface_lines import (inconsistent, line_profiles, march, on_scan_stretch,
+from facepipe.geom.surface import SurfaceQuery
+from facepipe.geom.surface_lines import (inconsistent, line_profiles, march, on_scan_stretch,
                                             onto_surface)
 
 UPPER_LIP = ("49", "50", "52", "53")   # outer border of the upper lip (51 is canonical)
