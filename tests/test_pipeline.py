@@ -78,3 +78,19 @@ def test_changed_param_reruns_only_what_it_affects(built):
     assert changed.returncode == 0, changed.stderr
     ran = {ln.split(":")[0] for ln in changed.stderr.splitlines() if ": ran " in ln}
     assert ran == {"synth_gallery"} | set(pipeline.downstream("synth_gallery")), changed.stderr
+
+
+def test_model_based_reregistration_uses_the_registrations_params(built):
+    """pdm's model-based re-registration (model_rest_mix > 0) re-registers with the params the
+    register stage ran with, pipeline overrides included: every registration record carries them."""
+    build, _ = built
+    sets = ["--set", "pdm.model_rest_mix=0.5", "--set", "register.arap_stretch_limit=0.3"]
+    run = facepipe(build, "run", "pdm", extra_sets=sets)
+    assert run.returncode == 0, run.stderr
+    assert "register: ran " in run.stderr and "pdm: ran 1," in run.stderr, run.stderr
+    records = [json.loads(p.read_text()) for p in sorted((build / "register").glob("*.json"))]
+    assert records and all(r["params"]["arap_stretch_limit"] == 0.3 for r in records)
+    summary = json.loads((build / "pdm" / "summary.json").read_text())
+    assert summary["model_rest_mix"] == 0.5 and len(summary["earlier_passes"]) == 1
+    restored = facepipe(build, "run", "-j", "2")                 # back to the defaults for any later use
+    assert restored.returncode == 0, restored.stderr

@@ -13,7 +13,7 @@ import pytest
 from facepipe import PROJECT_ROOT
 from facepipe.errors import InputError
 from facepipe.io import Mesh, read_mesh, write_landmarks, write_mesh
-from facepipe.register import (FLAG_MISSING, Params, RegistrationError, load_prototype, register,
+from facepipe.register import (FLAG_MISSING, Params, RegistrationError, load_prototype, params_from_dict, register,
                                register_scan)
 from facepipe.register.geodesic import HeatGeodesics, exact_geodesics, geodesic_domain
 from facepipe.geom.tps import DegenerateLandmarks, check_landmarks
@@ -215,6 +215,7 @@ def test_register_scan_writes_confidence_and_record(tmp_path, proto, deformed_sc
     assert set(m.vertex_data) >= {"confidence", "flags", "distance_mm", "spread_mm"}
     rec = json.loads(out.with_suffix(".json").read_text())
     assert len(rec["confidence"]) == len(proto.vertices) and rec["landmarks_missing"] == []
+    assert params_from_dict(rec["params"]) == Params()        # the params it ran with, read back (pdm re-registers)
     assert np.linalg.norm(m.vertices - truth, axis=1).mean() < 1.5     # 1.26 measured (the first test's case)
     lm_out = out.with_suffix(".pp").read_text()
     assert lm_out.count("<point ") == 68

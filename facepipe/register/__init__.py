@@ -8,7 +8,7 @@ landmarks and record out).
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +19,7 @@ from facepipe.register.registration import (FLAG_DISAGREE, FLAG_MISSING, Params,
                                             RegistrationError, register)
 
 __all__ = ["Params", "Prototype", "Registration", "RegistrationError", "register", "load_prototype",
-           "params_from_dict", "register_scan", "FLAG_MISSING", "FLAG_DISAGREE"]
+           "params_from_dict", "params_as_dict", "register_scan", "FLAG_MISSING", "FLAG_DISAGREE"]
 
 
 def load_prototype(mesh_path: str | Path, landmarks_path: str | Path, npz_path: str | Path | None = None,
@@ -62,12 +62,21 @@ def params_from_dict(d: dict) -> Params:
         kw["landmarks"] = tuple(str(x) for x in kw["landmarks"])
     if "rest_landmarks" in kw:
         kw["rest_landmarks"] = tuple(str(x) for x in kw["rest_landmarks"])
+    if "arap_schedule" in kw:
+        kw["arap_schedule"] = tuple(float(x) for x in kw["arap_schedule"])
     if "triples" in kw:
         tr = kw["triples"]
         if not all(isinstance(t, (list, tuple)) and len(t) == 3 for t in tr):
             raise InputError(None, f"triples must be a list of 3-name lists, got {tr!r}", "params.triples")
         kw["triples"] = tuple(tuple(str(x) for x in t) for t in tr)
     return Params(**kw)
+
+
+def params_as_dict(params: Params) -> dict:
+    """The JSON-able form of ``params`` (tuples as lists) that :func:`params_from_dict` reads back."""
+    def plain(v):
+        return [plain(x) for x in v] if isinstance(v, (list, tuple)) else v
+    return {k: plain(v) for k, v in asdict(params).items()}
 
 
 def register_scan(scan_path: str | Path, landmarks_path: str | Path, proto: Prototype, params: Params,
@@ -88,7 +97,7 @@ def register_scan(scan_path: str | Path, landmarks_path: str | Path, proto: Prot
         "spread_mm": spread.astype(np.float32), "flags": reg.flags.astype(np.float32)})
     landmarks = {n: reg.vertices[v] for n, v in proto.output_landmarks.items()}
     record = {
-        "method": params.method, "vertices": len(reg.vertices),
+        "method": params.method, "params": params_as_dict(params), "vertices": len(reg.vertices),
         "landmarks_used": reg.used, "landmarks_missing": reg.missing, "notes": reg.notes,
         "flag_bits": {"missing": FLAG_MISSING, "disagree": FLAG_DISAGREE},
         "n_missing": int(np.count_nonzero(reg.flags & FLAG_MISSING)),

@@ -73,7 +73,7 @@ def run(ctx):
         failed: list = []
         x_model, placed, conf, _ = model_rest_registrations(
             result.shapes, result.observed, scans, meshes, [read_landmarks(ctx.inputs["landmarks"][it]) for it in items],
-            _registration_prototype(ctx), _registration_params(ctx), pdm_params,
+            _registration_prototype(ctx), _registration_params(ctx, items), pdm_params,
             progress=lambda r: ctx.progress(r, desc="pdm: model-based re-registration"), failed=failed)
         for s, msg in failed:
             ctx.log.warning("model-based re-registration of %s refused (its PDM placement kept): %s", items[s], msg)
@@ -120,19 +120,25 @@ def _registration_prototype(ctx):
     return load_prototype(ctx.inputs["prototype_mesh"], ctx.inputs["prototype_landmarks"], ctx.inputs["prototype"])
 
 
-def _registration_params(ctx):
-    """The registration's parameters as the register stage's file sets them (its defaults;
-    pipeline.toml overrides of the register stage are not seen here)."""
-    import tomllib
-
+def _registration_params(ctx, items: list[str]):
+    """The registration's parameters as the register stage ran them (pipeline overrides
+    included): the ``params`` every registration record carries, which must all agree."""
+    from facepipe.io import read_json
     from facepipe.register import params_from_dict
 
-    path = ctx.inputs["register_stage"]
-    try:
-        spec = tomllib.loads(open(path).read())["params"]
-    except (OSError, KeyError, tomllib.TOMLDecodeError) as e:
-        raise InputError(path, f"cannot read the register stage's params: {e}") from None
-    return params_from_dict({k: v["default"] for k, v in spec.items()})
+    found = {}
+    for it in items:
+        path = ctx.inputs["record"][it]
+        p = read_json(path).get("params")
+        if not isinstance(p, dict):
+            raise InputError(path, "the registration record has no params (written before they were recorded): "
+                             "rerun the register stage", it)
+        found.setdefault(repr(sorted(p.items())), (it, p))
+    if len(found) > 1:
+        raise InputError(None, "the registrations were made with different params ("
+                         + ", ".join(it for it, _ in found.values()) + " differ); rerun the register stage",
+                         "params.model_rest_mix")
+    return params_from_dict(next(iter(found.values()))[1])
 
 
 def _frontal(shape: np.ndarray, prototype: np.ndarray) -> np.ndarray:
