@@ -59,10 +59,6 @@ class SurfaceFitParams:
     samples: int = 2000
 
 
-def _tukey(r: np.ndarray, c: float) -> np.ndarray:
-    return np.clip(1.0 - (r / c) ** 2, 0.0, None) ** 2
-
-
 class FitScan:
     """A scan surface prepared for :func:`fit_to_surface`: ``side`` a
     :class:`facepipe.register.registration.ScanSide` (surface queries, normals, boundary),
@@ -100,8 +96,9 @@ def fit_to_surface(model: PCAModel, scan: FitScan, faces: np.ndarray, lm_idx: np
     closest points and the landmarks. ρ: Tukey weights of the distances; 0 where normals are
     incompatible or a closest point is clamped onto a boundary with the point beyond it.
     """
-    from facepipe.register.refine import vertex_normals
     from facepipe.geom.surface import SurfaceQuery, beyond_boundary, boundary_opposite, on_surface
+    from facepipe.geom.triangles import face_normals
+    from facepipe.register.refine import tukey, vertex_normals
 
     side = scan.side
     F = np.asarray(faces, np.int64)
@@ -137,11 +134,11 @@ def fit_to_surface(model: PCAModel, scan: FitScan, faces: np.ndarray, lm_idx: np
         if not (w > 0).any():
             break
         cut = max(p.robust * 1.4826 * float(np.median(d[w > 0])), p.min_cut_mm)
-        w *= _tukey(d, cut)
+        w *= tukey(d, cut)
         e2, ptri, pbary = SurfaceQuery(Y, F).query(scan.Q)
         Cq = on_surface(Y, F, ptri, pbary)
-        fn = _face_normals(Y, F)
-        ws = p.symmetric_weight * scan.Qa / pma * _tukey(np.sqrt(e2), cut)
+        fn = face_normals(Y, F)
+        ws = p.symmetric_weight * scan.Qa / pma * tukey(np.sqrt(e2), cut)
         ws[(fn[ptri] * scan.Qn).sum(1) < cos_max] = 0.0
         ws[beyond_boundary(scan.Q, Cq, ptri, pbary, opp, fn)] = 0.0
         # b step, in the model's frame (targets and normals rotated into it; the pose is rigid)
@@ -204,11 +201,6 @@ def _pose_step(T, terms, lm_y, lm_pos, lm_weight: float, eps: float):
     return Similarity(T.s, E @ T.R, E @ (T.t - o) + o + x[3:])
 
 
-def _face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    from facepipe.geom.triangles import face_normals
-    return face_normals(V, F)
-
-
 def held_out_models(shapes: np.ndarray, observed: np.ndarray, scans: list[Scan], faces: np.ndarray,
                     reference: np.ndarray, params: PDMParams) -> tuple[np.ndarray, dict[int, PCAModel]]:
     """Step 1 of the module doc: (trusted (S,N) bool, {scan index: the PCA it is fitted by}) for
@@ -246,7 +238,6 @@ def model_rest_registrations(shapes: np.ndarray, observed: np.ndarray, scans: li
     P0 = np.asarray(proto.vertices, np.float64)
     faces = np.asarray(proto.faces, np.int64)
     trusted, held = held_out_models(shapes, observed, scans, faces, P0, pdm_params)
-    proto.arap_solver(P0, reg_params.arap_weights)            # the prototype's edge weights, shared by every rest shape
     S = len(shapes)
     failed = [] if failed is None else failed
     out, placed, conf, fits = np.empty_like(shapes), np.zeros(observed.shape, bool), np.zeros(observed.shape), \
@@ -259,8 +250,8 @@ def model_rest_registrations(shapes: np.ndarray, observed: np.ndarray, scans: li
         lp = np.array([lm[n] for n in names], np.float64).reshape(-1, 3)
         fits[s] = fit_to_surface(held[s], FitScan(side, fit_params.samples), faces, li, lp, shapes[s], trusted[s],
                                  fit_params)
-        rest = dataclasses.replace(proto, vertices=fit_similarity(fits[s], P0).apply(fits[s]), _dist={}, _cond={})
-        rest._arap = proto._arap
+        # the rest shape keeps the prototype's ARAP edge weights
+        rest = proto.with_vertices(fit_similarity(fits[s], P0).apply(fits[s]), reg_params.arap_weights)
         try:
             r = register(m.vertices, m.faces, lm, rest, reg_params, scan=side, start=fits[s], scan_colors=m.colors)
         except RegistrationError as e:        # its landmarks cannot define a registration: the PDM's placement kept

@@ -138,6 +138,7 @@ class ArapSolver:
         self.L = (sp.diags(np.asarray(A.sum(1)).ravel()) - A).tocsr()      # graph Laplacian (P,P)
         self.L3 = sp.kron(self.L, sp.identity(3), format="csr")             # interleaved x,y,z
         self.e = self.X[i] - self.X[j]                                       # rest edges (E,3)
+        self._rest_moments = None                                            # (P,3,3), :meth:`local_maps`
         # incidence (E,P): +1 at i, -1 at j
         self.B = sp.coo_matrix((np.concatenate([np.ones(len(i)), -np.ones(len(i))]),
                                 (np.tile(np.arange(len(i)), 2), np.concatenate([i, j]))),
@@ -149,18 +150,21 @@ class ArapSolver:
         other.__dict__.update(self.__dict__)
         other.X = np.asarray(rest, np.float64)
         other.e = other.X[self.E[:, 0]] - other.X[self.E[:, 1]]
+        other._rest_moments = None
         return other
+
+    def _one_ring_sum(self, C: np.ndarray) -> np.ndarray:
+        """Per-vertex sums (P,3,3) of per-edge matrices C (E,3,3), each edge counted at both its ends."""
+        S = np.zeros((self.P, 3, 3))
+        np.add.at(S, self.E[:, 0], C)
+        np.add.at(S, self.E[:, 1], C)
+        return S
 
     def _covariance(self, Y: np.ndarray) -> np.ndarray:
         """Per-vertex one-ring covariances (P,3,3) Σ_e w_e d_e e_eᵀ of the deformed edges d (of Y
         (P,3)) against the rest edges e (every edge counted at both its ends)."""
-        i, j = self.E[:, 0], self.E[:, 1]
-        d = Y[i] - Y[j]
-        C = np.einsum("ea,eb->eab", d * self.w[:, None], self.e)             # (E,3,3): w d e^T
-        S = np.zeros((self.P, 3, 3))
-        np.add.at(S, i, C)
-        np.add.at(S, j, C)
-        return S
+        d = Y[self.E[:, 0]] - Y[self.E[:, 1]]
+        return self._one_ring_sum(np.einsum("ea,eb->eab", d * self.w[:, None], self.e))   # w d e^T
 
     def rotations(self, Y: np.ndarray) -> np.ndarray:
         """Local step: per-vertex best rotations (P,3,3) mapping rest one-ring edges onto Y's."""
@@ -182,12 +186,9 @@ class ArapSolver:
         sel = np.ones(self.P, bool) if mask is None else np.asarray(mask, bool)
         if not sel.any():
             return R
-        i, j = self.E[:, 0], self.E[:, 1]
-        Ce = np.einsum("ea,eb->eab", self.e * self.w[:, None], self.e)
-        M = np.zeros((self.P, 3, 3))
-        np.add.at(M, i, Ce)
-        np.add.at(M, j, Ce)
-        M, Sc, Rs = M[sel], Sc[sel], R[sel]
+        if self._rest_moments is None:       # Σ w e eᵀ of the rest edges: fixed for this rest shape
+            self._rest_moments = self._one_ring_sum(np.einsum("ea,eb->eab", self.e * self.w[:, None], self.e))
+        M, Sc, Rs = self._rest_moments[sel], Sc[sel], R[sel]
         t = kappa * np.trace(M, axis1=1, axis2=2)[:, None, None] / 3.0
         A = (Sc + t * Rs) @ np.linalg.inv(M + t * np.eye(3)[None])
         Rp = _polar(A)

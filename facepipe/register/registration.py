@@ -199,6 +199,16 @@ class Prototype:
             self._domain = geodesic_domain(self.vertices, self.faces, self.max_loop_mm, corners)
         return self._domain
 
+    def with_vertices(self, vertices: np.ndarray, arap_weighting: str) -> "Prototype":
+        """A copy with other vertices (P,3) mm in the same topology (e.g. a per-scan rest
+        shape): the landmarks and the ARAP edge structure (built on this prototype's vertices
+        with ``arap_weighting``) shared, the geodesic caches not (they depend on the vertices)."""
+        self.arap_solver(self.vertices, arap_weighting)
+        other = Prototype(np.asarray(vertices, np.float64), self.faces, self.landmarks, self.output_landmarks,
+                          self.max_loop_mm)
+        other._arap = self._arap
+        return other
+
     def arap_solver(self, rest: np.ndarray, weighting: str = "uniform"):
         """An :class:`~facepipe.register.refine.ArapSolver` on ``rest`` (the edge structure
         is the prototype's; built once, the rest shape replaced per scan)."""

@@ -67,13 +67,15 @@ def run(ctx):
     if mix > 0 and rounds < 1:
         raise InputError(None, f"model_rest_rounds must be >= 1, got {rounds}", "params.model_rest_rounds")
     earlier = []
+    if rounds:
+        landmarks = [read_landmarks(ctx.inputs["landmarks"][it]) for it in items]
+        reg_proto, reg_params = _registration_prototype(ctx), _registration_params(ctx, items)
     for _ in range(rounds):
         # model-based re-registration (facepipe.pdm.reregister): the PDM's surface fit of every scan as its
         # ARAP rest shape and start; then the iterated PDM again on the mixed data term
         failed: list = []
         x_model, placed, conf, _ = model_rest_registrations(
-            result.shapes, result.observed, scans, meshes, [read_landmarks(ctx.inputs["landmarks"][it]) for it in items],
-            _registration_prototype(ctx), _registration_params(ctx, items), pdm_params,
+            result.shapes, result.observed, scans, meshes, landmarks, reg_proto, reg_params, pdm_params,
             progress=lambda r: ctx.progress(r, desc="pdm: model-based re-registration"), failed=failed)
         for s, msg in failed:
             ctx.log.warning("model-based re-registration of %s refused (its PDM placement kept): %s", items[s], msg)
